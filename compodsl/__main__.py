@@ -1,0 +1,3 @@
+from compodsl.cli import run
+
+run()

@@ -1,0 +1,492 @@
+"""Stage 1, parse: source text -> surface AST (`compodsl.ast.SourceFile`).
+
+The grammar lives in `grammar/compodsl.lark` (shipped inside the wheel). The
+AST is built by one lark `Transformer` run inline with the LALR parser, so no
+intermediate parse tree is made. Syntax errors become `SyntaxCompoError`s.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterator
+from functools import lru_cache
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from lark import Lark, Token, Transformer, v_args
+from lark.exceptions import UnexpectedCharacters, UnexpectedEOF, UnexpectedInput, UnexpectedToken
+from lark.lexer import ContextualLexer, LexerState, PatternStr
+from lark.parsers.lalr_analysis import Shift
+
+from compodsl import ast
+from compodsl.errors import Diagnostic, SyntaxCompoError
+from compodsl.spans import Span
+
+MAX_FILE_BYTES = 2_000_000
+MAX_NESTING = 48
+SUPPORTED_VERSIONS = (1,)
+
+
+def grammar_text() -> str:
+    """The grammar: from the installed package, else from the source tree."""
+    packaged = resources.files("compodsl") / "grammar" / "compodsl.lark"
+    if packaged.is_file():
+        return packaged.read_text(encoding="utf-8")
+    source = Path(__file__).resolve().parent.parent / "grammar" / "compodsl.lark"
+    return source.read_text(encoding="utf-8")
+
+
+# ---- lexer -----------------------------------------------------------------------
+class KeywordLexer(ContextualLexer):
+    """A contextual lexer that emits a keyword only where the parser takes one.
+
+    LALR merges the states after an expression across contexts, so right after
+    `observe = [a, b]` the lookahead set holds top-level keywords such as `cost`
+    and a plain contextual lexer would read the next setting name `cost` as the
+    keyword. Here a keyword token that the parse table would not shift (after
+    its pending reductions) is retyped as a NAME when a NAME would be shifted.
+    The same wrapper tracks bracket depth to refuse absurd nesting early.
+    """
+
+    keywords: frozenset[str] = frozenset()
+
+    def __init__(self, conf: Any, states: Any, always_accept: Any = ()) -> None:
+        super().__init__(conf, states, always_accept)
+        self.keywords = frozenset(
+            t.name
+            for t in conf.terminals
+            if isinstance(t.pattern, PatternStr) and t.pattern.value.isidentifier()
+        )
+
+    def lex(self, lexer_state: LexerState, parser_state: Any) -> Iterator[Token]:
+        depth = 0
+        keywords = self.keywords
+        for token in super().lex(lexer_state, parser_state):
+            kind = token.type
+            if kind in keywords and not _shifts(parser_state, kind) and _shifts(parser_state, "NAME"):
+                token = Token.new_borrow_pos("NAME", token.value, token)
+            elif kind in ("LPAR", "LSQB", "LBRACE"):
+                depth += 1
+                if depth > MAX_NESTING:
+                    raise NestingTooDeep(token)
+            elif kind in ("RPAR", "RSQB", "RBRACE"):
+                depth -= 1
+            yield token
+
+
+class NestingTooDeep(Exception):
+    def __init__(self, token: Token) -> None:
+        self.token = token
+
+
+def _shifts(parser_state: Any, terminal: str) -> bool:
+    """Would the LALR parser shift `terminal` now, after any reductions?"""
+    states = parser_state.parse_conf.parse_table.states
+    stack = list(parser_state.state_stack)
+    while True:
+        action = states[stack[-1]].get(terminal)
+        if action is None:
+            return False
+        kind, arg = action
+        if kind is Shift:
+            return True
+        size = len(arg.expansion)
+        if size:
+            del stack[-size:]
+        stack.append(states[stack[-1]][arg.origin.name][1])
+
+
+# ---- AST construction ------------------------------------------------------
+_VALUE_TOKENS = frozenset({"NAME", "NUMBER", "STRING", "SIZE", "INT"})
+
+
+class BuildAst(Transformer[Token, Any]):
+    """Parse tree -> AST, run inline with the LALR parser (one callback per rule).
+
+    Lark gives inline transformers no `meta`, so the parser keeps every token
+    and a node's span runs from its first child's start to its last child's
+    end; `_v` then drops the punctuation and keywords.
+    """
+
+    def __init__(self) -> None:
+        super().__init__(visit_tokens=False)
+        self._local = threading.local()
+
+    @property
+    def file(self) -> str:
+        return self._local.file  # type: ignore[no-any-return]
+
+    @file.setter
+    def file(self, value: str) -> None:
+        self._local.file = value
+
+    def _span(self, c: list[Any]) -> Span:
+        first = next(x for x in c if isinstance(x, (Token, ast.Node)))
+        last = next(x for x in reversed(c) if isinstance(x, (Token, ast.Node)))
+        if isinstance(first, Token):
+            line, col = first.line, first.column
+        else:
+            line, col = first.span.line, first.span.column
+        if isinstance(last, Token):
+            eline, ecol = last.end_line, last.end_column
+        else:
+            eline, ecol = last.span.end_line, last.span.end_column
+        return Span(self.file, line, col, eline, ecol)  # type: ignore[arg-type]
+
+    def _tspan(self, t: Token) -> Span:
+        return Span(self.file, t.line, t.column, t.end_line, t.end_column)  # type: ignore[arg-type]
+
+    @staticmethod
+    def _v(c: list[Any]) -> list[Any]:
+        """Children without punctuation/keyword tokens (values and nodes stay)."""
+        return [x for x in c if not isinstance(x, Token) or x.type in _VALUE_TOKENS]
+
+    # expressions
+    def number(self, c: list[Token]) -> ast.Number:
+        return ast.Number(self._tspan(c[0]), str(c[0]))
+
+    def string(self, c: list[Token]) -> ast.String:
+        return ast.String(self._tspan(c[0]), _unquote(str(c[0])))
+
+    def size(self, c: list[Token]) -> ast.Size:
+        rows, cols = str(c[0]).split("x")
+        return ast.Size(self._tspan(c[0]), int(rows), int(cols))
+
+    def true(self, c: list[Token]) -> ast.Bool:
+        return ast.Bool(self._tspan(c[0]), True)
+
+    def false(self, c: list[Token]) -> ast.Bool:
+        return ast.Bool(self._tspan(c[0]), False)
+
+    def list(self, c: list[Any]) -> ast.ListExpr:
+        return ast.ListExpr(self._span(c), tuple(x for x in self._v(c) if x is not None))
+
+    def range(self, c: list[Token]) -> ast.Range:
+        return ast.Range(self._span(c), ast.Number(self._tspan(c[0]), str(c[0])),
+                         ast.Number(self._tspan(c[2]), str(c[2])))
+
+    def dotted(self, c: list[Token]) -> ast.Name:
+        return ast.Name(self._span(c), tuple(str(t) for t in c if t.type == "NAME"))
+
+    def kwarg(self, c: list[Any]) -> ast.KwArg:
+        return ast.KwArg(self._span(c), str(c[0]), c[2])
+
+    def call(self, c: list[Any]) -> ast.Call:
+        v = self._v(c)
+        args = [x for x in v[1:] if x is not None]
+        return ast.Call(
+            self._span(c),
+            v[0],
+            tuple(a for a in args if not isinstance(a, ast.KwArg)),
+            tuple(a for a in args if isinstance(a, ast.KwArg)),
+        )
+
+    def _binop(op: str) -> Any:  # type: ignore[misc]
+        def build(self: BuildAst, c: list[Any]) -> ast.BinOp:
+            return ast.BinOp(self._span(c), op, c[0], c[2])
+
+        return build
+
+    add = _binop("+")
+    sub = _binop("-")
+    mul = _binop("*")
+    div = _binop("/")
+
+    def neg(self, c: list[Any]) -> ast.Neg:
+        return ast.Neg(self._span(c), c[1])
+
+    # block statements
+    def setting(self, c: list[Any]) -> ast.Setting:
+        return ast.Setting(self._span(c), str(c[0]), c[2])
+
+    def member(self, c: list[Any]) -> ast.Member:
+        return ast.Member(c[0].span, c[0])
+
+    def split_field(self, c: list[Any]) -> ast.SplitField:
+        return ast.SplitField(self._span(c), str(c[0]), str(c[1]), c[3])
+
+    # keyword-valued rules return their token, so spans stay computable
+    def side(self, c: list[Token]) -> Token:
+        return c[0]
+
+    element_role = change = pattern_part = side
+
+    def replacement(self, c: list[Token]) -> Token:
+        return Token("REPLACEMENT", "with" if str(c[0]) == "with" else "without",
+                     start_pos=c[0].start_pos, line=c[0].line, column=c[0].column,
+                     end_line=c[1].end_line, end_column=c[1].end_column)
+
+    def params(self, c: list[Any]) -> tuple[str, ...]:
+        return tuple(str(t) for t in c if isinstance(t, Token) and t.type == "NAME")
+
+    def world_pattern(self, c: list[Any]) -> ast.WorldPattern:
+        return ast.WorldPattern(self._span(c), tuple(str(t) for t in c if str(t) != "/"))
+
+    def holdout(self, c: list[Any]) -> ast.Holdout:
+        return ast.Holdout(self._span(c), tuple(x for x in c if isinstance(x, ast.WorldPattern)))
+
+    def train_worlds(self, c: list[Any]) -> ast.TrainWorlds:
+        return ast.TrainWorlds(self._span(c), tuple(x for x in c if isinstance(x, ast.WorldPattern)))
+
+    def layer(self, c: list[Any]) -> ast.Layer:
+        rest = c[1:]
+        return ast.Layer(
+            self._span(c),
+            str(c[0]),
+            tuple(a for a in rest if not isinstance(a, ast.KwArg)),
+            tuple(a for a in rest if isinstance(a, ast.KwArg)),
+        )
+
+    def pipeline(self, c: list[Any]) -> ast.Pipeline:
+        return ast.Pipeline(self._span(c), tuple(x for x in c if isinstance(x, ast.Layer)))
+
+    def arch_use(self, c: list[Any]) -> ast.ArchUse:
+        return ast.ArchUse(self._span(c), c[1])
+
+    def dov_index(self, c: list[Any]) -> ast.Name:
+        return c[1]  # type: ignore[no-any-return]
+
+    def predicate(self, c: list[Any]) -> ast.Predicate:
+        change = str(c[1]) if c[1] is not None else None
+        return ast.Predicate(self._span(c), c[0], change)
+
+    def success(self, c: list[Any]) -> ast.Success:
+        return ast.Success(self._span(c), tuple(x for x in c if isinstance(x, ast.Predicate)))
+
+    def sample(self, c: list[Any]) -> ast.Sample:
+        repl = None if c[4] is None else str(c[4]) == "with"
+        return ast.Sample(self._span(c), c[1], c[3], repl)
+
+    def budget(self, c: list[Any]) -> ast.Budget:
+        return ast.Budget(self._span(c), str(c[1]), tuple(x for x in c if isinstance(x, ast.Setting)))
+
+    def case(self, c: list[Any]) -> ast.Case:
+        return ast.Case(self._span(c), str(c[1]), c[3])
+
+    # declarations
+    def header(self, c: list[Token]) -> Token:
+        return c[1]
+
+    def import_decl(self, c: list[Any]) -> ast.Import:
+        alias = c[3] if len(c) > 3 else None
+        return ast.Import(self._span(c), _unquote(str(c[1])), str(alias) if alias is not None else None)
+
+    def let_decl(self, c: list[Any]) -> ast.Let:
+        return ast.Let(self._span(c), str(c[1]), c[3])
+
+    def element_decl(self, c: list[Any]) -> ast.Element:
+        return ast.Element(self._span(c), str(c[0]), str(c[1]), c[3])
+
+    def _named_block(self, c: list[Any]) -> tuple[Span, str, tuple[Any, ...]]:
+        return self._span(c), str(c[1]), tuple(x for x in c[2:] if isinstance(x, ast.Node))
+
+    def scene_decl(self, c: list[Any]) -> ast.Scene:
+        return ast.Scene(*self._named_block(c))
+
+    def observation_decl(self, c: list[Any]) -> ast.Observation:
+        return ast.Observation(*self._named_block(c))
+
+    def cost_decl(self, c: list[Any]) -> ast.Cost:
+        return ast.Cost(*self._named_block(c))
+
+    def dov_decl(self, c: list[Any]) -> ast.Dov:
+        return ast.Dov(*self._named_block(c))
+
+    def rule_decl(self, c: list[Any]) -> ast.Rule:
+        return ast.Rule(*self._named_block(c))
+
+    def universe_decl(self, c: list[Any]) -> ast.Universe:
+        brace = next(i for i, x in enumerate(c) if isinstance(x, Token) and x.type == "LBRACE")
+        dovs = tuple(x for x in c[:brace] if isinstance(x, ast.Name))
+        items = tuple(x for x in c[brace:] if isinstance(x, ast.Node))
+        return ast.Universe(self._span(c), str(c[1]), dovs, items)
+
+    def arch_decl(self, c: list[Any]) -> ast.Arch:
+        return ast.Arch(self._span(c), str(c[1]), c[2], c[4])
+
+    def module_decl(self, c: list[Any]) -> ast.Module:
+        lpar = next(i for i, x in enumerate(c) if isinstance(x, Token) and x.type == "LPAR")
+        rpar = max(i for i, x in enumerate(c) if isinstance(x, Token) and x.type == "RPAR" and i > lpar
+                   and isinstance(c[i + 1], Token) and str(c[i + 1]) == "->")
+        inputs = tuple(x for x in c[lpar + 1:rpar] if isinstance(x, ast.Node))
+        body = c[-1]
+        if isinstance(body, Token):  # "{" pipeline "}" arrives as three children
+            body = c[-2]
+        output = c[rpar + 2]
+        return ast.Module(self._span(c), str(c[1]), c[2], inputs, str(output), body)
+
+    def _body(self, c: list[Any]) -> Any:
+        return c[-2] if isinstance(c[-1], Token) else c[-1]
+
+    def embedding_decl(self, c: list[Any]) -> ast.Embedding:
+        return ast.Embedding(self._span(c), str(c[1]), c[2], self._body(c))
+
+    def attention_decl(self, c: list[Any]) -> ast.Attention:
+        return ast.Attention(self._span(c), str(c[1]), c[2], tuple(x for x in c[3:] if isinstance(x, ast.Setting)))
+
+    def constraint_decl(self, c: list[Any]) -> ast.Constraint:
+        return ast.Constraint(self._span(c), str(c[1]), c[3], c[5], c[7])
+
+    def skill_decl(self, c: list[Any]) -> ast.Skill:
+        items = tuple(x for x in c[3:] if isinstance(x, (ast.Setting, ast.Success)))
+        return ast.Skill(self._span(c), str(c[1]), c[2], items)
+
+    def tasks_decl(self, c: list[Any]) -> ast.Tasks:
+        settings = tuple(x for x in c[4:] if isinstance(x, ast.Setting))
+        return ast.Tasks(self._span(c), str(c[1]), c[3], settings)
+
+    def _run(self, block: str, c: list[Any]) -> ast.Run:
+        name = str(c[1]) if c[1] is not None else None
+        items = tuple(x for x in c[2:] if isinstance(x, ast.Node))
+        return ast.Run(self._span(c), block, name, items)
+
+    def train_decl(self, c: list[Any]) -> ast.Run:
+        return self._run("train", c)
+
+    def evaluate_decl(self, c: list[Any]) -> ast.Run:
+        return self._run("evaluate", c)
+
+    def start(self, c: list[Any]) -> tuple[Token, tuple[ast.Decl, ...]]:
+        return c[0], tuple(c[1:])
+
+
+def _unquote(text: str) -> str:
+    body = text[1:-1]
+    if "\\" not in body:
+        return body
+    return body.encode("utf-8").decode("unicode_escape")
+
+
+_BUILDER = BuildAst()
+
+
+@lru_cache(maxsize=1)
+def lark_parser() -> Lark:
+    """The LALR parser with the AST builder inline (built once per process)."""
+    return Lark(
+        grammar_text(),
+        parser="lalr",
+        lexer="contextual",
+        maybe_placeholders=True,
+        keep_all_tokens=True,
+        transformer=_BUILDER,
+        _plugins={"ContextualLexer": KeywordLexer},
+    )
+
+
+@lru_cache(maxsize=1)
+def bare_lark_parser() -> Lark:
+    """The same grammar with no transformer: lark's plain parse-tree output."""
+    return Lark(grammar_text(), parser="lalr", lexer="contextual", propagate_positions=True,
+                maybe_placeholders=True, _plugins={"ContextualLexer": KeywordLexer})
+
+
+# ---- entry point -----------------------------------------------------------------
+def parse_source(text: str, file: str = "<string>") -> ast.SourceFile:
+    """Parse one file's text into its surface AST, or raise SyntaxCompoError."""
+    if len(text.encode("utf-8", "surrogatepass")) > MAX_FILE_BYTES:
+        raise SyntaxCompoError(Diagnostic(
+            "E050", f"file is larger than {MAX_FILE_BYTES // 1_000_000} MB",
+            Span.point(file, 1, 1), "split it into libraries and import them"))
+    comments: list[ast.Comment] = []
+    parser = lark_parser()
+    _BUILDER.file = file
+    try:
+        header, decls = parser.parse(text)
+    except NestingTooDeep as e:
+        raise SyntaxCompoError(Diagnostic(
+            "E051", f"brackets nested more than {MAX_NESTING} deep",
+            Span.point(file, e.token.line or 1, e.token.column or 1),
+            "flatten the expression or name parts of it with `let`")) from None
+    except UnexpectedInput as e:
+        raise SyntaxCompoError([syntax_diagnostic(e, text, file)]) from None
+    version = int(str(header))
+    if version not in SUPPORTED_VERSIONS:
+        raise SyntaxCompoError(Diagnostic(
+            "E004", f"unsupported language version `compodsl {version}`",
+            Span(file, header.line or 1, header.column or 1, header.end_line or 1, header.end_column or 1),
+            "this compodsl reads `compodsl 1`"))
+    comments = scan_comments(text)
+    end = Span(file, 1, 1, max(1, text.count("\n") + 1), 1)
+    return ast.SourceFile(end, version, decls, tuple(comments))
+
+
+def scan_comments(text: str) -> list[ast.Comment]:
+    """Comments with their positions, for the formatter (the parser drops them)."""
+    out: list[ast.Comment] = []
+    if "#" not in text:
+        return out
+    for lineno, line in enumerate(text.splitlines(), 1):
+        idx = _comment_start(line)
+        if idx is not None:
+            out.append(ast.Comment(lineno, idx + 1, line[idx:].rstrip(), not line[:idx].strip()))
+    return out
+
+
+def _comment_start(line: str) -> int | None:
+    in_string = False
+    escaped = False
+    for i, ch in enumerate(line):
+        if in_string:
+            if escaped:
+                escaped = False
+            elif ch == "\\":
+                escaped = True
+            elif ch == '"':
+                in_string = False
+        elif ch == '"':
+            in_string = True
+        elif ch == "#":
+            return i
+    return None
+
+
+# ---- syntax diagnostics ---------------------------------------------------
+_TOKEN_WORDS = {
+    "LBRACE": "`{`", "RBRACE": "`}`", "LPAR": "`(`", "RPAR": "`)`", "LSQB": "`[`", "RSQB": "`]`",
+    "EQUAL": "`=`", "COMMA": "`,`", "DOT": "`.`", "COLON": "`:`", "SLASH": "`/`", "STAR": "`*`",
+    "PLUS": "`+`", "MINUS": "`-`", "TILDE": "`~`", "__ANON_0": "`->`", "RARROW": "`->`",
+    "NAME": "a name", "NUMBER": "a number", "INT": "an integer", "STRING": "a string",
+    "SIZE": "a size like 3x3", "$END": "end of file",
+}
+
+
+def describe_terminal(name: str) -> str:
+    if name in _TOKEN_WORDS:
+        return _TOKEN_WORDS[name]
+    for t in lark_parser().terminals:
+        if t.name == name and isinstance(t.pattern, PatternStr):
+            return f"`{t.pattern.value}`"
+    return name.lower()
+
+
+def syntax_diagnostic(e: UnexpectedInput, text: str, file: str) -> Diagnostic:
+    line, column = max(1, e.line or 1), max(1, e.column or 1)
+    if isinstance(e, UnexpectedToken) and e.token.type == "$END" or isinstance(e, UnexpectedEOF):
+        expected = sorted(describe_terminal(t) for t in getattr(e, "expected", ()) or ())
+        last = text.rstrip().splitlines() or [""]
+        span = Span.point(file, len(last), len(last[-1]) + 1)
+        return Diagnostic("E003", "unexpected end of file" + _expected_text(expected), span,
+                          "a block or list is still open" if "`}`" in expected or "`]`" in expected else None)
+    if isinstance(e, UnexpectedCharacters):
+        ch = text[e.pos_in_stream] if e.pos_in_stream is not None and e.pos_in_stream < len(text) else "?"
+        return Diagnostic("E002", f"unexpected character `{ch}`", Span.point(file, line, column), None)
+    assert isinstance(e, UnexpectedToken)
+    tok = e.token
+    width = max(1, len(str(tok)))
+    expected = sorted({describe_terminal(t) for t in e.expected if not t.startswith("__")} |
+                      ({"`->`"} if any(t.startswith("__ANON") for t in e.expected) else set()))
+    found = f"`{tok}`" if tok.type != "$END" else "end of file"
+    if tok.type in lark_parser().lexer_conf.terminals_by_name and tok.type.isupper() and str(tok).isidentifier() \
+            and tok.type != "NAME":
+        found = f"keyword `{tok}`"
+    return Diagnostic("E001", f"unexpected {found}" + _expected_text(expected), Span.point(file, line, column, width), None)
+
+
+def _expected_text(expected: list[str]) -> str:
+    if not expected:
+        return ""
+    if len(expected) > 6:
+        return f"; expected one of {', '.join(expected[:6])}, ..."
+    return "; expected " + (expected[0] if len(expected) == 1 else "one of " + ", ".join(expected))
