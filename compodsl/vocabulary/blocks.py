@@ -40,3 +40,12 @@ class EvaluateSettings(Params):
     positions: PositiveInt = 4
     episodes: PositiveInt = 1
     seeds: list[int] = [0]
+
+
+@register("split", "hold_out_value")
+class HoldOutValue(Params):
+    """Hold out every world with `dov = value` except the first `keep` of them."""
+
+    dov: Decl("dov")
+    value: str
+    keep: int = 0

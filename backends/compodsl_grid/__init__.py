@@ -1,0 +1,1 @@
+"""Grid (crafting world) backend for compodsl: numpy-vectorised gridworld (issue 6)."""

@@ -1,0 +1,1 @@
+"""MuJoCo backend for compodsl: scenes built with mujoco.MjSpec (issue 4)."""

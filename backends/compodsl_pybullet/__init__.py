@@ -1,0 +1,1 @@
+"""PyBullet backend for compodsl: scenes via generated URDF / createMultiBody (issue 4)."""
