@@ -193,6 +193,12 @@ class BuildAst(Transformer[Token, Any]):
     mul = _binop("*")
     div = _binop("/")
 
+    def atom(self, c: list[Any]) -> Any:
+        return c[1]  # "(" expr ")": the only atom that keeps its brackets
+
+    def module_body(self, c: list[Any]) -> Any:
+        return c[1]  # "{" pipeline "}"
+
     def neg(self, c: list[Any]) -> ast.Neg:
         return ast.Neg(self._span(c), c[1])
 
