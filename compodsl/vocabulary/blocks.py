@@ -1,51 +1,142 @@
-"""Block schemas: which settings each kind of block accepts."""
+# mypy: disable-error-code="valid-type"
+"""Block schemas: which settings each kind of block accepts.
+
+A block's settings (`name = value` inside `scene`, `universe`, `attention`,
+`skill`, `tasks`, `train`, `evaluate`) are validated against the
+kind `"<block>:settings"` (`rule:settings`, the crafting world's, lives
+in `grid`); a `budget` inside `train` / `evaluate` overrides
+some of that block's settings and is checked against the same schema.
+Times in seconds, lengths in metres.
+"""
 
 from __future__ import annotations
 
+from typing import Literal
+
+from pydantic import Field
+
 from compodsl.registry import Params, register
-from compodsl.vocabulary.types import Decl, Positive, PositiveInt, Role
+from compodsl.vocabulary.types import Decl, Path, Positive, PositiveInt, Probability, Role
 
 
 @register("settings", "scene:settings")
 class SceneSettings(Params):
+    """A scene (§3.4): its members plus physics. `gravity` is the z
+    acceleration in m/s² (0 for the planar arms of §3.4.3), `timestep` the
+    physics step in seconds, `substeps` physics steps per control step."""
+
     gravity: float = -9.81
     timestep: Positive = 0.01
+    substeps: PositiveInt = 1
 
 
 @register("settings", "universe:settings")
 class UniverseSettings(Params):
-    scene: Decl("scene")
+    """A universe (§3.3): what every world shares. `scene` (a task may bring
+    its own), `observe` the observation groups, `cost` the decomposed cost,
+    `horizon` steps of `control_dt` seconds, an optional `split` rule.
+    `robot` / `task` give the world's robot or task when no DoV varies it."""
+
+    scene: Decl("scene") | None = None
     observe: list[Decl("observation")] | Decl("observation")
     cost: Decl("cost") | None = None
     horizon: PositiveInt = 100
     control_dt: Positive = 0.05
     split: Role("split") | None = None
+    robot: Decl("robot") | None = None
+    task: Role("task") | None = None
+
+
+@register("settings", "attention:settings")
+class AttentionSettings(Params):
+    """Attention slots (§4.3): `slots` = K task-specific vectors W ∈ R^{K×D}
+    over the `proposals`, each described by `features` (an embedding declared
+    in a spec, or a fixed featurizer); `init` starts W from an example;
+    `entropy` regularises the soft attention; `test = "argmax"` attends to
+    one proposal at test time (§4.3.2)."""
+
+    slots: int = Field(default=1, ge=1, le=16)
+    proposals: Role("proposals")
+    features: Decl("embedding") | Role("featurizer")
+    init: Role("init") | list[Role("init")] | None = None
+    entropy: Role("loss") | None = None
+    test: Literal["argmax", "soft"] = "argmax"
+    position: Literal["box", "center"] = "box"
+
+
+@register("settings", "skill:settings")
+class SkillSettings(Params):
+    """A skill (§6.4): how it is demonstrated and how long it may take
+    (steps). Its `success` predicates are written after the settings."""
+
+    expert: Role("expert") | None = None
+    horizon: PositiveInt | None = None
+
+
+@register("settings", "tasks:settings")
+class TasksSettings(Params):
+    """A task family (§6.4): `ordered = false` counts tasks as multisets of
+    skills (§6.4.1: 125 tasks, 780 orderings); `holdout` skill sequences
+    are never trained."""
+
+    ordered: bool = True
+    demos_per_task: PositiveInt | None = None
 
 
 @register("settings", "train:settings")
 class TrainSettings(Params):
-    expert: Role("expert") | None = None
+    """A training run. `expert` (one, or a list: per world the first that
+    handles its task), `method`, `optimizer`, `batch` samples per world,
+    `demos` expert episodes per world, `epochs`, `steps` (environment steps
+    for RL methods), `worlds` trained (`"train"`, `"holdout"` or a list of
+    world names), `tasks` for task-sequence methods, `constraints` added as
+    losses, `freeze` modules/attention/embeddings kept fixed, `from` the
+    train blocks whose trained parts this one starts from."""
+
+    universe: Decl("universe") | None = None
+    expert: Role("expert") | list[Role("expert")] | None = None
     method: Role("method") | None = None
     optimizer: Role("optimizer") | None = None
     batch: PositiveInt = 25
     demos: PositiveInt = 10
     epochs: PositiveInt = 100
-    universe: Decl("universe") | None = None
+    steps: PositiveInt | None = None
+    episodes: PositiveInt | None = None
+    validation: Probability = 0.0
+    patience: PositiveInt | None = None
+    worlds: Literal["train", "holdout", "all"] | list[str] = "train"
+    tasks: Decl("tasks") | None = None
+    constraints: list[Decl("constraint")] = []
+    losses: list[Role("loss")] = []
+    freeze: list[Path] = []
+    after: list[str] = []
+    seeds: list[int] = [0]
 
 
 @register("settings", "evaluate:settings")
 class EvaluateSettings(Params):
+    """An evaluation: `metric`(s) on `worlds`, against `baselines`, over
+    `positions` seeded test positions x `episodes`, for each seed; `runs` =
+    the train blocks whose results are evaluated (default: all);
+    `tasks` the family references are drawn from; `cases` are written as
+    `case name = ...` lines."""
+
+    universe: Decl("universe") | None = None
     metric: Role("metric") | list[Role("metric")] | None = None
     baselines: list[Role("baseline")] = []
+    worlds: Literal["train", "holdout", "all"] | list[str] = "all"
     positions: PositiveInt = 4
     episodes: PositiveInt = 1
     seeds: list[int] = [0]
+    runs: list[str] = []
+    tasks: Decl("tasks") | None = None
 
 
 @register("split", "hold_out_value")
 class HoldOutValue(Params):
-    """Hold out every world with `dov = value` except the first `keep` of them."""
+    """Hold out every world with `dov = value` except the first `keep` of them
+    (§3.3: a split rule instead of a list)."""
 
     dov: Decl("dov")
     value: str
-    keep: int = 0
+    keep: int = Field(default=0, ge=0)

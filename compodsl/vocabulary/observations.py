@@ -1,53 +1,109 @@
-"""Observation sources and cost terms (§3.3.1)."""
+# mypy: disable-error-code="valid-type"
+"""Observation sources and cost terms (§3.3.1).
+
+An observation field is declared intrinsic (about the robot) or extrinsic
+(about the task) where it is used; the sources below say what is read.
+Positions are world coordinates in metres, velocities in m/s, joint angles
+in radians (what the simulators report).
+"""
 
 from __future__ import annotations
 
+from pydantic import Field
+
 from compodsl.registry import Params, register
-from compodsl.vocabulary.types import Decl, Role
+from compodsl.vocabulary.types import Decl, PositiveInt, Role, Thing
 
 
+# ---- the robot ---------------------------------------------------------------
 @register("observation", "joint_positions")
 class JointPositions(Params):
-    """The robot's joint angles."""
+    """The robot's joint angles, radians (§3.4.3: part of the robot state)."""
 
 
 @register("observation", "joint_velocities")
 class JointVelocities(Params):
-    """The robot's joint velocities."""
+    """The robot's joint velocities, rad/s (§3.4.3)."""
 
 
 @register("observation", "fingertip_position")
 class FingertipPosition(Params):
-    """World position of the robot's fingertip site."""
+    """World position of the robot's fingertip (end-effector) site (§3.4.2:
+    given to the task module in every world)."""
 
 
 @register("observation", "fingertip_velocity")
 class FingertipVelocity(Params):
-    """World velocity of the robot's fingertip site."""
+    """World velocity of the robot's fingertip site, m/s."""
 
 
-@register("observation", "image", positional=("camera",))
-class Image(Params):
-    """An RGB image from a declared camera."""
+@register("observation", "gripper_state")
+class GripperState(Params):
+    """The gripper's opening in [0, 1] and whether it holds something (§5.4:
+    the indiscriminate success signal `r_any`, read from a closed gripper)."""
 
-    camera: Decl("camera")
 
-
+# ---- the task and its objects ----------------------------------------------------
 @register("observation", "target_position")
 class TargetPosition(Params):
-    """World position of the current task's target element."""
+    """World position of the current task's goal: the reach target, the push
+    goal, the drawer's goal position, the hole (§3.4.4: target coordinates)."""
+
+
+@register("observation", "object_position", positional=("object",))
+class ObjectPosition(Params):
+    """World position of `object`, or of the current task's manipulated object
+    (the block, the drawer handle) when none is named."""
+
+    object: Thing | None = None
 
 
 @register("observation", "object_positions", positional=("elements",))
 class ObjectPositions(Params):
-    """World positions of the listed elements, concatenated."""
+    """World (x, y, z) of the listed elements, concatenated in order (§6.4.2:
+    the 18-d state of 4 cubes, the box and the lid)."""
 
-    elements: list[Decl("element")]
+    elements: list[Thing] = Field(min_length=1)
 
 
+# ---- cameras ---------------------------------------------------------------------
+@register("observation", "image", positional=("camera",))
+class Image(Params):
+    """An RGB image from a declared camera, height x width x 3 (§3.4.3: 80x64)."""
+
+    camera: Decl("camera")
+
+
+@register("observation", "segmentation", positional=("camera",))
+class Segmentation(Params):
+    """Per-pixel element ids rendered by a declared camera (simulator ground
+    truth; the source of instance proposals in §4.3.1)."""
+
+    camera: Decl("camera")
+
+
+@register("observation", "instance_boxes", positional=("camera",))
+class InstanceBoxes(Params):
+    """Bounding boxes (x0, y0, x1, y1, normalised to [0, 1]) of the objects
+    visible to `camera`, from the simulator's segmentation, up to `max` boxes,
+    padded with empty boxes (§4.3.1)."""
+
+    camera: Decl("camera")
+    max: PositiveInt = 60
+
+
+@register("observation", "outcome_image", positional=("camera",))
+class OutcomeImage(Params):
+    """The grasped object held up to `camera` after a grasp (§5.3: the outcome
+    image `o` of a grasp triple); blank when nothing was grasped."""
+
+    camera: Decl("camera")
+
+
+# ---- cost terms ------------------------------------------------------------------
 @register("cost", "distance", positional=("a", "b"))
 class Distance(Params):
-    """Euclidean distance between two observed points."""
+    """Euclidean distance between two observed points, metres."""
 
     a: Role("observation")
     b: Role("observation")
@@ -55,4 +111,21 @@ class Distance(Params):
 
 @register("cost", "torque_squared")
 class TorqueSquared(Params):
-    """Sum of squared actuator commands."""
+    """Sum of squared actuator commands (§3.4.3: weight 0.1)."""
+
+
+@register("cost", "task_distance")
+class TaskDistance(Params):
+    """The task's own error in metres: fingertip to reach target, block to
+    goal, drawer to its goal position, peg tip to hole bottom (§3.4.4: the
+    cost without shaping)."""
+
+
+@register("cost", "shaping", positional=("term",))
+class Shaping(Params):
+    """A shaping term: counted only where the training method asks for shaping
+    (§3.4.4, Fig 3.7: `shaping(distance(fingertip_position(), object_position()))`
+    draws the gripper to the drawer)."""
+
+    term: Role("cost")
+    weight: float = Field(default=1.0, gt=0)

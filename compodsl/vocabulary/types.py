@@ -4,6 +4,10 @@ The resolver converts IR values before validating a call: numbers, strings,
 lists stay plain; a `let` is inlined; a nested call becomes a `CallValue`; a
 name of a declaration becomes a `DeclRef`; a builtin path such as `obs.ee`
 becomes a `PathRef`. Field types below turn those into checked values.
+
+Schemas write `Decl("scene")` / `Role("expert")` in annotations: a call that
+pydantic evaluates to an `Annotated` type but mypy cannot read as one, so the
+schema modules disable mypy's `valid-type` check (their fields are Any to it).
 """
 
 from __future__ import annotations
@@ -170,3 +174,63 @@ def _probability(v: float) -> float:
 
 
 Probability = Annotated[float, AfterValidator(_probability)]
+
+
+def _whole(v: Any) -> int:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or int(v) != v:
+        raise ValueError(f"expected a whole number, found {describe(v)}")
+    return int(v)
+
+
+def _int_range(v: Any) -> tuple[int, int]:
+    lo, hi = _range(v)
+    lo_i, hi_i = _whole(lo), _whole(hi)
+    if lo_i > hi_i:
+        raise ValueError(f"range {lo_i}..{hi_i} is empty: the low end is above the high end")
+    if lo_i < 0:
+        raise ValueError(f"expected a range of non-negative whole numbers, found {lo_i}..{hi_i}")
+    return (lo_i, hi_i)
+
+
+IntRange = Annotated[tuple[int, int], BeforeValidator(_int_range)]
+"""An inclusive range of whole numbers, `1..6` (both ends included)."""
+
+
+def _data_file(v: Any) -> str:
+    """A file inside a simulator's data folder (e.g. pybullet_data), named
+    relative to it; specs never name files outside the data folders."""
+    if not isinstance(v, str):
+        raise ValueError(f"expected a data file path such as \"kuka_iiwa/model.urdf\", found {describe(v)}")
+    if not v or v.startswith(("/", "\\")) or (len(v) > 1 and v[1] == ":"):
+        raise ValueError(f"data file \"{v}\" must be a relative path inside the data folder")
+    parts = v.replace("\\", "/").split("/")
+    if any(p in ("", ".", "..") for p in parts):
+        raise ValueError(f"data file \"{v}\" may not contain empty, `.` or `..` path parts")
+    return v
+
+
+DataFile = Annotated[str, BeforeValidator(_data_file)]
+
+
+def _expression(v: Any) -> Any:
+    """Operands of embedding arithmetic: a path (`obs.scene`), an embedding
+    or skill call, a declared value, or a number."""
+    if isinstance(v, (PathRef, DeclRef, CallValue)) or (isinstance(v, (int, float)) and not isinstance(v, bool)):
+        return v
+    raise ValueError(f"expected an expression such as `phi_o(obs.outcome)`, found {describe(v)}")
+
+
+Expr = Annotated[Any, BeforeValidator(_expression)]
+
+
+def _thing(v: Any) -> DeclRef | PathRef:
+    """An object named by a declared element, a DoV whose values are
+    elements (the world's value), or a skill parameter."""
+    if isinstance(v, DeclRef) and (v.decl_kind in ("element", "dov") or v.role == "element"):
+        return v
+    if isinstance(v, PathRef):
+        return v
+    raise ValueError(f"expected the name of an element (or a skill parameter), found {describe(v)}")
+
+
+Thing = Annotated[Any, BeforeValidator(_thing)]
