@@ -1,0 +1,116 @@
+"""The ModuleBank: one `nn.Module` per (DoV, value), shared by identity.
+
+A world's policy is composed of bank members, so `task[black]` in
+`arm3/black` and in `arm4/black` is the *same object* and its weights are tied
+without any copying. Each member records the spec span of its module
+declaration, each layer the span of its layer. Initial weights are seeded per
+member from (seed, member name), so adding a DoV value does not change the
+others' initialisation, and two runs' members can be recombined.
+"""
+
+from __future__ import annotations
+
+import zlib
+from typing import TYPE_CHECKING
+
+import torch
+from torch import Tensor, nn
+
+from compodsl import ir
+from compodsl.lower.layers import BuildContext, build_layer
+from compodsl.passes.infer_shapes import EmbeddingShapes, FamilyShapes, MemberShapes, layer_params
+from compodsl.spans import Span
+
+if TYPE_CHECKING:
+    from compodsl.program import Program
+
+
+class BankModule(nn.Module):
+    """One member of a module family (or one embedding): a layer pipeline on named inputs."""
+
+    def __init__(self, name: str, pipeline: ir.Pipeline, names: tuple[str, ...], shapes: MemberShapes,
+                 spec: ir.Spec, span: Span | None, family: str, dov: str | None, value: str | None) -> None:
+        super().__init__()
+        self.name = name
+        self.family = family
+        self.dov = dov
+        self.value = value
+        self.span = span
+        self.input_names = names
+        self.input_shapes = shapes.inputs
+        self.out_shape = shapes.out
+        self.spatial_in = tuple(len(s) == 3 for s in shapes.inputs)
+        self.spatial_out = len(shapes.out) == 3
+        ctx = BuildContext(dict(zip(names, shapes.inputs, strict=False)), span)
+        outs = shapes.layers[1:] + (shapes.out,)
+        self.layers = nn.ModuleList(
+            build_layer(layer.name, layer_params(layer, spec), s_in, s_out, ctx, layer.span or span)
+            for layer, s_in, s_out in zip(pipeline.layers, shapes.layers, outs, strict=False))
+
+    def forward(self, inputs: list[Tensor]) -> Tensor:
+        env: dict[str, Tensor] = {}
+        for n, x, spatial in zip(self.input_names, inputs, self.spatial_in, strict=False):
+            env[n] = x.permute(0, 3, 1, 2) if spatial else x
+        x = env[self.input_names[0]]
+        for layer in self.layers:
+            x = layer(x, env)
+        return x.permute(0, 2, 3, 1) if self.spatial_out else x
+
+    def extra_repr(self) -> str:
+        return f"{self.name}, from {self.span}" if self.span else self.name
+
+
+def member_seed(seed: int, name: str) -> int:
+    return (seed * 1_000_003 + zlib.crc32(name.encode())) % (2**31)
+
+
+class ModuleBank(nn.Module):
+    """Every bank member of a program, keyed `family[value]` (or the family name when shared)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.members = nn.ModuleDict()
+        self.embeddings = nn.ModuleDict()
+
+    @classmethod
+    def build(cls, program: Program, seed: int = 0) -> ModuleBank:
+        bank = cls()
+        c = program.compilation
+        table = c.need_shapes()
+        worlds = c.need_worlds()
+        for fs in table.families.values():
+            dov = fs.family.dov
+            values: tuple[str | None, ...] = (None,)
+            if dov is not None:
+                info = worlds.dov(dov)
+                assert info is not None
+                values = info.values
+            for v in values:
+                label = fs.family.label(v)
+                bank.members[label] = bank._member(fs, v, label, c.spec, seed)
+        for name, es in table.embeddings.items():
+            bank.embeddings[name] = bank._embedding(es, c.spec, seed)
+        return bank
+
+    @staticmethod
+    def _member(fs: FamilyShapes, value: str | None, label: str, spec: ir.Spec, seed: int) -> BankModule:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(member_seed(seed, label))
+            return BankModule(label, fs.pipeline, fs.input_names, fs.member(value), spec, fs.family.decl.span,
+                              fs.family.name, fs.family.dov, value)
+
+    @staticmethod
+    def _embedding(es: EmbeddingShapes, spec: ir.Spec, seed: int) -> BankModule:
+        name = es.decl.name
+        params = es.decl.params
+        if es.decl.arch is not None:
+            a = spec.lookup(es.decl.arch.target)
+            assert isinstance(a, ir.Arch)
+            params = a.params
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(member_seed(seed, "embedding:" + name))
+            return BankModule(name, es.pipeline, params, MemberShapes(es.inputs, es.layers, es.out), spec,
+                              es.decl.span, name, None, None)
+
+    def member(self, family: str, value: str | None) -> BankModule:
+        return self.members[family if value is None else f"{family}[{value}]"]  # type: ignore[return-value]

@@ -1,0 +1,207 @@
+"""Shape rules of layer kinds, used by shape inference (no torch here).
+
+One rule per layer kind name: `rule(params, shape, ctx) -> shape`. Shapes are
+tuples: `(n,)` for a flat vector, `(H, W, C)` for an image or feature map
+(channels last, as cameras deliver them). A rule raises `ShapeMismatch`
+saying what it found and what it expected. The torch implementations of the
+same kinds are in `compodsl.lower.layers`; a test checks both registries cover
+every registered layer kind.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+Shape = tuple[int, ...]
+
+
+class ShapeMismatch(Exception):
+    def __init__(self, message: str, hint: str | None = None) -> None:
+        super().__init__(message)
+        self.message = message
+        self.hint = hint
+
+
+class ShapeContext(Protocol):
+    def named(self, name: str) -> Shape: ...
+
+    def action_size(self) -> int: ...
+
+
+Rule = Callable[[Any, Shape, ShapeContext], Shape]
+RULES: dict[str, Rule] = {}
+
+
+def shape_rule(*names: str) -> Callable[[Rule], Rule]:
+    def wrap(fn: Rule) -> Rule:
+        for n in names:
+            RULES[n] = fn
+        return fn
+
+    return wrap
+
+
+def fmt(shape: Shape) -> str:
+    return "x".join(str(s) for s in shape) if len(shape) > 1 else f"width {shape[0]}"
+
+
+def flat(shape: Shape, layer: str) -> int:
+    if len(shape) != 1:
+        raise ShapeMismatch(f"`{layer}` needs a flat vector, found a {fmt(shape)} feature map",
+                            "reduce the map first with `spatial_softmax`, `mean_pool` or `flatten`")
+    return shape[0]
+
+
+def spatial(shape: Shape, layer: str) -> tuple[int, int, int]:
+    if len(shape) != 3:
+        raise ShapeMismatch(f"`{layer}` needs an image or feature map (HxWxC), found a vector of width {shape[0]}",
+                            "feed it an image observation such as `obs.image`")
+    return shape[0], shape[1], shape[2]
+
+
+def _get(p: Any, name: str, default: Any) -> Any:
+    return getattr(p, name, default) if p is not None else default
+
+
+def conv_out(h: int, w: int, kernel: tuple[int, int], stride: int, padding: str) -> tuple[int, int]:
+    if padding == "valid":
+        h, w = h - kernel[0] + 1, w - kernel[1] + 1
+        if h <= 0 or w <= 0:
+            raise ShapeMismatch(f"a {kernel[0]}x{kernel[1]} kernel does not fit a {h + kernel[0] - 1}x"
+                                f"{w + kernel[1] - 1} map", "use a smaller kernel or `padding = \"same\"`")
+    return math.ceil(h / stride), math.ceil(w / stride)
+
+
+@shape_rule("dense", "linear")
+def _dense(p: Any, s: Shape, ctx: ShapeContext) -> Shape:
+    flat(s, "dense")
+    return (int(p.units),)
+
+
+@shape_rule("bottleneck")
+def _bottleneck(p: Any, s: Shape, ctx: ShapeContext) -> Shape:
+    flat(s, "bottleneck")
+    return (int(p.units),)
+
+
+@shape_rule("conv")
+def _conv(p: Any, s: Shape, ctx: ShapeContext) -> Shape:
+    h, w, _ = spatial(s, "conv")
+    k = tuple(_get(p, "kernel", (3, 3)))
+    h2, w2 = conv_out(h, w, (int(k[0]), int(k[1])), int(_get(p, "stride", 1)), str(_get(p, "padding", "same")))
+    return (h2, w2, int(p.channels))
+
+
+ACTIVATIONS = ("relu", "tanh", "sigmoid", "elu", "leaky_relu", "softplus", "gelu", "identity", "layer_norm")
+
+
+@shape_rule(*ACTIVATIONS, "dropout")
+def _same(p: Any, s: Shape, ctx: ShapeContext) -> Shape:
+    return s
+
+
+@shape_rule("spatial_softmax")
+def _spatial_softmax(p: Any, s: Shape, ctx: ShapeContext) -> Shape:
+    _, _, c = spatial(s, "spatial_softmax")
+    return (2 * c,)
+
+
+@shape_rule("mean_pool", "global_mean_pool")
+def _mean_pool(p: Any, s: Shape, ctx: ShapeContext) -> Shape:
+    _, _, c = spatial(s, "mean_pool")
+    return (c,)
+
+
+@shape_rule("flatten")
+def _flatten(p: Any, s: Shape, ctx: ShapeContext) -> Shape:
+    return (math.prod(s),)
+
+
+def other_name(p: Any) -> str:
+    o = _get(p, "other", None)
+    return str(getattr(o, "text", None) or getattr(o, "target", None) or o)
+
+
+@shape_rule("concat")
+def _concat(p: Any, s: Shape, ctx: ShapeContext) -> Shape:
+    o = ctx.named(other_name(p))
+    if len(s) == 1 and len(o) == 1:
+        return (s[0] + o[0],)
+    if len(s) == 3 and len(o) == 3 and s[:2] == o[:2]:
+        return (s[0], s[1], s[2] + o[2])
+    raise ShapeMismatch(f"`concat {other_name(p)}` joins a {fmt(s)} input with a {fmt(o)} one",
+                        "concat joins two vectors, or two maps of the same height and width")
+
+
+@shape_rule("stack")
+def _stack(p: Any, s: Shape, ctx: ShapeContext) -> Shape:
+    o = ctx.named(other_name(p))
+    spatial(s, "stack")
+    if len(o) != 3 or o[:2] != s[:2]:
+        raise ShapeMismatch(f"`stack {other_name(p)}` stacks a {fmt(s)} map with a {fmt(o)} input",
+                            "stack joins the channels of two images of the same height and width")
+    return (s[0], s[1], s[2] + o[2])
+
+
+@shape_rule("resnet_block", "resnet")
+def _resnet(p: Any, s: Shape, ctx: ShapeContext) -> Shape:
+    h, w, c = spatial(s, "resnet_block")
+    stride = int(_get(p, "stride", 1))
+    blocks = int(_get(p, "blocks", 1))
+    for _ in range(max(1, blocks)):
+        h, w = math.ceil(h / stride), math.ceil(w / stride)
+        stride = 1
+    return (h, w, int(_get(p, "channels", c)))
+
+
+@shape_rule("action")
+def _action(p: Any, s: Shape, ctx: ShapeContext) -> Shape:
+    flat(s, "action")
+    return (ctx.action_size(),)
+
+
+@shape_rule("gaussian")
+def _gaussian(p: Any, s: Shape, ctx: ShapeContext) -> Shape:
+    flat(s, "gaussian")
+    n = _get(p, "size", None) or _get(p, "units", None)
+    return (int(n) if n else ctx.action_size(),)
+
+
+@shape_rule("categorical")
+def _categorical(p: Any, s: Shape, ctx: ShapeContext) -> Shape:
+    flat(s, "categorical")
+    n = _get(p, "classes", None) or _get(p, "size", None) or _get(p, "units", None)
+    return (int(n) if n else ctx.action_size(),)
+
+
+@shape_rule("attention_slot", "attention")
+def _attention(p: Any, s: Shape, ctx: ShapeContext) -> Shape:
+    # Input: N proposals, each a feature of width D followed by a 4-number box
+    # (x0, y0, x1, y1); output: K soft box positions (2 numbers each).
+    if len(s) != 2:
+        raise ShapeMismatch(f"`attention_slot` needs proposals (N x (D+4)), found {fmt(s)}",
+                            "feed it object proposals with features")
+    k = int(_get(p, "slots", 1))
+    return (2 * k,)
+
+
+@dataclass(frozen=True)
+class FixedContext:
+    """A context with fixed names and action size, for tests and typing."""
+
+    names: dict[str, Shape]
+    actions: int | None = None
+
+    def named(self, name: str) -> Shape:
+        if name not in self.names:
+            raise ShapeMismatch(f"`{name}` is not an input of this pipeline",
+                                "inputs: " + ", ".join(self.names) if self.names else None)
+        return self.names[name]
+
+    def action_size(self) -> int:
+        if self.actions is None:
+            raise ShapeMismatch("`action` has no robot to size it", "use `action` only in a robot module")
+        return self.actions

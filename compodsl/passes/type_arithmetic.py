@@ -1,0 +1,112 @@
+"""Pass 6, typing of embedding arithmetic and attention slots.
+
+Takes the shape table, returns `ExprTypes`: the shape of both sides of every
+constraint (`phi_s(pre) - phi_s(post) ~ phi_o(o)`: operands of `+`/`-` and the
+two sides of `~` have equal widths; `dot` and `cosine` give scalars) and of
+every attention slot (its weight matrix W is K x D, D the width of the
+features it attends over). Module inputs written as expressions were typed by
+shape inference with the same rules.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from compodsl import ir
+from compodsl.errors import CompileError
+from compodsl.evaluate import py_value, setting
+from compodsl.passes.build_dags import expr_text
+from compodsl.passes.infer_shapes import ShapeInference
+from compodsl.passes.layer_shapes import Shape, ShapeMismatch, fmt
+from compodsl.passes.state import Compilation
+
+
+@dataclass(frozen=True)
+class ConstraintType:
+    name: str
+    lhs: Shape
+    rhs: Shape
+
+
+@dataclass(frozen=True)
+class SlotType:
+    name: str
+    slots: int
+    width: int
+
+
+@dataclass(frozen=True)
+class ExprTypes:
+    constraints: tuple[ConstraintType, ...]
+    slots: tuple[SlotType, ...]
+
+
+def _scalar(s: Shape) -> str:
+    return fmt(s) if s else "a scalar"
+
+
+def type_arithmetic(c: Compilation) -> Compilation:
+    table = c.need_shapes()
+    inf = ShapeInference(c)
+    inf.fields = table.fields
+    inf.embeddings = dict(table.embeddings)
+    inf.outputs = {fs.family.decl.output: fs.out for fs in table.families.values()}
+    constraints = []
+    for k in c.spec.of_kind(ir.Constraint):
+        try:
+            lhs, rhs = inf.expr_fact(k.lhs), inf.expr_fact(k.rhs)
+            ls, rs = inf._const(lhs, k.lhs), inf._const(rhs, k.rhs)
+        except ShapeMismatch as e:
+            inf.sink.error("E340", f"constraint `{k.name}`: {e.message}", k.span, e.hint)
+            continue
+        if ls != rs:
+            inf.sink.error("E341", f"constraint `{k.name}`: the left side `{expr_text(k.lhs)}` has {_scalar(ls)} but "
+                           f"the right side `{expr_text(k.rhs)}` has {_scalar(rs)}", k.span,
+                           "both sides of `~` must have the same width")
+            continue
+        constraints.append(ConstraintType(k.name, ls, rs))
+    slots = []
+    for a in c.spec.of_kind(ir.Attention):
+        t = _slot(a, c, inf)
+        if t is not None:
+            slots.append(t)
+    inf.sink.raise_if_any(CompileError)
+    return c.with_(types=ExprTypes(tuple(constraints), tuple(slots)))
+
+
+def _slot(a: ir.Attention, c: Compilation, inf: ShapeInference) -> SlotType | None:
+    """W in R^{K x D} must match the feature width D of what the slot attends over."""
+    k_set = setting(a.settings, "slots")
+    k = int(py_value(k_set.value, c.spec)) if k_set is not None else 1
+    feat = setting(a.settings, "features")
+    width_set = setting(a.settings, "width") or setting(a.settings, "dim")
+    width = int(py_value(width_set.value, c.spec)) if width_set is not None else None
+    d: int | None = None
+    if feat is not None:
+        v = feat.value
+        try:
+            if isinstance(v, ir.Ref) and isinstance(c.spec.lookup(v.target), ir.Embedding):
+                emb = inf.embeddings.get(c.spec.lookup(v.target).name)  # type: ignore[union-attr]
+                d = emb.out[-1] if emb is not None else None
+            elif isinstance(v, (ir.Call, ir.Ref)):
+                shape = inf._const(inf.expr_fact(v), v) if isinstance(v, ir.Ref) or v.declared else None
+                d = shape[-1] if shape else None
+        except ShapeMismatch as e:
+            inf.sink.error("E342", f"attention `{a.name}` features: {e.message}", feat.span, e.hint)
+            return None
+    if width is not None and d is not None and width != d:
+        assert feat is not None
+        inf.sink.error("E343", f"attention `{a.name}`: W has width {width} but its features `{expr_text(feat.value)}` "
+                       f"have width {d}", (width_set.span if width_set else None) or a.span,
+                       f"set the slot width to {d}, or drop it and let the compiler infer it")
+        return None
+    return SlotType(a.name, k, width or d or 0)
+
+
+def dump(c: Compilation) -> str:
+    t = c.types
+    assert t is not None
+    lines = [f"{len(t.constraints)} constraint(s), {len(t.slots)} attention slot(s)"]
+    lines += [f"  constraint {k.name}: {_scalar(k.lhs)} ~ {_scalar(k.rhs)}" for k in t.constraints]
+    lines += [f"  attention {s.name}: W is {s.slots}x{s.width}" for s in t.slots]
+    return "\n".join(lines)
