@@ -1,1 +1,325 @@
-"""MuJoCo backend for compodsl: scenes built with mujoco.MjSpec (issue 4)."""
+"""MuJoCo backend for compodsl: scenes built with `mujoco.MjSpec` (no XML splicing).
+
+Takes a backend-neutral `compodsl.scene.Scene` and returns a `MujocoSim`
+(the `compodsl.backend.Sim` protocol) or MJCF files. The scene's primitives
+map one to one onto MjSpec elements; names stay hierarchical
+(`arm3/red/red_block`), and `MujocoBackend.compile` maps a MuJoCo compile
+error that names an element back to the spec line that declared it.
+
+Rendering uses fast visual settings (no shadow map, no multisampling, a small
+offscreen buffer): MuJoCo's defaults render ~25 frames/s here, these ~2,000.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from compodsl.backend import Capabilities
+from compodsl.envs import OBSERVATIONS
+from compodsl.errors import BackendError, Diagnostic
+from compodsl.scene import Body, Camera, Geom, InitialState, Scene, SceneElement
+
+__all__ = ["MujocoBackend", "MujocoSim"]
+
+# (contype, conaffinity) per collision class; see compodsl.scene.Collision.
+CONTACT_BITS = {"none": (0, 0), "ground": (1, 1), "robot": (2, 0), "object": (1, 3)}
+SHAPES = {"box": mujoco.mjtGeom.mjGEOM_BOX, "sphere": mujoco.mjtGeom.mjGEOM_SPHERE,
+          "capsule": mujoco.mjtGeom.mjGEOM_CAPSULE, "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER}
+# Smallest offscreen buffer: enough for the cameras and for `render()` figures.
+MIN_OFFSCREEN = (640, 480)
+
+ELEMENTS: dict[str, str | None] = {
+    "planar_arm": None, "floor": None, "block": None, "cube": None, "ball": None, "target": None,
+    "drawer": None, "peg": None, "hole": None, "box": None, "lid": None, "table": None, "tray": None,
+    "camera": None, "light": None,
+    "kuka_iiwa": "the KUKA model ships as pybullet_data SDF/URDF with Bullet-specific tags, which MuJoCo cannot load",
+    "mesh_object": "pybullet_data mesh objects are loaded from URDF files only PyBullet reads",
+}
+
+
+class MujocoBackend:
+    name = "mujoco"
+
+    def __init__(self) -> None:
+        from compodsl.scene import LOWERINGS
+
+        elements = {k: (v if v is not None or k in LOWERINGS else "no lowering of this kind yet")
+                    for k, v in ELEMENTS.items()}
+        self.capabilities = Capabilities(
+            elements=elements, observations=frozenset(OBSERVATIONS),
+            features=frozenset({"image", "segmentation", "torque_control", "position_control", "jacobian"}),
+        )
+
+    def spec(self, scene: Scene) -> mujoco.MjSpec:
+        return build_spec(scene)
+
+    def compile(self, scene: Scene, spec: mujoco.MjSpec | None = None) -> mujoco.MjModel:
+        """Compile, turning a MuJoCo error that names an element into a diagnostic at its spec span."""
+        spec = spec or build_spec(scene)
+        try:
+            return spec.compile()
+        except Exception as e:  # noqa: BLE001 - MuJoCo raises plain ValueError / mujoco.FatalError
+            raise BackendError(compile_diagnostic(scene, str(e))) from None
+
+    def build(self, scene: Scene) -> MujocoSim:
+        return MujocoSim(scene, self.compile(scene))
+
+    def export(self, scene: Scene, out: Path) -> list[Path]:
+        out.mkdir(parents=True, exist_ok=True)
+        spec = build_spec(scene, scene.default_state())
+        self.compile(scene, spec)
+        path = out / (scene.world.replace("/", "_") + ".xml")
+        path.write_text(spec.to_xml())
+        return [path]
+
+
+def compile_diagnostic(scene: Scene, message: str) -> Diagnostic:
+    names = re.findall(r"[Nn]ame '([^']+)'", message)
+    span = next((s for n in names if (s := scene.span_of(n)) is not None), None)
+    first = message.strip().splitlines()[0] if message.strip() else "compile error"
+    return Diagnostic("E430", f"MuJoCo cannot compile world `{scene.world}`: {first}", span,
+                      "the element at this line produced a model MuJoCo refuses; check its parameters")
+
+
+# ---- MjSpec construction ---------------------------------------------------------------
+def build_spec(scene: Scene, state: InitialState | None = None) -> mujoco.MjSpec:
+    spec = mujoco.MjSpec()
+    spec.modelname = scene.world.replace("/", "_")
+    spec.compiler.degree = False  # the core's angles are radians
+    spec.compiler.inertiafromgeom = mujoco.mjtInertiaFromGeom.mjINERTIAFROMGEOM_FALSE
+    spec.option.timestep = scene.settings.timestep
+    spec.option.gravity = [0.0, 0.0, scene.settings.gravity]
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_EULER
+    spec.visual.quality.shadowsize = 0
+    spec.visual.quality.offsamples = 0
+    w = max([c.width for c in scene.cameras] + [MIN_OFFSCREEN[0]])
+    h = max([c.height for c in scene.cameras] + [MIN_OFFSCREEN[1]])
+    spec.visual.global_.offwidth = w
+    spec.visual.global_.offheight = h
+    spec.stat.extent = 2.0
+    spec.stat.center = [0.0, 0.0, 0.0]
+    positions = state.positions if state is not None else {}
+    # Tools mounted on another element's body (a peg on the fingertip) go in last.
+    for el in sorted(scene.elements, key=lambda e: e.parent is not None):
+        if el.body is not None:
+            parent = spec.body(el.parent) if el.parent is not None else spec.worldbody
+            _add_body(parent, el.body, el, positions.get(el.name) if el.parent is None else None)
+        if el.camera is not None:
+            c = el.camera
+            cam = spec.worldbody.add_camera(name=c.name, pos=list(c.pos), quat=list(c.quat), fovy=c.fovy)
+            cam.resolution = [c.width, c.height]
+        if el.light is not None:
+            lt = el.light
+            spec.worldbody.add_light(name=lt.name, pos=list(lt.pos), dir=list(lt.direction),
+                                     diffuse=[lt.diffuse] * 3, type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
+                                     castshadow=False)
+    for a in scene.actuators:
+        act = spec.add_actuator(name=a.name, target=a.joint, trntype=mujoco.mjtTrn.mjTRN_JOINT)
+        if a.mode == "torque":
+            act.set_to_motor()
+        else:
+            act.set_to_position(kp=a.kp, kv=a.kv)
+        act.ctrlrange = list(a.ctrl_range)
+        act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
+        act.forcerange = list(a.force_range)
+        act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
+    for el in scene.elements:
+        if el.fingertip is not None:
+            spec.add_sensor(name=f"{el.fingertip}/linvel", type=mujoco.mjtSensor.mjSENS_FRAMELINVEL,
+                            objtype=mujoco.mjtObj.mjOBJ_SITE, objname=el.fingertip)
+    return spec
+
+
+def _add_body(parent: Any, body: Body, el: SceneElement, pos: Any) -> Any:
+    b = parent.add_body(name=body.name, pos=list(pos if pos is not None else body.pos), quat=list(body.quat))
+    if body.inertial is not None:
+        b.mass = body.inertial.mass
+        b.inertia = list(body.inertial.diag)
+        b.ipos = list(body.inertial.com)
+        b.explicitinertial = True
+    j = body.joint
+    if j is not None:
+        if j.type == "free":
+            b.add_freejoint(name=j.name)
+        else:
+            jt = b.add_joint(name=j.name, axis=list(j.axis), damping=j.damping,
+                             type=mujoco.mjtJoint.mjJNT_HINGE if j.type == "hinge" else mujoco.mjtJoint.mjJNT_SLIDE)
+            if j.range is not None:
+                jt.range = list(j.range)
+                jt.limited = mujoco.mjtLimited.mjLIMITED_TRUE
+            else:
+                jt.limited = mujoco.mjtLimited.mjLIMITED_FALSE
+    for g in body.geoms:
+        _add_geom(b, g)
+    for s in body.sites:
+        b.add_site(name=s.name, pos=list(s.pos), size=[0.01, 0.01, 0.01], rgba=[0, 0, 0, 0])
+    for c in body.children:
+        _add_body(b, c, el, None)
+    return b
+
+
+def _add_geom(b: Any, g: Geom) -> None:
+    size = list(g.size) + [0.0] * (3 - len(g.size))
+    contype, conaffinity = CONTACT_BITS[g.collision]
+    b.add_geom(name=g.name, type=SHAPES[g.shape], size=size, pos=list(g.pos), quat=list(g.quat),
+               rgba=list(g.rgba), contype=contype, conaffinity=conaffinity,
+               friction=[g.friction, 0.005, 0.0001], mass=0.0)
+
+
+# ---- running a world -----------------------------------------------------------------------
+class MujocoSim:
+    """One world in MuJoCo. State queries read MjData directly; after every
+    `step` the positions and velocities stage is current (see `step`)."""
+
+    def __init__(self, scene: Scene, model: mujoco.MjModel) -> None:
+        self.scene = scene
+        self.model = m = model
+        self.data = mujoco.MjData(m)
+        self.n_ctrl = m.nu
+        self.substeps = scene.settings.substeps
+        robot = scene.robot
+        joints = robot.joints if robot is not None else []
+        self.joint_ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j.name) for j in joints]
+        self.qpos_adr = np.array([m.jnt_qposadr[i] for i in self.joint_ids], dtype=np.intp)
+        self.dof_adr = np.array([m.jnt_dofadr[i] for i in self.joint_ids], dtype=np.intp)
+        self.ctrl_low = m.actuator_ctrlrange[:, 0].copy()
+        self.ctrl_high = m.actuator_ctrlrange[:, 1].copy()
+        self.site_ids = {m.site(i).name: i for i in range(m.nsite)}
+        self.site_vel_adr = {m.sensor(i).name.removesuffix("/linvel"): int(m.sensor_adr[i]) for i in range(m.nsensor)}
+        self.body_ids = {el.name: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, el.body.name)
+                         for el in scene.elements if el.body is not None}
+        self.free_adr = {el.name: int(m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, el.body.joint.name)])
+                         for el in scene.elements if el.free and el.body is not None and el.body.joint is not None}
+        self.body_pos0 = m.body_pos.copy()
+        # segmentation: geom id -> 1 + element index
+        self.seg_lut = np.zeros(m.ngeom + 1, dtype=np.int32)
+        for idx, el in enumerate(scene.elements):
+            if el.body is None:
+                continue
+            for b in el.body.walk():
+                for g in b.geoms:
+                    self.seg_lut[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, g.name)] = idx + 1
+        self._renderers: dict[tuple[int, int, bool], mujoco.Renderer] = {}
+        self._bad_qacc = 0
+        self._fault: str | None = None
+        mujoco.mj_forward(m, self.data)
+
+    # -- control
+    def reset(self, state: InitialState) -> None:
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        m.body_pos[:] = self.body_pos0
+        for name, pos in state.positions.items():
+            if name in self.free_adr:
+                a = self.free_adr[name]
+                d.qpos[a:a + 3] = pos
+            elif name in self.body_ids:
+                m.body_pos[self.body_ids[name]] = pos
+        for jname, q in state.qpos.items():
+            jid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, jname)
+            d.qpos[m.jnt_qposadr[jid]] = q
+        self._bad_qacc = int(d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number)
+        self._fault = None
+        mujoco.mj_forward(m, d)
+
+    def step(self, ctrl: np.ndarray) -> None:
+        """`substeps` physics steps with `ctrl`, split so that no stage is computed
+        twice: the previous call's trailing `mj_step1` already did this step's
+        position/velocity stage, so `mj_step2` finishes it, `mj_step` does the
+        rest, and a final `mj_step1` leaves kinematics and sensors current for
+        the observation (`mj_step1` + `mj_step2` is exactly `mj_step`)."""
+        m, d = self.model, self.data
+        np.clip(ctrl, self.ctrl_low, self.ctrl_high, out=d.ctrl)
+        mujoco.mj_step2(m, d)
+        if self.substeps > 1:
+            mujoco.mj_step(m, d, self.substeps - 1)
+        mujoco.mj_step1(m, d)
+
+    def faulted(self) -> str | None:
+        d = self.data
+        n = int(d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number)
+        if n != self._bad_qacc:
+            self._bad_qacc = n
+            return "mujoco reported a bad acceleration (NaN or Inf) and reset the state"
+        if not (np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()):
+            return "the state has NaN or Inf"
+        if np.abs(d.qvel).max(initial=0.0) > 1e4:
+            return "joint velocities above 1e4: the simulation diverged"
+        return None
+
+    # -- state
+    def qpos(self) -> np.ndarray:
+        return self.data.qpos[self.qpos_adr]
+
+    def qvel(self) -> np.ndarray:
+        return self.data.qvel[self.dof_adr]
+
+    def set_joint_positions(self, q: Sequence[float]) -> None:
+        self.data.qpos[self.qpos_adr] = q
+        self.data.qvel[:] = 0
+        mujoco.mj_forward(self.model, self.data)
+
+    def site_position(self, site: str) -> np.ndarray:
+        return self.data.site_xpos[self.site_ids[site]].copy()
+
+    def site_velocity(self, site: str) -> np.ndarray:
+        a = self.site_vel_adr[site]
+        return self.data.sensordata[a:a + 3].copy()
+
+    def site_jacobian(self, site: str) -> np.ndarray:
+        jacp = np.zeros((3, self.model.nv))
+        mujoco.mj_jacSite(self.model, self.data, jacp, None, self.site_ids[site])
+        return jacp[:, self.dof_adr]
+
+    def element_position(self, element: str) -> np.ndarray:
+        return self.data.xpos[self.body_ids[element]].copy()
+
+    # -- images
+    def _renderer(self, camera: Camera, segmentation: bool) -> mujoco.Renderer:
+        key = (camera.width, camera.height, segmentation)
+        r = self._renderers.get(key)
+        if r is None:
+            r = mujoco.Renderer(self.model, camera.height, camera.width)
+            if segmentation:
+                r.enable_segmentation_rendering()
+            self._renderers[key] = r
+        return r
+
+    def _camera(self, camera: Camera) -> Any:
+        # A figure view of a declared camera ("cam#figure") renders through that camera.
+        cid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, camera.name.partition("#")[0])
+        if cid >= 0:
+            return cid
+        cam = mujoco.MjvCamera()  # a camera not in the model (e.g. a figure view)
+        cam.type = mujoco.mjtCamera.mjCAMERA_FREE
+        off = np.subtract(camera.pos, camera.look_at)
+        dist = float(np.linalg.norm(off))
+        cam.lookat[:] = camera.look_at
+        cam.distance = dist
+        cam.azimuth = float(np.degrees(np.arctan2(off[1], off[0]))) + 180
+        cam.elevation = -float(np.degrees(np.arcsin(off[2] / dist)))
+        return cam
+
+    def render(self, camera: Camera) -> np.ndarray:
+        r = self._renderer(camera, False)
+        r.update_scene(self.data, camera=self._camera(camera))
+        return r.render()
+
+    def segmentation(self, camera: Camera) -> np.ndarray:
+        r = self._renderer(camera, True)
+        r.update_scene(self.data, camera=self._camera(camera))
+        seg = r.render()
+        ids = seg[:, :, 0]
+        geom = (seg[:, :, 1] == mujoco.mjtObj.mjOBJ_GEOM) & (ids >= 0)
+        return np.where(geom, self.seg_lut[np.clip(ids, 0, len(self.seg_lut) - 1)], 0).astype(np.int32)
+
+    def close(self) -> None:
+        for r in self._renderers.values():
+            r.close()
+        self._renderers.clear()

@@ -1,1 +1,320 @@
-"""PyBullet backend for compodsl: scenes via generated URDF / createMultiBody (issue 4)."""
+"""PyBullet backend for compodsl: scenes as generated URDF, one `p.DIRECT` client per world.
+
+Takes a backend-neutral `compodsl.scene.Scene` and returns a `PybulletSim`
+(the `compodsl.backend.Sim` protocol) or URDF files (`compodsl_pybullet.urdf`).
+Every place where Bullet's defaults differ from the core's conventions
+(and MuJoCo's) is normalised explicitly, in one place each:
+
+- quaternions: the core's wxyz <-> PyBullet's xyzw (`wxyz_to_xyzw`);
+- angles: radians throughout (URDF and PyBullet both use radians);
+- inertia: loaded from the file (`URDF_USE_INERTIA_FROM_FILE`);
+- damping: Bullet's default linear/angular damping set to 0, joint damping
+  set to the scene's value (`changeDynamics`);
+- joint motors: Bullet's default velocity motors disabled (force 0), so a
+  torque actuator is pure torque, as in MuJoCo;
+- time: `fixedTimeStep = timestep * substeps` with `numSubSteps = substeps`,
+  so one `stepSimulation` is one control step of `substeps` physics steps of
+  the scene's timestep, with the torque held over all of them;
+- position servos: PyBullet's POSITION_CONTROL is a constraint, not MuJoCo's
+  PD force; the servo force `kp (target - q) - kv qd`, clipped to the force
+  range, is computed here and applied as a torque every physics step;
+- rendering: `ER_TINY_RENDERER` (software, headless) with segmentation.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import pybullet as p
+
+from compodsl.backend import Capabilities
+from compodsl.envs import OBSERVATIONS
+from compodsl.errors import BackendError, Diagnostic
+from compodsl.scene import Camera, InitialState, Scene, SceneElement, wxyz_to_xyzw
+from compodsl_pybullet.urdf import UrdfLinks, element_urdf
+
+__all__ = ["PybulletBackend", "PybulletSim"]
+
+# (group, mask) per collision class; a pair collides if (g1 & m2) and (g2 & m1).
+COLLISION_BITS = {"none": (0, 0), "ground": (1, 4), "robot": (2, 4), "object": (4, 7)}
+
+ELEMENTS: dict[str, str | None] = {
+    "planar_arm": None, "floor": None, "block": None, "cube": None, "ball": None, "target": None,
+    "drawer": None, "peg": None, "hole": None, "box": None, "lid": None, "table": None, "tray": None,
+    "camera": None, "light": None,
+    "kuka_iiwa": "the KUKA gripper robot and its controllers are not lowered to scene primitives yet",
+    "mesh_object": "mesh assets are not lowered to scene primitives yet",
+}
+
+
+class PybulletBackend:
+    name = "pybullet"
+
+    def __init__(self) -> None:
+        from compodsl.scene import LOWERINGS
+
+        elements = {k: (v if v is not None or k in LOWERINGS else "no lowering of this kind yet")
+                    for k, v in ELEMENTS.items()}
+        self.capabilities = Capabilities(
+            elements=elements, observations=frozenset(OBSERVATIONS),
+            features=frozenset({"image", "segmentation", "torque_control", "position_control", "jacobian"}),
+        )
+        self._tmp = tempfile.TemporaryDirectory(prefix="compodsl-pybullet-")
+
+    def urdfs(self, scene: Scene) -> dict[str, UrdfLinks]:
+        return {el.name: element_urdf(scene, el) for el in scene.elements
+                if el.body is not None and el.parent is None}
+
+    def build(self, scene: Scene) -> PybulletSim:
+        return PybulletSim(scene, self.urdfs(scene), Path(self._tmp.name))
+
+    def export(self, scene: Scene, out: Path) -> list[Path]:
+        out.mkdir(parents=True, exist_ok=True)
+        files = []
+        for name, u in self.urdfs(scene).items():
+            path = out / f"{scene.world.replace('/', '_')}__{name}.urdf"
+            path.write_text(u.text)
+            files.append(path)
+        return files
+
+
+class PybulletSim:
+    """One world in its own PyBullet DIRECT client."""
+
+    def __init__(self, scene: Scene, urdfs: dict[str, UrdfLinks], tmp: Path) -> None:
+        self.scene = scene
+        self.client = c = p.connect(p.DIRECT)
+        s = scene.settings
+        self.substeps = s.substeps
+        p.resetSimulation(physicsClientId=c)
+        p.setGravity(0, 0, s.gravity, physicsClientId=c)
+        self.servo = any(a.mode == "position" for a in scene.actuators)
+        if self.servo:  # the servo force is recomputed every physics step
+            p.setPhysicsEngineParameter(fixedTimeStep=s.timestep, numSubSteps=0, physicsClientId=c)
+        else:
+            p.setPhysicsEngineParameter(fixedTimeStep=s.timestep * self.substeps, numSubSteps=self.substeps,
+                                        physicsClientId=c)
+        p.setPhysicsEngineParameter(deterministicOverlappingPairs=1, physicsClientId=c)
+        self.uids: dict[str, int] = {}
+        self.links: dict[str, tuple[int, int]] = {}  # body/site name -> (uid, link)
+        self.joints: dict[str, tuple[int, int]] = {}
+        self.fixed: dict[str, bool] = {}
+        seg: dict[tuple[int, int], int] = {}
+        index = {e.name: i for i, e in enumerate(scene.elements)}
+        for name, u in urdfs.items():
+            el = scene.element(name)
+            path = tmp / f"{abs(hash(u.text))}.urdf"
+            if not path.exists():
+                path.write_text(u.text)
+            root = el.body
+            assert root is not None
+            try:
+                uid = p.loadURDF(str(path), basePosition=list(root.pos), baseOrientation=list(wxyz_to_xyzw(
+                    root.quat if root.joint is None or root.joint.type == "free" else (1.0, 0.0, 0.0, 0.0))),
+                    useFixedBase=u.fixed_base, flags=p.URDF_USE_INERTIA_FROM_FILE, physicsClientId=c)
+            except p.error as e:
+                raise BackendError(Diagnostic("E431", f"PyBullet cannot load element `{name}` of world "
+                                              f"`{scene.world}`: {e}", el.span)) from None
+            self.uids[name] = uid
+            self.fixed[name] = u.fixed_base
+            for lname, li in u.links.items():
+                self.links[lname] = (uid, li)
+            for jname, ji in u.joints.items():
+                self.joints[jname] = (uid, ji)
+            for li, owner in u.owner.items():
+                seg[(uid, li)] = index[owner] + 1
+            self._normalise(uid, el)
+        self.seg_lut = seg
+        robot = scene.robot
+        self.robot_uid = self.uids[robot.name] if robot is not None and robot.name in self.uids else -1
+        self.robot_joints = [self.joints[j.name][1] for j in (robot.joints if robot is not None else [])]
+        acts = scene.actuators
+        self.n_ctrl = len(acts)
+        self.act_joints = [self.joints[a.joint][1] for a in acts]
+        self.act_low = np.array([a.ctrl_range[0] for a in acts])
+        self.act_high = np.array([a.ctrl_range[1] for a in acts])
+        self.force_low = np.array([a.force_range[0] for a in acts])
+        self.force_high = np.array([a.force_range[1] for a in acts])
+        self.kp = np.array([a.kp for a in acts])
+        self.kv = np.array([a.kv for a in acts])
+        self.tip_cache: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self.static_pos: dict[str, tuple[float, float, float]] = {}
+        self._fault: str | None = None
+
+    def _normalise(self, uid: int, el: SceneElement) -> None:
+        """Bullet's defaults off: damping, velocity motors; friction and collision classes from the scene."""
+        c = self.client
+        geoms = {}
+        assert el.body is not None
+        for b in el.body.walk():
+            geoms[b.name] = b.geoms
+        for m in self.scene.elements:
+            if m.parent is not None and m.body is not None:
+                for b in m.body.walk():
+                    geoms[b.name] = b.geoms
+        names = {li: ln for ln, (u, li) in self.links.items() if u == uid}
+        for li, ln in names.items():
+            gs = [g for g in geoms.get(ln, ()) if g.collision != "none"]
+            p.changeDynamics(uid, li, linearDamping=0.0, angularDamping=0.0,
+                             lateralFriction=gs[0].friction if gs else 1.0, physicsClientId=c)
+            cls = max((g.collision for g in gs), key=lambda k: COLLISION_BITS[k][0], default="none")
+            group, mask = COLLISION_BITS[cls]
+            p.setCollisionFilterGroupMask(uid, li, group, mask, physicsClientId=c)
+        for j in range(p.getNumJoints(uid, physicsClientId=c)):
+            info = p.getJointInfo(uid, j, physicsClientId=c)
+            if info[2] != p.JOINT_FIXED:
+                p.setJointMotorControl2(uid, j, p.VELOCITY_CONTROL, force=0.0, physicsClientId=c)
+                p.changeDynamics(uid, j, jointDamping=float(info[6]), physicsClientId=c)
+
+    # -- control
+    def reset(self, state: InitialState) -> None:
+        c = self.client
+        for el in self.scene.bodies:
+            if el.name not in self.uids:
+                continue
+            uid = self.uids[el.name]
+            root = el.body
+            assert root is not None
+            pos = state.positions.get(el.name, root.pos)
+            quat = root.quat if root.joint is None or root.joint.type == "free" else (1.0, 0.0, 0.0, 0.0)
+            p.resetBasePositionAndOrientation(uid, list(pos), list(wxyz_to_xyzw(quat)), physicsClientId=c)
+            p.resetBaseVelocity(uid, [0, 0, 0], [0, 0, 0], physicsClientId=c)
+            for j in range(p.getNumJoints(uid, physicsClientId=c)):
+                p.resetJointState(uid, j, 0.0, 0.0, physicsClientId=c)
+        for jname, q in state.qpos.items():
+            uid, j = self.joints[jname]
+            p.resetJointState(uid, j, q, 0.0, physicsClientId=c)
+        self.tip_cache.clear()
+        self._fault = None
+
+    def step(self, ctrl: np.ndarray) -> None:
+        c, uid = self.client, self.robot_uid
+        if self.servo:
+            for _ in range(self.substeps):
+                q, qd = self._joint_state(self.act_joints)
+                target = np.clip(ctrl, self.act_low, self.act_high)
+                tau = np.clip(self.kp * (target - q) - self.kv * qd, self.force_low, self.force_high)
+                p.setJointMotorControlArray(uid, self.act_joints, p.TORQUE_CONTROL, forces=tau.tolist(),
+                                            physicsClientId=c)
+                p.stepSimulation(physicsClientId=c)
+        else:
+            if self.n_ctrl:
+                p.setJointMotorControlArray(uid, self.act_joints, p.TORQUE_CONTROL, forces=ctrl.tolist(),
+                                            physicsClientId=c)
+            p.stepSimulation(physicsClientId=c)
+        self.tip_cache.clear()
+
+    def faulted(self) -> str | None:
+        if self.robot_uid < 0:
+            return None
+        q, qd = self._joint_state(self.robot_joints)
+        if not (np.isfinite(q).all() and np.isfinite(qd).all()):
+            return "the state has NaN or Inf"
+        if np.abs(qd).max(initial=0.0) > 1e4:
+            return "joint velocities above 1e4: the simulation diverged"
+        return None
+
+    # -- state
+    def _joint_state(self, joints: list[int]) -> tuple[np.ndarray, np.ndarray]:
+        states = p.getJointStates(self.robot_uid, joints, physicsClientId=self.client)
+        return np.array([s[0] for s in states]), np.array([s[1] for s in states])
+
+    def qpos(self) -> np.ndarray:
+        states = p.getJointStates(self.robot_uid, self.robot_joints, physicsClientId=self.client)
+        return np.array([s[0] for s in states])
+
+    def qvel(self) -> np.ndarray:
+        states = p.getJointStates(self.robot_uid, self.robot_joints, physicsClientId=self.client)
+        return np.array([s[1] for s in states])
+
+    def set_joint_positions(self, q: Sequence[float]) -> None:
+        for j, v in zip(self.robot_joints, q, strict=True):
+            p.resetJointState(self.robot_uid, j, float(v), 0.0, physicsClientId=self.client)
+        self.tip_cache.clear()
+
+    def _link(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        hit = self.tip_cache.get(name)
+        if hit is None:
+            uid, li = self.links[name]
+            if li < 0:
+                pos, _ = p.getBasePositionAndOrientation(uid, physicsClientId=self.client)
+                vel, _ = p.getBaseVelocity(uid, physicsClientId=self.client)
+                hit = (np.array(pos), np.array(vel))
+            else:
+                s = p.getLinkState(uid, li, computeLinkVelocity=1, computeForwardKinematics=1,
+                                   physicsClientId=self.client)
+                hit = (np.array(s[4]), np.array(s[6]))
+            self.tip_cache[name] = hit
+        return hit
+
+    def site_position(self, site: str) -> np.ndarray:
+        return self._link(site)[0].copy()
+
+    def site_velocity(self, site: str) -> np.ndarray:
+        return self._link(site)[1].copy()
+
+    def site_jacobian(self, site: str) -> np.ndarray:
+        uid, li = self.links[site]
+        movable = [j for j in range(p.getNumJoints(uid, physicsClientId=self.client))
+                   if p.getJointInfo(uid, j, physicsClientId=self.client)[2] != p.JOINT_FIXED]
+        states = p.getJointStates(uid, movable, physicsClientId=self.client)
+        q = [s[0] for s in states]
+        zero = [0.0] * len(q)
+        jt, _ = p.calculateJacobian(uid, li, [0.0, 0.0, 0.0], q, zero, zero, physicsClientId=self.client)
+        jac = np.array(jt)
+        cols = [movable.index(j) for j in self.robot_joints]
+        return jac[:, cols]
+
+    def element_position(self, element: str) -> np.ndarray:
+        el = self.scene.element(element)
+        assert el.body is not None
+        return self._link(el.body.name)[0].copy()
+
+    # -- images
+    def _matrices(self, camera: Camera) -> tuple[list[float], list[float]]:
+        view = p.computeViewMatrix(list(camera.pos), list(camera.look_at), list(camera.up), physicsClientId=self.client)
+        proj = p.computeProjectionMatrixFOV(camera.fovy, camera.width / camera.height, camera.near, camera.far,
+                                            physicsClientId=self.client)
+        return view, proj
+
+    def _light(self) -> dict[str, object]:
+        lights = self.scene.lights
+        if not lights:
+            return {}
+        d = np.asarray(lights[0].direction, dtype=float)
+        return {"lightDirection": (-d / np.linalg.norm(d)).tolist(), "lightDiffuseCoeff": lights[0].diffuse}
+
+    def render(self, camera: Camera) -> np.ndarray:
+        view, proj = self._matrices(camera)
+        _, _, rgba, _, _ = p.getCameraImage(camera.width, camera.height, view, proj, renderer=p.ER_TINY_RENDERER,
+                                            flags=p.ER_NO_SEGMENTATION_MASK, shadow=0, physicsClientId=self.client,
+                                            **self._light())
+        return np.asarray(rgba, dtype=np.uint8).reshape(camera.height, camera.width, 4)[:, :, :3].copy()
+
+    def segmentation(self, camera: Camera) -> np.ndarray:
+        view, proj = self._matrices(camera)
+        _, _, _, _, seg = p.getCameraImage(camera.width, camera.height, view, proj, renderer=p.ER_TINY_RENDERER,
+                                           flags=p.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX, shadow=0,
+                                           physicsClientId=self.client)
+        raw = np.asarray(seg, dtype=np.int64).reshape(camera.height, camera.width)
+        out = np.zeros(raw.shape, dtype=np.int32)
+        for v in np.unique(raw):
+            if v < 0:
+                continue
+            uid, link = int(v) & ((1 << 24) - 1), (int(v) >> 24) - 1
+            out[raw == v] = self.seg_lut.get((uid, link), 0)
+        return out
+
+    def close(self) -> None:
+        if self.client >= 0:
+            try:
+                p.disconnect(physicsClientId=self.client)
+            except p.error:
+                pass
+            self.client = -1
+
+    def __del__(self) -> None:
+        self.close()

@@ -1,0 +1,603 @@
+"""Gymnasium environments for worlds, and a stepper for many worlds at once.
+
+`make_env(spec, world, backend)` lowers the world (`compodsl.scene.lower`),
+checks it against the backend's capabilities, builds it and wraps it as a
+`gymnasium.Env`:
+
+- observation space: a `Dict` with one entry per field of the universe's
+  observation groups, keyed by field name (`qpos`, `ee`, `image`, ...);
+  `env.groups` says which fields are intrinsic and which extrinsic;
+- action space: a `Box` over the robot's actuator control ranges;
+- reward: minus the sum of the universe's cost terms, each term reported in
+  `info["cost"]` and per side in `info["cost_intrinsic"/"cost_extrinsic"]`;
+- truncation at the universe's `horizon` control steps of `control_dt`;
+  a simulator fault (NaN, divergence) truncates too, with
+  `info["sim_fault"]` and a warning, never an exception;
+- `reset(seed=...)` is deterministic: placement comes from the core's seeded
+  sampler, so both backends start from the same state for the same seed.
+
+`MultiWorldEnv` steps many worlds together and builds their observations and
+costs as batches (one numpy operation per field for all worlds).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import gymnasium as gym
+import numpy as np
+
+from compodsl import ir, registry
+from compodsl.errors import CompoError, Diagnostic
+from compodsl.evaluate import params
+from compodsl.scene import Camera, Scene, lower
+from compodsl.worlds import World
+
+if TYPE_CHECKING:  # the core never imports a simulator
+    from compodsl.backend import Backend, Sim
+
+Array = np.ndarray
+F32 = np.float32
+
+
+@dataclass
+class Source:
+    """A value read from the simulation once per step."""
+
+    key: str
+    shape: tuple[int, ...]
+    read: Callable[[], Array]
+    dtype: Any = F32
+    low: float = -np.inf
+    high: float = np.inf
+
+
+@dataclass
+class Context:
+    """What observation and cost builders may use."""
+
+    scene: Scene
+    sim: Sim
+    ctrl: Array  # the last (clipped) control, updated in place each step
+
+
+SourceBuilder = Callable[[Context, Any], Source]
+OBSERVATIONS: dict[str, SourceBuilder] = {}
+
+
+def observation(kind: str) -> Callable[[SourceBuilder], SourceBuilder]:
+    """Register how an observation kind is read (keyed by kind name)."""
+
+    def wrap(fn: SourceBuilder) -> SourceBuilder:
+        OBSERVATIONS[kind] = fn
+        return fn
+
+    return wrap
+
+
+def _robot_tip(ctx: Context) -> str:
+    r = ctx.scene.robot
+    if r is None or r.fingertip is None:
+        raise CompoError(Diagnostic("E440", f"world `{ctx.scene.world}` has no robot with a fingertip to observe", None,
+                                    "add a robot to the world (a DoV of robots or a robot in the scene)"))
+    return r.fingertip
+
+
+def _n_joints(ctx: Context) -> int:
+    r = ctx.scene.robot
+    return len(r.joints) if r is not None else 0
+
+
+@observation("joint_positions")
+def _joint_positions(ctx: Context, p: Any) -> Source:
+    return Source("joint_positions", (_n_joints(ctx),), ctx.sim.qpos)
+
+
+@observation("joint_velocities")
+def _joint_velocities(ctx: Context, p: Any) -> Source:
+    return Source("joint_velocities", (_n_joints(ctx),), ctx.sim.qvel)
+
+
+@observation("fingertip_position")
+def _fingertip_position(ctx: Context, p: Any) -> Source:
+    tip = _robot_tip(ctx)
+    sim = ctx.sim
+    return Source("fingertip_position", (3,), lambda: sim.site_position(tip))
+
+
+@observation("fingertip_velocity")
+def _fingertip_velocity(ctx: Context, p: Any) -> Source:
+    tip = _robot_tip(ctx)
+    sim = ctx.sim
+    return Source("fingertip_velocity", (3,), lambda: sim.site_velocity(tip))
+
+
+def _element_name(ctx: Context, ref: Any) -> str:
+    name = str(ref).rpartition(".")[2]
+    task = ctx.scene.task
+    if task is not None and name not in {e.name for e in ctx.scene.elements}:
+        name = task.elements.get(name, name)  # a DoV naming the world's element
+    try:
+        return ctx.scene.element(name).name
+    except KeyError:
+        raise CompoError(Diagnostic("E441", f"world `{ctx.scene.world}` has no element `{name}`",
+                                    getattr(ref, "span", None), "elements: " + ", ".join(
+                                        e.name for e in ctx.scene.elements))) from None
+
+
+@observation("target_position")
+def _target_position(ctx: Context, p: Any) -> Source:
+    task = ctx.scene.task
+    if task is None or task.target is None:
+        raise CompoError(Diagnostic("E442", f"world `{ctx.scene.world}` has no task with a target to observe", None))
+    name, sim = task.target, ctx.sim
+    return Source("target_position", (3,), lambda: sim.element_position(name))
+
+
+@observation("object_position")
+def _object_position(ctx: Context, p: Any) -> Source:
+    if p.object is not None:
+        name = _element_name(ctx, p.object)
+    else:
+        task = ctx.scene.task
+        objs = [v for k, v in (task.elements.items() if task else []) if k in ("block", "drawer", "object", "peg")]
+        if not objs:
+            raise CompoError(Diagnostic("E442", f"the task of world `{ctx.scene.world}` manipulates no object", None,
+                                        "name one: `object_position(my_block)`"))
+        name = objs[0]
+    sim = ctx.sim
+    return Source(f"object_position:{name}", (3,), lambda: sim.element_position(name))
+
+
+@observation("object_positions")
+def _object_positions(ctx: Context, p: Any) -> Source:
+    names = [_element_name(ctx, e) for e in p.elements]
+    sim = ctx.sim
+    return Source("object_positions:" + ",".join(names), (3 * len(names),),
+                  lambda: np.concatenate([sim.element_position(n) for n in names]))
+
+
+def _camera_of(ctx: Context, ref: Any) -> Camera:
+    return ctx.scene.camera(str(ref).rpartition(".")[2])
+
+
+@observation("image")
+def _image(ctx: Context, p: Any) -> Source:
+    cam, sim = _camera_of(ctx, p.camera), ctx.sim
+    return Source(f"image:{cam.name}", (cam.height, cam.width, 3), lambda: sim.render(cam), np.uint8, 0, 255)
+
+
+@observation("segmentation")
+def _segmentation(ctx: Context, p: Any) -> Source:
+    cam, sim = _camera_of(ctx, p.camera), ctx.sim
+    return Source(f"segmentation:{cam.name}", (cam.height, cam.width), lambda: sim.segmentation(cam), np.int32,
+                  0, len(ctx.scene.elements))
+
+
+@observation("instance_boxes")
+def _instance_boxes(ctx: Context, p: Any) -> Source:
+    """Boxes (x0, y0, x1, y1) in [0, 1] of the movable or marked elements the
+    camera sees, from segmentation; the robot and the floor are not objects."""
+    cam, sim, k = _camera_of(ctx, p.camera), ctx.sim, int(p.max)
+    objects = [i + 1 for i, e in enumerate(ctx.scene.elements) if e.body is not None and e.role != "robot"
+               and e.kind not in ("floor", "table")]
+
+    def read() -> Array:
+        seg = sim.segmentation(cam)
+        out = np.zeros((k, 4), dtype=F32)
+        j = 0
+        for idx in objects:
+            rows, cols = np.nonzero(seg == idx)
+            if rows.size and j < k:
+                out[j] = (cols.min() / cam.width, rows.min() / cam.height,
+                          (cols.max() + 1) / cam.width, (rows.max() + 1) / cam.height)
+                j += 1
+        return out
+
+    return Source(f"instance_boxes:{cam.name}", (k, 4), read, F32, 0.0, 1.0)
+
+
+def source_of(ctx: Context, call: ir.Call, owner: ir.Spec) -> Source:
+    kind = registry.get(call.fn)
+    if kind is None or call.fn not in OBSERVATIONS:
+        raise CompoError(Diagnostic("E421", f"`{call.fn}` is not an observation this runtime can read", call.span,
+                                    "observations: " + ", ".join(sorted(OBSERVATIONS))))
+    return OBSERVATIONS[call.fn](ctx, params(call, owner))
+
+
+# ---- costs ------------------------------------------------------------------------------
+Scalar = Callable[[], float]
+CostBuilder = Callable[["CostCompiler", ir.Call], Scalar]
+COSTS: dict[str, CostBuilder] = {}
+
+
+def cost(kind: str) -> Callable[[CostBuilder], CostBuilder]:
+    def wrap(fn: CostBuilder) -> CostBuilder:
+        COSTS[kind] = fn
+        return fn
+
+    return wrap
+
+
+def cost_kinds(expr: Any) -> Iterator[tuple[str, Any]]:
+    """Every call in a cost expression, with its span (for capability checks)."""
+    if isinstance(expr, ir.Call):
+        yield expr.fn, expr.span
+        for a in list(expr.args) + [k.value for k in expr.kwargs]:
+            yield from cost_kinds(a)
+    elif isinstance(expr, ir.BinOp):
+        yield from cost_kinds(expr.left)
+        yield from cost_kinds(expr.right)
+    elif isinstance(expr, ir.Neg):
+        yield from cost_kinds(expr.operand)
+
+
+class CostCompiler:
+    """Turns a cost expression into a closure over the step's sources."""
+
+    def __init__(self, ctx: Context, owner: ir.Spec, sources: dict[str, Source], values: dict[str, Array],
+                 shaping: bool) -> None:
+        self.ctx, self.owner, self.sources, self.shaping = ctx, owner, sources, shaping
+        self.values = values  # the env's per-step source values, filled by `CompoEnv._observe`
+
+    def source(self, call: ir.Call) -> Callable[[], Array]:
+        s = source_of(self.ctx, call, self.owner)
+        self.sources.setdefault(s.key, s)
+        key, values = s.key, self.values
+        return lambda: values[key]
+
+    def compile(self, e: Any) -> Scalar:
+        if isinstance(e, ir.Number):
+            v = float(e.value)
+            return lambda: v
+        if isinstance(e, ir.Neg):
+            f = self.compile(e.operand)
+            return lambda: -f()
+        if isinstance(e, ir.BinOp):
+            a, b = self.compile(e.left), self.compile(e.right)
+            op = {"+": lambda: a() + b(), "-": lambda: a() - b(), "*": lambda: a() * b(),
+                  "/": lambda: a() / b()}[e.op]
+            return op
+        if isinstance(e, ir.Call) and e.fn in COSTS:
+            return COSTS[e.fn](self, e)
+        raise CompoError(Diagnostic("E422", f"cannot evaluate `{getattr(e, 'fn', type(e).__name__)}` in a cost",
+                                    getattr(e, "span", None), "cost terms: " + ", ".join(sorted(COSTS))))
+
+
+def _arg(call: ir.Call, i: int, name: str) -> Any:
+    v = call.kwarg(name)
+    return v if v is not None else (call.args[i] if len(call.args) > i else None)
+
+
+@cost("distance")
+def _distance(c: CostCompiler, call: ir.Call) -> Scalar:
+    a, b = (c.source(x) for x in (_arg(call, 0, "a"), _arg(call, 1, "b")))
+    return lambda: math.dist(a(), b())
+
+
+@cost("torque_squared")
+def _torque_squared(c: CostCompiler, call: ir.Call) -> Scalar:
+    ctrl = c.ctx.ctrl
+    return lambda: float(ctrl @ ctrl)
+
+
+@cost("task_distance")
+def _task_distance(c: CostCompiler, call: ir.Call) -> Scalar:
+    """The task's own error: tip to target (reach), block to goal (push), drawer
+    to its goal position (slide), peg tip to the hole's bottom (insert)."""
+    task, sim = c.ctx.scene.task, c.ctx.sim
+    if task is None:
+        raise CompoError(Diagnostic("E443", "`task_distance()` needs a task in the world", call.span))
+    el = task.elements
+    if task.kind == "reach":
+        tip, t = _robot_tip(c.ctx), el["target"]
+        return lambda: math.dist(sim.site_position(tip), sim.element_position(t))
+    if task.kind == "push":
+        blk, goal = el["block"], el["goal"]
+        return lambda: math.dist(sim.element_position(blk)[:2], sim.element_position(goal)[:2])
+    if task.kind == "slide":
+        name = el["drawer"]
+        sign = -1.0 if task.params.direction == "pull" else 1.0  # type: ignore[attr-defined]
+        want = sign * float(task.params.distance)  # type: ignore[attr-defined]
+        start: dict[str, Array] = {}
+
+        def slide() -> float:
+            pos = sim.element_position(name)
+            start.setdefault("p", pos.copy())
+            d = c.ctx.scene.element(name)
+            axis = 0 if getattr(d.params, "slide", "horizontal") == "horizontal" else 1
+            return abs(float(pos[axis] - start["p"][axis]) - want)
+
+        return slide
+    if task.kind == "insert":
+        tip, hole = _robot_tip(c.ctx), el["hole"]
+        depth = float(task.params.depth)  # type: ignore[attr-defined]
+
+        def insert() -> float:
+            h = sim.element_position(hole)
+            return math.dist(sim.site_position(tip), (h[0], h[1], h[2] - depth))
+
+        return insert
+    raise CompoError(Diagnostic("E443", f"`task_distance()` is not defined for task `{task.kind}`", call.span))
+
+
+@cost("shaping")
+def _shaping(c: CostCompiler, call: ir.Call) -> Scalar:
+    term = c.compile(_arg(call, 0, "term"))
+    w = call.kwarg("weight")
+    weight = float(w.value) if isinstance(w, ir.Number) else 1.0
+    if not c.shaping:
+        return lambda: 0.0
+    return lambda: weight * term()
+
+
+# ---- the environment ------------------------------------------------------------------
+class CompoEnv(gym.Env[dict[str, Array], Array]):
+    """One world as a Gymnasium env (see the module docstring)."""
+
+    metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 20}
+
+    def __init__(self, scene: Scene, sim: Sim, backend: str, render_mode: str | None = "rgb_array",
+                 shaping: bool = True) -> None:
+        self.scene, self.sim, self.backend = scene, sim, backend
+        self.render_mode = render_mode
+        self.metadata = {**self.metadata, "render_fps": max(1, round(1 / scene.settings.control_dt))}
+        acts = scene.actuators
+        low = np.array([a.ctrl_range[0] for a in acts], dtype=F32)
+        high = np.array([a.ctrl_range[1] for a in acts], dtype=F32)
+        self.action_space = gym.spaces.Box(low, high, dtype=F32)
+        self._low, self._high = low.astype(np.float64), high.astype(np.float64)
+        self.ctx = Context(scene, sim, np.zeros(len(acts)))
+        self.sources: dict[str, Source] = {}
+        self.fields: list[tuple[str, str]] = []  # (field name, source key)
+        self.groups: dict[str, list[str]] = {"intrinsic": [], "extrinsic": []}
+        for f in scene.observations:
+            if f.kind not in OBSERVATIONS:
+                raise CompoError(Diagnostic("E421", f"observation `{f.kind}` has no implementation", f.span))
+            s = OBSERVATIONS[f.kind](self.ctx, f.params)
+            self.sources.setdefault(s.key, s)
+            self.fields.append((f.name, s.key))
+            self.groups[f.side].append(f.name)
+        self.observation_space = gym.spaces.Dict({  # type: ignore[assignment]
+            name: gym.spaces.Box(self.sources[key].low, self.sources[key].high, self.sources[key].shape,
+                                 dtype=self.sources[key].dtype)
+            for name, key in self.fields
+        })
+        self.costs: list[tuple[str, str, Scalar]] = []
+        self._values: dict[str, Array] = {}
+        for t in scene.costs:
+            cc = CostCompiler(self.ctx, t.owner, self.sources, self._values, shaping)
+            self.costs.append((t.name, t.side, cc.compile(t.expr)))
+        self._read = [(s.key, s.read, s.dtype) for s in self.sources.values()]
+        self._dtypes = {k: s.dtype for k, s in self.sources.items()}
+        self.t = 0
+        self._render_camera = _figure_camera(scene)
+
+    # -- gymnasium API
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict[str, Array], dict[str, Any]]:
+        super().reset(seed=seed)
+        state = self.scene.sample(self.np_random)
+        self.sim.reset(state)
+        self.t = 0
+        self.ctx.ctrl[:] = 0
+        self._observe()
+        return self._obs(), {"positions": state.positions}
+
+    def step(self, action: Array) -> tuple[dict[str, Array], float, bool, bool, dict[str, Any]]:
+        a = np.asarray(action, dtype=np.float64)
+        ctrl = self.ctx.ctrl
+        np.clip(a, self._low, self._high, out=ctrl)
+        info: dict[str, Any] = {}
+        if not np.isfinite(ctrl).all():
+            ctrl[~np.isfinite(ctrl)] = 0.0
+            info["action_fault"] = "the action had NaN or Inf entries; they were replaced by 0"
+        self.sim.step(ctrl)
+        self.t += 1
+        fault = self.sim.faulted()
+        self._observe()
+        obs = self._obs()
+        total, terms, sides = 0.0, {}, {"intrinsic": 0.0, "extrinsic": 0.0}
+        for name, side, fn in self.costs:
+            v = fn()
+            terms[name] = v
+            sides[side] += v
+            total += v
+        truncated = self.t >= self.scene.settings.horizon
+        if fault is not None or not math.isfinite(total):
+            fault = fault or "the cost is NaN or Inf"
+            warnings.warn(f"world {self.scene.world} ({self.backend}), step {self.t}: {fault}; "
+                          "episode truncated", RuntimeWarning, stacklevel=2)
+            info["sim_fault"] = fault
+            truncated = True
+            total = 0.0 if not math.isfinite(total) else total
+        info["cost"] = terms
+        info["cost_intrinsic"], info["cost_extrinsic"] = sides["intrinsic"], sides["extrinsic"]
+        return obs, -total, False, truncated, info
+
+    def render(self) -> Array:  # type: ignore[override]
+        return self.sim.render(self._render_camera)
+
+    def close(self) -> None:
+        self.sim.close()
+
+    # -- internals
+    def _observe(self) -> None:
+        values = self._values
+        for key, read, _ in self._read:
+            values[key] = read()
+
+    def _obs(self) -> dict[str, Array]:
+        out: dict[str, Array] = {}
+        for name, key in self.fields:
+            v = np.array(self._values[key], dtype=self._dtypes[key])
+            if v.dtype.kind == "f" and not np.isfinite(v).all():
+                v = np.nan_to_num(v, nan=0.0, posinf=0.0, neginf=0.0)
+            out[name] = v
+        return out
+
+
+def _figure_camera(scene: Scene) -> Camera:
+    """The first declared camera, four times larger (capped at 640 x 480), or a view from above."""
+    cams = scene.cameras
+    if cams:
+        c = cams[0]
+        k = max(1, min(4, 640 // c.width, 480 // c.height))
+        return Camera(c.name + "#figure", c.width * k, c.height * k, c.pos, c.look_at, c.up, c.fovy, c.near, c.far)
+    return Camera(f"{scene.world}/#figure", 320, 256, (0.0, 0.0, 3.5), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), 45.0)
+
+
+# ---- front door ------------------------------------------------------------------------------
+def make_env(spec: ir.Spec | str | Path, world: World | str, backend: str | Backend | None = None, *,
+             universe: str | None = None, render_mode: str | None = "rgb_array", shaping: bool = True) -> CompoEnv:
+    """A Gymnasium env for one world of a spec on a backend (default: mujoco).
+    Raises `CompoError` (never a simulator traceback) when the world cannot be
+    built on that backend."""
+    from compodsl import backend as backends
+
+    if not isinstance(spec, ir.Spec):
+        import compodsl
+
+        spec = compodsl.load(spec)
+    scene = lower(spec, world, universe)
+    b = backends.get_backend(backend) if backend is None or isinstance(backend, str) else backend
+    sim = backends.build(scene, b)
+    return CompoEnv(scene, sim, b.name, render_mode=render_mode, shaping=shaping)
+
+
+class MultiWorldEnv:
+    """Many worlds stepped together, for data collection.
+
+    Observations are written into one preallocated batch array per field
+    group of equal shape; costs are computed once per step for all worlds
+    with vectorised numpy, where a cost term is one of the batched kinds
+    (distance of two point sources, torque squared); other terms fall back to
+    each env's own closure. `step(actions)` takes one action per world."""
+
+    def __init__(self, envs: Sequence[CompoEnv]) -> None:
+        self.envs = list(envs)
+        self.n = len(self.envs)
+        self.t = np.zeros(self.n, dtype=np.int64)
+        self.horizon = np.array([e.scene.settings.horizon for e in self.envs])
+        # field name -> batch buffer, for fields every env has with the same shape
+        self.batched: dict[str, Array] = {}
+        for name, key in self.envs[0].fields:
+            shapes = {e.sources[dict(e.fields)[name]].shape if name in dict(e.fields) else None for e in self.envs}
+            if len(shapes) == 1 and None not in shapes:
+                src = self.envs[0].sources[key]
+                self.batched[name] = np.zeros((self.n, *src.shape), dtype=src.dtype)
+        self._plans = [[(buf, i, e.sources[dict(e.fields)[name]].read) for name, buf in self.batched.items()]
+                       for i, e in enumerate(self.envs)]
+        self._steps = [e.sim.step for e in self.envs]
+        self._ctrls = [e.ctx.ctrl for e in self.envs]
+        self._lows = [e._low for e in self.envs]
+        self._highs = [e._high for e in self.envs]
+        self._batched_costs = self._plan_costs()
+
+    def _plan_costs(self) -> list[tuple[str, str, float, str, str]] | None:
+        """(term, side, weight, a, b) per term if every term is `w * distance(a, b)`
+        or `w * torque_squared()` over batched fields; else None (per-env closures)."""
+        plan: list[tuple[str, str, float, str, str]] = []
+        key_to_field = {k: n for n, k in self.envs[0].fields}
+        for t in self.envs[0].scene.costs:
+            w, call = _weighted_call(t.expr)
+            if call is None:
+                return None
+            if call.fn == "torque_squared":
+                plan.append((t.name, t.side, w, "", ""))
+                continue
+            if call.fn != "distance":
+                return None
+            keys = []
+            for arg in (_arg(call, 0, "a"), _arg(call, 1, "b")):
+                s = source_of(self.envs[0].ctx, arg, t.owner)
+                if key_to_field.get(s.key) not in self.batched:
+                    return None
+                keys.append(key_to_field[s.key])
+            plan.append((t.name, t.side, w, keys[0], keys[1]))
+        return plan
+
+    def reset(self, seed: int | None = None) -> list[dict[str, Array]]:
+        out = []
+        for i, e in enumerate(self.envs):
+            obs, _ = e.reset(seed=None if seed is None else seed + i)
+            for name, buf in self.batched.items():
+                buf[i] = obs[name]
+            out.append(obs)
+        self.t[:] = 0
+        self.ctrl = np.zeros((self.n, max(len(c) for c in self._ctrls)))
+        return out
+
+    def reset_world(self, i: int, seed: int | None = None) -> dict[str, Array]:
+        obs, _ = self.envs[i].reset(seed=seed)
+        for name, buf in self.batched.items():
+            buf[i] = obs[name]
+        self.t[i] = 0
+        return obs
+
+    def step(self, actions: Sequence[Array]) -> tuple[dict[str, Array], Array, Array, Array, dict[str, Any]]:
+        """Step every world once; returns (batched observations, rewards,
+        terminated, truncated, info). `info["faults"]` maps world index -> fault."""
+        faults: dict[int, str] = {}
+        for i, step in enumerate(self._steps):
+            ctrl = self._ctrls[i]
+            np.clip(actions[i], self._lows[i], self._highs[i], out=ctrl)
+            step(ctrl)
+            for buf, j, read in self._plans[i]:
+                buf[j] = read()
+        for i, e in enumerate(self.envs):
+            f = e.sim.faulted()
+            if f is not None:
+                faults[i] = f
+        self.t += 1
+        obs = self.batched
+        if self._batched_costs is not None:
+            total = np.zeros(self.n)
+            for _, _, w, a, b in self._batched_costs:
+                if a:
+                    d = obs[a] - obs[b]
+                    total += w * np.sqrt(np.einsum("ij,ij->i", d, d))
+                else:
+                    total += w * np.array([c @ c for c in self._ctrls])
+        else:
+            total = np.zeros(self.n)
+            for i, e in enumerate(self.envs):
+                e._observe()
+                total[i] = sum(fn() for _, _, fn in e.costs)
+        truncated = self.t >= self.horizon
+        for i, f in faults.items():
+            warnings.warn(f"world {self.envs[i].scene.world}: {f}; episode truncated", RuntimeWarning, stacklevel=2)
+            truncated[i] = True
+        bad = ~np.isfinite(total)
+        if bad.any():
+            total[bad] = 0.0
+            truncated |= bad
+        return obs, -total, np.zeros(self.n, dtype=bool), truncated, {"faults": faults}
+
+    def close(self) -> None:
+        for e in self.envs:
+            e.close()
+
+
+def _weighted_call(e: Any) -> tuple[float, ir.Call | None]:
+    if isinstance(e, ir.Call):
+        return 1.0, e
+    if isinstance(e, ir.BinOp) and e.op == "*":
+        if isinstance(e.left, ir.Number) and isinstance(e.right, ir.Call):
+            return float(e.left.value), e.right
+        if isinstance(e.right, ir.Number) and isinstance(e.left, ir.Call):
+            return float(e.right.value), e.left
+    return 0.0, None
+
+
+def make_multi_env(spec: ir.Spec | str | Path, worlds: Sequence[World | str], backend: str | None = None,
+                   **kw: Any) -> MultiWorldEnv:
+    if not isinstance(spec, ir.Spec):
+        import compodsl
+
+        spec = compodsl.load(spec)
+    return MultiWorldEnv([make_env(spec, w, backend, **kw) for w in worlds])

@@ -1,0 +1,679 @@
+"""Scene lowering: one world of a universe -> a backend-neutral scene.
+
+Takes the IR (a loaded `ir.Spec`), a universe and a world, and returns a
+`Scene`: the world's elements with their validated parameters
+(`compodsl.evaluate.params`), each lowered to rigid bodies, joints, geoms,
+sites and actuators in one convention (SI units, radians, quaternions `wxyz`,
+explicit inertia), hierarchical names `world/element[/part]`, and the spec
+span of every name. Backends translate these primitives one to one; what
+differs between engines is normalised in the backend, never here.
+
+Seeded placement lives here too (`Scene.sample`), so every backend starts an
+episode from the same `InitialState` for the same seed.
+
+Element kinds are lowered by functions registered with `@lowering(kind)`; a
+kind without one is reported by `compodsl.backend.check_scene` as unsupported.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from compodsl import ir, registry
+from compodsl.errors import CompoError, Diagnostic
+from compodsl.evaluate import nested_params, owner_of, params, settings_model
+from compodsl.spans import Span
+from compodsl.vocabulary.types import CallValue, DeclRef
+from compodsl.worlds import World, WorldSpace, universes
+
+Vec3 = tuple[float, float, float]
+Quat = tuple[float, float, float, float]  # w, x, y, z: the core's (and MuJoCo's) order
+Rgba = tuple[float, float, float, float]
+
+IDENTITY: Quat = (1.0, 0.0, 0.0, 0.0)
+# Rotation taking a shape's local z axis onto x (capsules and cylinders lie along z).
+Z_TO_X: Quat = (math.sqrt(0.5), 0.0, math.sqrt(0.5), 0.0)
+DENSITY = 1000.0  # kg/m^3, for masses the spec does not give
+
+# Collision classes. Ground touches objects; robot links touch objects (not the
+# ground they hover over, not each other); objects touch everything solid;
+# "none" is visual only. Each backend turns these into its own filter bits.
+Collision = Literal["none", "ground", "robot", "object"]
+
+
+# ---- primitives ------------------------------------------------------------------
+@dataclass(frozen=True)
+class Geom:
+    """A shape. Sizes: box half extents (3); sphere radius (1); capsule and
+    cylinder (radius, half length along local z)."""
+
+    name: str
+    shape: Literal["box", "sphere", "capsule", "cylinder"]
+    size: tuple[float, ...]
+    pos: Vec3 = (0.0, 0.0, 0.0)
+    quat: Quat = IDENTITY
+    rgba: Rgba = (0.5, 0.5, 0.5, 1.0)
+    collision: Collision = "object"
+    friction: float = 1.0
+
+
+@dataclass(frozen=True)
+class Inertial:
+    """Mass properties in the body frame, given explicitly to every backend."""
+
+    mass: float
+    diag: Vec3
+    com: Vec3 = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class Joint:
+    name: str
+    type: Literal["hinge", "slide", "free"]
+    axis: Vec3 = (0.0, 0.0, 1.0)
+    range: tuple[float, float] | None = None  # radians (hinge) or metres (slide)
+    damping: float = 0.0
+
+
+@dataclass(frozen=True)
+class Site:
+    name: str
+    pos: Vec3
+
+
+@dataclass(frozen=True)
+class Body:
+    """A rigid body. No joint: welded to its parent. No inertial: static."""
+
+    name: str
+    pos: Vec3 = (0.0, 0.0, 0.0)
+    quat: Quat = IDENTITY
+    joint: Joint | None = None
+    geoms: tuple[Geom, ...] = ()
+    sites: tuple[Site, ...] = ()
+    children: tuple[Body, ...] = ()
+    inertial: Inertial | None = None
+
+    def walk(self) -> Iterator[Body]:
+        yield self
+        for c in self.children:
+            yield from c.walk()
+
+
+@dataclass(frozen=True)
+class Actuator:
+    """A joint actuator. `torque`: ctrl is the torque. `position`: a PD servo
+    with gain `kp` (and `kv`) whose force is clipped to `force_range`."""
+
+    name: str
+    joint: str
+    mode: Literal["torque", "position"]
+    ctrl_range: tuple[float, float]
+    force_range: tuple[float, float]
+    kp: float = 0.0
+    kv: float = 0.0
+
+
+@dataclass(frozen=True)
+class Camera:
+    name: str
+    width: int
+    height: int
+    pos: Vec3
+    look_at: Vec3
+    up: Vec3
+    fovy: float  # degrees, vertical
+    near: float = 0.01
+    far: float = 10.0
+
+    @property
+    def quat(self) -> Quat:
+        """Orientation of a camera frame looking along its -z with y up (MuJoCo's)."""
+        f = _unit(np.subtract(self.look_at, self.pos))
+        r = _unit(np.cross(f, self.up))
+        u = np.cross(r, f)
+        return mat_to_quat(np.stack([r, u, -f], axis=1))
+
+    def project(self, point: Vec3) -> tuple[float, float]:
+        """Pixel (column, row) of a world point, row 0 at the top."""
+        f = _unit(np.subtract(self.look_at, self.pos))
+        r = _unit(np.cross(f, self.up))
+        u = np.cross(r, f)
+        d = np.subtract(point, self.pos)
+        depth = float(d @ f)
+        scale = (self.height / 2) / math.tan(math.radians(self.fovy) / 2)
+        col = self.width / 2 + scale * float(d @ r) / depth
+        row = self.height / 2 - scale * float(d @ u) / depth
+        return col, row
+
+
+@dataclass(frozen=True)
+class Light:
+    name: str
+    pos: Vec3
+    direction: Vec3
+    diffuse: float
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Where an element's root body starts: fixed, or uniform in a box."""
+
+    low: Vec3
+    high: Vec3
+    min_separation: float = 0.0
+
+    @property
+    def fixed(self) -> bool:
+        return self.low == self.high
+
+
+# ---- the scene ----------------------------------------------------------------------
+@dataclass(frozen=True)
+class SceneElement:
+    """One declared element of the world, lowered."""
+
+    name: str  # as declared: `red_block`
+    path: str  # hierarchical: `arm3/red/red_block`
+    kind: str
+    role: str
+    params: registry.Params
+    span: Span | None
+    body: Body | None = None
+    actuators: tuple[Actuator, ...] = ()
+    placement: Placement | None = None
+    camera: Camera | None = None
+    light: Light | None = None
+    fingertip: str | None = None  # site name, for robots
+    mount: Literal["fingertip"] | None = None  # tools such as a peg ride on the robot's fingertip
+    parent: str | None = None  # body the element is welded to (set by `lower` from `mount`); None: the world
+
+    @property
+    def free(self) -> bool:
+        return self.body is not None and self.body.joint is not None and self.body.joint.type == "free"
+
+    @property
+    def joints(self) -> list[Joint]:
+        return [b.joint for b in self.body.walk() if b.joint is not None] if self.body else []
+
+
+@dataclass(frozen=True)
+class Task:
+    kind: str
+    params: registry.Params
+    span: Span | None
+    target: str | None  # the element the task is about (`reach(target = x)`)
+    elements: dict[str, str]  # every element-valued parameter -> element name
+
+
+@dataclass(frozen=True)
+class Settings:
+    gravity: float
+    timestep: float
+    control_dt: float
+    horizon: int
+
+    @property
+    def substeps(self) -> int:
+        return max(1, round(self.control_dt / self.timestep))
+
+
+@dataclass(frozen=True)
+class ObservationField:
+    """One field of an observation group: `intrinsic qpos = joint_positions()`."""
+
+    group: str
+    side: Literal["intrinsic", "extrinsic"]
+    name: str
+    kind: str
+    params: registry.Params
+    span: Span | None
+
+
+@dataclass(frozen=True)
+class CostTerm:
+    side: Literal["intrinsic", "extrinsic"]
+    name: str
+    expr: ir.Value
+    owner: ir.Spec = field(repr=False)
+    span: Span | None = None
+
+
+@dataclass(frozen=True)
+class InitialState:
+    """Start of an episode: root positions of placed elements (and joint angles)."""
+
+    positions: dict[str, Vec3]
+    qpos: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Scene:
+    world: str
+    universe: str
+    elements: tuple[SceneElement, ...]
+    settings: Settings
+    task: Task | None
+    observations: tuple[ObservationField, ...]
+    costs: tuple[CostTerm, ...]
+    spans: dict[str, Span]  # every emitted name -> the spec span it came from
+
+    @property
+    def robot(self) -> SceneElement | None:
+        return next((e for e in self.elements if e.role == "robot"), None)
+
+    @property
+    def cameras(self) -> list[Camera]:
+        return [e.camera for e in self.elements if e.camera is not None]
+
+    @property
+    def lights(self) -> list[Light]:
+        return [e.light for e in self.elements if e.light is not None]
+
+    @property
+    def bodies(self) -> list[SceneElement]:
+        return [e for e in self.elements if e.body is not None]
+
+    def element(self, name: str) -> SceneElement:
+        for e in self.elements:
+            if e.name == name or e.path == name:
+                return e
+        raise KeyError(name)
+
+    def camera(self, name: str) -> Camera:
+        for c in self.cameras:
+            if c.name in (name, f"{self.world}/{name}"):
+                return c
+        raise KeyError(name)
+
+    @property
+    def actuators(self) -> list[Actuator]:
+        return [a for e in self.elements for a in e.actuators]
+
+    def span_of(self, name: str) -> Span | None:
+        """The spec span of an emitted name, or of its nearest named ancestor."""
+        while name:
+            if name in self.spans:
+                return self.spans[name]
+            name = name.rpartition("/")[0]
+        return None
+
+    def sample(self, rng: np.random.Generator) -> InitialState:
+        """Seeded placement: each placed element in declaration order, uniform in
+        its box, re-drawn (up to 100 times) until `min_separation` from those
+        placed before it holds."""
+        positions: dict[str, Vec3] = {}
+        for e in self.elements:
+            p = e.placement
+            if p is None or e.body is None:
+                continue
+            pos = _draw(rng, p)
+            for _ in range(100):
+                if p.min_separation <= 0 or all(
+                    math.dist(pos[:2], q[:2]) >= p.min_separation for q in positions.values()
+                ):
+                    break
+                pos = _draw(rng, p)
+            positions[e.name] = pos
+        return InitialState(positions)
+
+    def default_state(self) -> InitialState:
+        """Every placed element at the centre of its box (for export and golden files)."""
+        out: dict[str, Vec3] = {}
+        for e in self.elements:
+            if e.placement is not None and e.body is not None:
+                lo, hi = np.array(e.placement.low), np.array(e.placement.high)
+                out[e.name] = _vec3((lo + hi) / 2)
+        return InitialState(out)
+
+
+def _draw(rng: np.random.Generator, p: Placement) -> Vec3:
+    return _vec3(rng.uniform(p.low, p.high))
+
+
+# ---- lowering from the IR -----------------------------------------------------------
+def lower(spec: ir.Spec, world: World | str, universe: str | None = None) -> Scene:
+    """The scene of one world of a universe (the spec's first universe by default)."""
+    u = find_universe(spec, universe)
+    space = WorldSpace(spec, u)
+    w = space.world(world) if isinstance(world, str) else world
+    us = settings_model("universe", u.settings, spec)
+    # The task comes first: a task may bring its own scene (§3.4.5).
+    task: Task | None = None
+    dov_elements: list[tuple[str, ir.Element, ir.Spec, Span | None]] = []
+    for dov, value_name in zip(space.dov_decls, w.values, strict=True):
+        dv = next(v for v in dov.values if v.name == value_name)
+        val = dv.value
+        if isinstance(val, ir.Ref) and isinstance(d := spec.lookup(val.target), ir.Element):
+            dov_elements.append((d.name, d, owner_of(spec, val.target), d.span or dv.span))
+        elif isinstance(val, ir.Call) and (k := registry.get(val.fn)) is not None:
+            if k.role in ("robot", "element", "camera"):
+                el = ir.Element.make(role=k.role, name=dv.name, value=val, span=dv.span)
+                dov_elements.append((dv.name, el, spec, dv.span))
+            elif k.role == "task":
+                task = _task(val, spec, dv.span, space, w)
+    scene_ref: DeclRef = us.scene  # type: ignore[attr-defined]
+    task_scene = getattr(task.params, "scene", None) if task is not None else None
+    if isinstance(task_scene, DeclRef):
+        scene_ref = task_scene
+    scene_decl = spec.lookup(scene_ref.target)
+    if not isinstance(scene_decl, ir.Scene):
+        raise CompoError(Diagnostic("E401", f"`{scene_ref.target}` is not a scene", scene_ref.span))
+    scene_owner = owner_of(spec, scene_ref.target)
+    ss = settings_model("scene", scene_decl.settings, scene_owner)
+
+    decls: list[tuple[str, ir.Element, ir.Spec, Span | None]] = []
+    for m in scene_decl.members:
+        d = scene_owner.lookup(m.target)
+        if isinstance(d, ir.Element):
+            decls.append((d.name, d, owner_of(scene_owner, m.target), d.span or m.span))
+    for item in dov_elements:
+        if all(x[1] is not item[1] for x in decls):
+            decls.append(item)
+
+    prefix = w.name
+    elements: list[SceneElement] = []
+    spans: dict[str, Span] = {}
+    for name, d, owner, span in decls:
+        p = params(d.value, owner)
+        elements.append(lower_element(d.value.fn, d.role, name, f"{prefix}/{name}", p, span))
+    elements = [_mount(e, elements) for e in elements]
+    for el in elements:
+        span = el.span
+        for emitted in _names(el):
+            if span is not None:
+                spans[emitted] = span
+    settings = Settings(gravity=float(ss.gravity), timestep=float(ss.timestep),  # type: ignore[attr-defined]
+                        control_dt=float(us.control_dt), horizon=int(us.horizon))  # type: ignore[attr-defined]
+    return Scene(
+        world=w.name, universe=u.name, elements=tuple(elements), settings=settings, task=task,
+        observations=tuple(_observations(spec, us.observe)),  # type: ignore[attr-defined]
+        costs=tuple(_costs(spec, us.cost)),  # type: ignore[attr-defined]
+        spans=spans,
+    )
+
+
+def _mount(el: SceneElement, elements: list[SceneElement]) -> SceneElement:
+    """Weld a tool to the robot body that carries the fingertip, at the fingertip."""
+    if el.mount is None or el.body is None:
+        return el
+    for r in elements:
+        if r.fingertip is not None and r.body is not None:
+            for b in r.body.walk():
+                for s in b.sites:
+                    if s.name == r.fingertip:
+                        body = Body(el.body.name, s.pos, el.body.quat, None, el.body.geoms, el.body.sites,
+                                    el.body.children, el.body.inertial)
+                        return dataclasses.replace(el, body=body, parent=b.name)
+    raise CompoError(Diagnostic("E406", f"`{el.name}` mounts on a robot's fingertip, but world has no robot with one",
+                                el.span, "add a robot (e.g. a planar_arm) to the world"))
+
+
+def find_universe(spec: ir.Spec, name: str | None = None) -> ir.Universe:
+    us = universes(spec)
+    if not us:
+        raise CompoError(Diagnostic("E402", f"{spec.file} declares no universe", None,
+                                    "a scene is built for a world of a universe: declare `universe u = a * b { ... }`"))
+    if name is None:
+        return us[0]
+    for u in us:
+        if u.name == name:
+            return u
+    raise CompoError(Diagnostic("E403", f"no universe `{name}`", None, "universes: " + ", ".join(u.name for u in us)))
+
+
+# Which element-valued parameter of a task is its goal (for `target_position`).
+GOAL_FIELDS = ("target", "goal", "hole", "drawer", "into", "to", "object")
+
+
+def _task(call: ir.Call, spec: ir.Spec, span: Span | None, space: WorldSpace, world: World) -> Task:
+    """A task with its element parameters bound; a DoV-valued one names the
+    world's value of that DoV (`push(block = objects)`)."""
+    p = params(call, spec)
+    elems: dict[str, str] = {}
+    for k, v in p.__dict__.items():
+        if not isinstance(v, DeclRef):
+            continue
+        if v.decl_kind == "dov" and v.target in space.dovs:
+            dov = space.dov_decls[space.dovs.index(v.target)]
+            dv = next(x for x in dov.values if x.name == world.value(v.target))
+            elems[k] = dv.value.target.rpartition(".")[2] if isinstance(dv.value, ir.Ref) else dv.name
+        elif v.decl_kind == "element" or v.role == "element":
+            elems[k] = v.target.rpartition(".")[2]
+    target = next((elems[f] for f in GOAL_FIELDS if f in elems), None)
+    return Task(kind=call.fn, params=p, span=span, target=target, elements=elems)
+
+
+def _observations(spec: ir.Spec, observe: Any) -> Iterator[ObservationField]:
+    refs = observe if isinstance(observe, list) else [observe]
+    for ref in refs:
+        d = spec.lookup(ref.target)
+        if not isinstance(d, ir.Observation):
+            continue
+        owner = owner_of(spec, ref.target)
+        for f in d.fields:
+            if not isinstance(f.value, ir.Call):
+                raise CompoError(Diagnostic("E404", f"observation field `{f.name}` must be a call of an observation "
+                                            "kind", f.span, "write e.g. `intrinsic qpos = joint_positions()`"))
+            yield ObservationField(d.name, f.side, f.name, f.value.fn, params(f.value, owner), f.span)
+
+
+def _costs(spec: ir.Spec, cost: Any) -> Iterator[CostTerm]:
+    if cost is None:
+        return
+    d = spec.lookup(cost.target)
+    if isinstance(d, ir.Cost):
+        owner = owner_of(spec, cost.target)
+        for t in d.terms:
+            yield CostTerm(t.side, t.name, t.value, owner, t.span)
+
+
+def _names(el: SceneElement) -> Iterator[str]:
+    yield el.path
+    if el.body is not None:
+        for b in el.body.walk():
+            yield b.name
+            if b.joint is not None:
+                yield b.joint.name
+            yield from (g.name for g in b.geoms)
+            yield from (s.name for s in b.sites)
+    yield from (a.name for a in el.actuators)
+
+
+# ---- element kinds -----------------------------------------------------------------
+Lowering = Callable[[str, Any], dict[str, Any]]
+LOWERINGS: dict[str, Lowering] = {}
+
+
+def lowering(kind: str) -> Callable[[Lowering], Lowering]:
+    """Register the lowering of an element kind to primitives (keyed by kind name)."""
+
+    def wrap(fn: Lowering) -> Lowering:
+        LOWERINGS[kind] = fn
+        return fn
+
+    return wrap
+
+
+def lower_element(kind: str, role: str, name: str, path: str, p: registry.Params, span: Span | None) -> SceneElement:
+    fn = LOWERINGS.get(kind)
+    parts = fn(path, p) if fn is not None else {}
+    return SceneElement(name=name, path=path, kind=kind, role=role, params=p, span=span, **parts)
+
+
+def placement_of(value: Any, default_z: float = 0.0) -> Placement | None:
+    """A `place = ...` parameter: `uniform(x=.., y=..)`, `fixed(x, y, z)`, or [x, y, z]."""
+    if value is None:
+        return None
+    if isinstance(value, tuple):
+        v = _vec3(value)
+        return Placement(v, v)
+    if isinstance(value, CallValue):
+        p = nested_params(value)
+        if value.fn == "uniform":
+            z = p.z if p.z != (0.0, 0.0) else (default_z, default_z)  # type: ignore[attr-defined]
+            lo = (p.x[0], p.y[0], z[0])  # type: ignore[attr-defined]
+            hi = (p.x[1], p.y[1], z[1])  # type: ignore[attr-defined]
+            return Placement(_vec3(lo), _vec3(hi), float(p.min_separation))  # type: ignore[attr-defined]
+        if value.fn == "fixed":
+            v = _vec3((p.x, p.y, p.z))  # type: ignore[attr-defined]
+            return Placement(v, v)
+    raise CompoError(Diagnostic("E405", f"cannot place an element with {value}", getattr(value, "span", None),
+                                "use `place = uniform(x = [lo, hi], y = [lo, hi])` or `place = [x, y, z]`"))
+
+
+def box_inertial(mass: float, half: Vec3, com: Vec3 = (0.0, 0.0, 0.0)) -> Inertial:
+    x, y, z = (2 * h for h in half)
+    k = mass / 12
+    return Inertial(mass, (k * (y * y + z * z), k * (x * x + z * z), k * (x * x + y * y)), com)
+
+
+def rod_inertial(mass: float, radius: float, length: float, com: Vec3) -> Inertial:
+    """A solid cylinder along x (an arm link): exact enough, and identical in every backend."""
+    ax = mass * radius * radius / 2
+    tr = mass * (3 * radius * radius + length * length) / 12
+    return Inertial(mass, (ax, tr, tr), com)
+
+
+def _half(size: float | tuple[float, ...]) -> Vec3:
+    if isinstance(size, (int, float)):
+        return (size / 2, size / 2, size / 2)
+    return _vec3(tuple(s / 2 for s in size))
+
+
+@lowering("planar_arm")
+def _planar_arm(path: str, p: Any) -> dict[str, Any]:
+    """N links on z-axis hinges in the xy plane; fingertip site at the last link's end."""
+    r = float(p.link_radius)
+    limit = math.radians(float(p.joint_range))
+    rng = (-limit, limit) if limit < math.pi * 2 else None
+    body: Body | None = None
+    actuators: list[Actuator] = []
+    n = len(p.links)
+    for i in reversed(range(n)):
+        length = float(p.links[i])
+        mass = DENSITY * math.pi * r * r * length
+        pos = _vec3(p.base) if i == 0 else (float(p.links[i - 1]), 0.0, 0.0)
+        sites = (Site(f"{path}/fingertip", (length, 0.0, 0.0)),) if i == n - 1 else ()
+        body = Body(
+            name=f"{path}/link{i}", pos=pos,
+            joint=Joint(f"{path}/joint{i}", "hinge", (0.0, 0.0, 1.0), rng, float(p.damping)),
+            geoms=(Geom(f"{path}/link{i}/geom", "capsule", (r, length / 2), (length / 2, 0.0, 0.0), Z_TO_X,
+                        tuple(p.color), "robot"),),
+            sites=sites, children=(body,) if body is not None else (),
+            inertial=rod_inertial(mass, r, length, (length / 2, 0.0, 0.0)),
+        )
+    tl = float(p.torque_limit)
+    for i in range(n):
+        if p.control == "torque":
+            actuators.append(Actuator(f"{path}/motor{i}", f"{path}/joint{i}", "torque", (-tl, tl), (-tl, tl)))
+        else:
+            lo, hi = rng or (-math.pi, math.pi)
+            actuators.append(Actuator(f"{path}/servo{i}", f"{path}/joint{i}", "position", (lo, hi), (-tl, tl),
+                                      kp=10.0 * tl, kv=tl))
+    return {"body": body, "actuators": tuple(actuators), "fingertip": f"{path}/fingertip"}
+
+
+@lowering("floor")
+def _floor(path: str, p: Any) -> dict[str, Any]:
+    """A thin static slab whose top face is z = 0 (a slab, not an infinite
+    plane, so that both engines collide with the same finite shape)."""
+    hx, hy = (float(s) / 2 for s in p.size)
+    geom = Geom(f"{path}/geom", "box", (hx, hy, 0.01), (0.0, 0.0, -0.01), IDENTITY, tuple(p.color), "ground")
+    return {"body": Body(f"{path}", geoms=(geom,))}
+
+
+@lowering("block")
+def _block(path: str, p: Any) -> dict[str, Any]:
+    """A box. Fixed blocks are landmarks the arm moves over (no contact, as in the
+    colour-reach models); free blocks collide and can be pushed."""
+    half = _half(p.size)
+    free = bool(p.free)
+    geom = Geom(f"{path}/geom", "box", half, rgba=tuple(p.color), collision="object" if free else "none",
+                friction=float(p.friction))
+    body = Body(path, geoms=(geom,), joint=Joint(f"{path}/free", "free") if free else None,
+                inertial=box_inertial(float(p.mass), half) if free else None)
+    return {"body": body, "placement": placement_of(p.place, half[2] if free else 0.0)}
+
+
+@lowering("target")
+def _target(path: str, p: Any) -> dict[str, Any]:
+    """A visual marker: a flat square just above the floor, or a sphere."""
+    s = float(p.size) / 2
+    if p.shape == "sphere":
+        geom = Geom(f"{path}/geom", "sphere", (s,), rgba=tuple(p.color), collision="none")
+    else:
+        geom = Geom(f"{path}/geom", "box", (s, s, 0.002), (0.0, 0.0, 0.002), rgba=tuple(p.color), collision="none")
+    return {"body": Body(path, geoms=(geom,)), "placement": placement_of(p.place)}
+
+
+@lowering("camera")
+def _camera(path: str, p: Any) -> dict[str, Any]:
+    pos, at = _vec3(p.position), _vec3(p.look_at)
+    f = _unit(np.subtract(at, pos))
+    up = _vec3(getattr(p, "up", (0.0, 1.0, 0.0)))
+    if np.linalg.norm(np.cross(f, up)) < 1e-6:  # up along the view: pick +y, or +z when looking along y
+        up = (0.0, 0.0, 1.0) if abs(f[1]) > 0.99 else (0.0, 1.0, 0.0)
+    return {"camera": Camera(path, int(p.width), int(p.height), pos, at, up, float(p.fovy),
+                             float(getattr(p, "near", 0.01)), float(getattr(p, "far", 10.0)))}
+
+
+@lowering("light")
+def _light(path: str, p: Any) -> dict[str, Any]:
+    return {"light": Light(path, _vec3(p.position), _vec3(p.direction), float(p.diffuse))}
+
+
+# ---- small geometry helpers --------------------------------------------------------
+def _vec3(v: Any) -> Vec3:
+    a = [float(x) for x in v]
+    return (a[0], a[1], a[2])
+
+
+def _unit(v: Any) -> np.ndarray:
+    a = np.asarray(v, dtype=float)
+    return a / np.linalg.norm(a)
+
+
+def mat_to_quat(m: np.ndarray) -> Quat:
+    """Rotation matrix -> unit quaternion (w, x, y, z), w >= 0."""
+    t = float(np.trace(m))
+    if t > 0:
+        s = math.sqrt(t + 1.0) * 2
+        q = (0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s)
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
+        q = ((m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s)
+    elif m[1, 1] > m[2, 2]:
+        s = math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
+        q = ((m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s)
+    else:
+        s = math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
+        q = ((m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s)
+    w, x, y, z = (float(c) for c in q)
+    if w < 0:
+        w, x, y, z = -w, -x, -y, -z
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    return (w / n, x / n, y / n, z / n)
+
+
+def quat_to_rpy(q: Quat) -> Vec3:
+    """wxyz quaternion -> URDF roll, pitch, yaw (fixed-axis x, y, z)."""
+    w, x, y, z = q
+    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
+    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return (roll, pitch, yaw)
+
+
+def wxyz_to_xyzw(q: Quat) -> tuple[float, float, float, float]:
+    return (q[1], q[2], q[3], q[0])
+
+
+def xyzw_to_wxyz(q: Any) -> Quat:
+    return (float(q[3]), float(q[0]), float(q[1]), float(q[2]))
