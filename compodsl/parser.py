@@ -9,22 +9,26 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
 from functools import lru_cache
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from lark import Lark, Token, Transformer, v_args
-from lark.exceptions import UnexpectedCharacters, UnexpectedEOF, UnexpectedInput, UnexpectedToken
+from lark import Lark, Token, Transformer
+from lark.exceptions import UnexpectedInput
 from lark.lexer import ContextualLexer, LexerState, PatternStr
 from lark.parsers.lalr_analysis import Shift
 
 from compodsl import ast
 from compodsl.errors import Diagnostic, SyntaxCompoError
 from compodsl.spans import Span
+from compodsl.syntax_errors import SyntaxLimit, parse_recovering
 
 MAX_FILE_BYTES = 2_000_000
 MAX_NESTING = 48
+MAX_EXPR_OPERATORS = 200
 SUPPORTED_VERSIONS = (1,)
 
 
@@ -60,24 +64,92 @@ class KeywordLexer(ContextualLexer):
         )
 
     def lex(self, lexer_state: LexerState, parser_state: Any) -> Iterator[Token]:
-        depth = 0
+        guard = _active_guard()
         keywords = self.keywords
         for token in super().lex(lexer_state, parser_state):
             kind = token.type
-            if kind in keywords and not _shifts(parser_state, kind) and _shifts(parser_state, "NAME"):
-                token = Token.new_borrow_pos("NAME", token.value, token)
-            elif kind in ("LPAR", "LSQB", "LBRACE"):
-                depth += 1
-                if depth > MAX_NESTING:
-                    raise NestingTooDeep(token)
-            elif kind in ("RPAR", "RSQB", "RBRACE"):
-                depth -= 1
+            if kind in keywords:
+                if not _shifts(parser_state, kind) and _shifts(parser_state, "NAME"):
+                    token = Token.new_borrow_pos("NAME", token.value, token)
+                elif not guard.parens and kind not in ("TRUE", "FALSE"):
+                    guard.ops = 0  # a real keyword never sits inside an expression
+            elif kind in _OPS:
+                guard.ops += 1
+                if guard.ops > MAX_EXPR_OPERATORS:
+                    raise SyntaxLimit(token, "E053", f"expression has more than {MAX_EXPR_OPERATORS} operators",
+                                      "split it into named parts with `let`")
+            elif kind in _OPEN:
+                guard.depth += 1
+                if kind != "LBRACE":
+                    guard.parens += 1
+                if guard.depth > MAX_NESTING:
+                    raise SyntaxLimit(token, "E051", f"brackets nested more than {MAX_NESTING} deep",
+                                      "flatten the expression or name parts of it with `let`")
+            elif kind in _CLOSE:
+                guard.depth -= 1
+                if kind != "RBRACE":
+                    guard.parens -= 1
+            elif kind == "EQUAL" and not guard.parens:
+                guard.ops = 0
             yield token
 
 
-class NestingTooDeep(Exception):
-    def __init__(self, token: Token) -> None:
-        self.token = token
+# ---- guards ------------------------------------------------------------------------
+# Parsing is iterative, but later stages walk expressions recursively, so
+# nesting and operator chains are bounded here, in the lexer, before any tree
+# exists. Operators are counted from the last `=` or keyword outside
+# brackets: no expression contains one, so the count bounds every
+# expression's depth (together with the bracket limit).
+_OPS = frozenset({"PLUS", "MINUS", "STAR", "SLASH"})
+_OPEN = frozenset({"LPAR", "LSQB", "LBRACE"})
+_CLOSE = frozenset({"RPAR", "RSQB", "RBRACE"})
+
+
+@dataclass
+class Guard:
+    """Per-parse counters; they outlive the lexer restarts of error recovery."""
+
+    depth: int = 0  # open brackets of any kind
+    parens: int = 0  # open `(` and `[`
+    ops: int = 0  # operators since the last expression boundary
+
+
+_GUARDS = threading.local()
+
+
+def _active_guard() -> Guard:
+    guard = getattr(_GUARDS, "guard", None)
+    return guard if guard is not None else Guard()
+
+
+def reset_guard(values: list[Any]) -> None:
+    """After recovery dropped part of the stack: recount what is still open."""
+    guard = _active_guard()
+    guard.depth = sum(1 for v in values if isinstance(v, Token) and v.type in _OPEN)
+    guard.parens = sum(1 for v in values if isinstance(v, Token) and v.type in ("LPAR", "LSQB"))
+    guard.ops = 0
+
+
+@contextmanager
+def isolated_parse_state(file: str) -> Iterator[None]:
+    """Run a nested parse (of labelled examples) without disturbing the current one."""
+    saved_file, saved_guard = getattr(_BUILDER._local, "file", None), getattr(_GUARDS, "guard", None)
+    _BUILDER.file, _GUARDS.guard = file, Guard()
+    try:
+        yield
+    finally:
+        _BUILDER._local.file, _GUARDS.guard = saved_file, saved_guard
+
+
+def retype_keyword(token: Token, parser_state: Any, keywords: frozenset[str]) -> Token:
+    """A keyword the parser would not take here reads as a name (see KeywordLexer)."""
+    if token.type in keywords and not _shifts(parser_state, token.type) and _shifts(parser_state, "NAME"):
+        return Token.new_borrow_pos("NAME", token.value, token)
+    return token
+
+
+def shifts(parser_state: Any, terminal: str) -> bool:
+    return _shifts(parser_state, terminal)
 
 
 def _shifts(parser_state: Any, terminal: str) -> bool:
@@ -390,23 +462,29 @@ def bare_lark_parser() -> Lark:
 
 # ---- entry point -----------------------------------------------------------------
 def parse_source(text: str, file: str = "<string>") -> ast.SourceFile:
-    """Parse one file's text into its surface AST, or raise SyntaxCompoError."""
+    """Parse one file's text into its surface AST, or raise SyntaxCompoError
+    listing every syntax error of the file, sorted by position."""
     if len(text.encode("utf-8", "surrogatepass")) > MAX_FILE_BYTES:
         raise SyntaxCompoError(Diagnostic(
             "E050", f"file is larger than {MAX_FILE_BYTES // 1_000_000} MB",
             Span.point(file, 1, 1), "split it into libraries and import them"))
-    comments: list[ast.Comment] = []
     parser = lark_parser()
     _BUILDER.file = file
+    _GUARDS.guard = Guard()
     try:
-        header, decls = parser.parse(text)
-    except NestingTooDeep as e:
+        try:
+            header, decls = parser.parse(text)
+        except UnexpectedInput:  # now find every syntax error, not just the first
+            _GUARDS.guard = Guard()
+            _, diagnostics = parse_recovering(parser, text, file)
+            raise SyntaxCompoError(diagnostics or [Diagnostic("E001", "syntax error", Span.point(file, 1, 1))]) \
+                from None
+    except SyntaxLimit as e:
         raise SyntaxCompoError(Diagnostic(
-            "E051", f"brackets nested more than {MAX_NESTING} deep",
-            Span.point(file, e.token.line or 1, e.token.column or 1),
-            "flatten the expression or name parts of it with `let`")) from None
-    except UnexpectedInput as e:
-        raise SyntaxCompoError([syntax_diagnostic(e, text, file)]) from None
+            e.code, e.message, Span.point(file, e.token.line or 1, e.token.column or 1, len(str(e.token)) or 1),
+            e.hint)) from None
+    finally:
+        _GUARDS.guard = None
     version = int(str(header))
     if version not in SUPPORTED_VERSIONS:
         raise SyntaxCompoError(Diagnostic(
@@ -449,50 +527,9 @@ def _comment_start(line: str) -> int | None:
 
 
 # ---- syntax diagnostics ---------------------------------------------------
-_TOKEN_WORDS = {
-    "LBRACE": "`{`", "RBRACE": "`}`", "LPAR": "`(`", "RPAR": "`)`", "LSQB": "`[`", "RSQB": "`]`",
-    "EQUAL": "`=`", "COMMA": "`,`", "DOT": "`.`", "COLON": "`:`", "SLASH": "`/`", "STAR": "`*`",
-    "PLUS": "`+`", "MINUS": "`-`", "TILDE": "`~`", "__ANON_0": "`->`", "RARROW": "`->`",
-    "NAME": "a name", "NUMBER": "a number", "INT": "an integer", "STRING": "a string",
-    "SIZE": "a size like 3x3", "$END": "end of file",
-}
-
-
+# Recovery and messages live in `compodsl.syntax_errors`; these names stay
+# importable from here.
 def describe_terminal(name: str) -> str:
-    if name in _TOKEN_WORDS:
-        return _TOKEN_WORDS[name]
-    for t in lark_parser().terminals:
-        if t.name == name and isinstance(t.pattern, PatternStr):
-            return f"`{t.pattern.value}`"
-    return name.lower()
+    from compodsl.syntax_errors import describe_terminal as describe
 
-
-def syntax_diagnostic(e: UnexpectedInput, text: str, file: str) -> Diagnostic:
-    line, column = max(1, e.line or 1), max(1, e.column or 1)
-    if isinstance(e, UnexpectedToken) and e.token.type == "$END" or isinstance(e, UnexpectedEOF):
-        expected = sorted(describe_terminal(t) for t in getattr(e, "expected", ()) or ())
-        last = text.rstrip().splitlines() or [""]
-        span = Span.point(file, len(last), len(last[-1]) + 1)
-        return Diagnostic("E003", "unexpected end of file" + _expected_text(expected), span,
-                          "a block or list is still open" if "`}`" in expected or "`]`" in expected else None)
-    if isinstance(e, UnexpectedCharacters):
-        ch = text[e.pos_in_stream] if e.pos_in_stream is not None and e.pos_in_stream < len(text) else "?"
-        return Diagnostic("E002", f"unexpected character `{ch}`", Span.point(file, line, column), None)
-    assert isinstance(e, UnexpectedToken)
-    tok = e.token
-    width = max(1, len(str(tok)))
-    expected = sorted({describe_terminal(t) for t in e.expected if not t.startswith("__")} |
-                      ({"`->`"} if any(t.startswith("__ANON") for t in e.expected) else set()))
-    found = f"`{tok}`" if tok.type != "$END" else "end of file"
-    if tok.type in lark_parser().lexer_conf.terminals_by_name and tok.type.isupper() and str(tok).isidentifier() \
-            and tok.type != "NAME":
-        found = f"keyword `{tok}`"
-    return Diagnostic("E001", f"unexpected {found}" + _expected_text(expected), Span.point(file, line, column, width), None)
-
-
-def _expected_text(expected: list[str]) -> str:
-    if not expected:
-        return ""
-    if len(expected) > 6:
-        return f"; expected one of {', '.join(expected[:6])}, ..."
-    return "; expected " + (expected[0] if len(expected) == 1 else "one of " + ", ".join(expected))
+    return describe(lark_parser(), name)

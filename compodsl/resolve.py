@@ -35,6 +35,7 @@ BUILTIN_ROOTS = {
     "episode": "the current episode",
 }
 MAX_IMPORT_DEPTH = 32
+MAX_LET_CHAIN = 64
 PROJECT_FILE = "compodsl.toml"
 
 _DECL_KINDS: dict[type, str] = {
@@ -69,6 +70,7 @@ class FileResolver:
     outputs: dict[str, _Symbol] = field(default_factory=dict)
     modules: dict[str, Span] = field(default_factory=dict)
     params: frozenset[str] = frozenset()
+    expanding: list[str] = field(default_factory=list)  # lets being followed by `to_py`
 
     # ---- declarations -------------------------------------------------------
     def collect(self) -> None:
@@ -136,8 +138,30 @@ class FileResolver:
         return ir.Import.make(kind="import", path=d.path, alias=d.alias or import_alias(d.path), span=d.span)
 
     def d_let(self, d: ast.Let) -> ir.Let:
+        self._check_let_chain(d)
         value = self.expr(d.value)
         return ir.Let.make(kind="let", name=d.name, value=value, span=d.span)
+
+    def _check_let_chain(self, d: ast.Let) -> None:
+        """`let a = b` where `b` is a let: follow the chain (iteratively) for
+        cycles and absurd depth, which would otherwise recurse without end."""
+        chain = [d.name]
+        value = d.value
+        while isinstance(value, ast.Name) and len(value.parts) == 1:
+            sym = self.symbols.get(value.parts[0])
+            if sym is None or sym.kind != "let":
+                return
+            if sym.node.name == d.name:
+                self.sink.error("E114", f"`let {d.name}` refers to itself: " + " -> ".join([*chain, d.name]),
+                                d.span, "give one of them a value that is not another let's name")
+                return
+            if sym.node.name in chain or len(chain) > MAX_LET_CHAIN:
+                if len(chain) > MAX_LET_CHAIN and not any(i.code == "E054" for i in self.sink.items):
+                    self.sink.error("E054", f"`let {d.name}` names a let that names a let ... more than "
+                                    f"{MAX_LET_CHAIN} deep", d.span, "give the value directly")
+                return
+            chain.append(sym.node.name)
+            value = sym.node.value
 
     def d_element(self, d: ast.Element) -> ir.Element:
         call = self.expr(d.value)
@@ -464,7 +488,13 @@ class FileResolver:
             if kind == "?":
                 raise _Deferred()
             if kind == "let" and not v.attrs:
-                return self.to_py(self._let_value(v))
+                if v.target in self.expanding or len(self.expanding) >= MAX_LET_CHAIN:
+                    raise _Deferred()  # reported by `d_let`; no RecursionError here
+                self.expanding.append(v.target)
+                try:
+                    return self.to_py(self._let_value(v))
+                finally:
+                    self.expanding.pop()
             if kind == "kind":
                 return CallValue(v.target, role, (), {}, v.span)
             if kind == "dov" and len(v.attrs) == 1 and v.target in self.symbols:
