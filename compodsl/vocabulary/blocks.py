@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, ValidationInfo, field_validator
 
 from compodsl.registry import Params, register
 from compodsl.vocabulary.types import Decl, Path, Positive, PositiveInt, Probability, Role
@@ -63,6 +63,14 @@ class AttentionSettings(Params):
     test: Literal["argmax", "soft"] = "argmax"
     position: Literal["box", "center"] = "box"
 
+    @field_validator("init")
+    @classmethod
+    def _one_init_per_slot(cls, v: object, info: ValidationInfo) -> object:
+        slots = info.data.get("slots", 1)
+        if isinstance(v, list) and len(v) != slots:
+            raise ValueError(f"expected one example per slot ({slots}), found {len(v)}")
+        return v
+
 
 @register("settings", "skill:settings")
 class SkillSettings(Params):
@@ -85,13 +93,18 @@ class TasksSettings(Params):
 
 @register("settings", "train:settings")
 class TrainSettings(Params):
-    """A training run. `expert` (one, or a list: per world the first that
-    handles its task), `method`, `optimizer`, `batch` samples per world,
-    `demos` expert episodes per world, `epochs`, `steps` (environment steps
-    for RL methods), `worlds` trained (`"train"`, `"holdout"` or a list of
-    world names), `tasks` for task-sequence methods, `constraints` added as
-    losses, `freeze` modules/attention/embeddings kept fixed, `from` the
-    train blocks whose trained parts this one starts from."""
+    """A training run of one `universe` (default: the file's only one).
+
+    `expert` (one, or a list: per world the first that handles its task),
+    `method`, `optimizer`, `batch` samples per world, `demos` expert episodes
+    per world, `epochs`, `steps` (environment steps, RL methods), `episodes`
+    (collected episodes, e.g. grasps), a `validation` fraction with early
+    stopping after `patience` epochs, `worlds` trained (`"train"`,
+    `"holdout"`, `"all"` or a list of world names), `tasks` drawn by
+    task-sequence methods, extra `losses` of the objective, `constraints`
+    added as losses, `freeze` (attention slots, embeddings, module outputs)
+    kept fixed, `after` = train blocks (by name) whose trained parts this one
+    starts from, `seeds` one run each."""
 
     universe: Decl("universe") | None = None
     expert: Role("expert") | list[Role("expert")] | None = None

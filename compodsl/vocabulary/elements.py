@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import AfterValidator, Field, ValidationInfo, field_validator, model_validator
+from pydantic import AfterValidator, Field, ValidationInfo, field_validator
 
 from compodsl.registry import Params, register
 from compodsl.vocabulary.types import Color, DataFile, Decl, IntRange, Positive, Role, Vec2, Vec3
@@ -22,9 +22,9 @@ Placement = Role("value") | Vec3 | None
 
 def _links(v: list[float]) -> list[float]:
     if not 1 <= len(v) <= 12:
-        raise ValueError(f"a planar arm has 1 to 12 links, found {len(v)}")
+        raise ValueError(f"expected 1 to 12 link lengths, found {len(v)}")
     if any(x <= 0 for x in v):
-        raise ValueError("link lengths must be positive")
+        raise ValueError(f"expected positive link lengths, found {v}")
     return v
 
 
@@ -319,11 +319,11 @@ class MeshObject(Params):
 def _ids(v: tuple[int, int] | list[int]) -> tuple[int, int] | list[int]:
     if isinstance(v, list):
         if not v:
-            raise ValueError("expected at least one object id")
+            raise ValueError("expected at least one object id, found an empty list")
         if len(set(v)) != len(v):
-            raise ValueError("object ids must be distinct")
+            raise ValueError(f"expected distinct object ids, found {v}")
         if any(i < 0 for i in v):
-            raise ValueError("object ids must be non-negative")
+            raise ValueError(f"expected non-negative object ids, found {v}")
     return v
 
 
@@ -340,8 +340,8 @@ class ObjectSet(Params):
 
     files: DataFile
     ids: Annotated[IntRange | list[int], AfterValidator(_ids)]
-    per_scene: IntRange = (1, 1)
     replacement: bool = False
+    per_scene: IntRange = (1, 1)
     scale: Positive = 1.0
     place: Placement = None
 
@@ -352,12 +352,17 @@ class ObjectSet(Params):
             raise ValueError(f"expected a template with `{{id}}` such as \"random_urdfs/{{id:03d}}/{{id:03d}}.urdf\", found \"{v}\"")
         return v
 
-    @model_validator(mode="after")
-    def _enough_objects(self) -> ObjectSet:
-        if not self.replacement and self.per_scene[1] > self.count():
-            raise ValueError(f"a scene takes up to {self.per_scene[1]} objects without replacement, "
-                             f"but the pool holds {self.count()}")
-        return self
+    @field_validator("per_scene")
+    @classmethod
+    def _enough_objects(cls, v: tuple[int, int], info: ValidationInfo) -> tuple[int, int]:
+        ids = info.data.get("ids")
+        if ids is None or info.data.get("replacement", False):
+            return v
+        pool = len(ids) if isinstance(ids, list) else ids[1] - ids[0] + 1
+        if v[1] > pool:
+            raise ValueError(f"expected at most {pool} objects per scene (the pool's size, drawn without "
+                             f"replacement), found up to {v[1]}")
+        return v
 
     def count(self) -> int:
         """How many objects the pool holds."""

@@ -9,8 +9,6 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field
-
 from compodsl.registry import Params, register
 from compodsl.vocabulary.types import Decl, Expr, PositiveInt
 
@@ -101,11 +99,3 @@ class Indiscriminate(Params):
     """Indiscriminate grasping: grasp any object regardless of the goal
     (Table 5.2, row 1)."""
 
-
-# ---- evaluation cases ---------------------------------------------------------------
-@register("case", "objects", positional=("split",))
-class ObjectsCase(Params):
-    """Evaluate on the objects of one split of the universe: `train` (seen)
-    or `holdout` (novel) (Tables 5.1, 5.2: seen / unseen objects)."""
-
-    split: Literal["train", "holdout"] = Field(default="train")

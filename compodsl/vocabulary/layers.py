@@ -148,8 +148,9 @@ class Stack(Params):
 # ---- object-centric layers -----------------------------------------------------------
 @register("layer", "attention_slots", positional=("attention",))
 class AttentionSlots(Params):
-    """Read a declared attention's slots: K soft (training) or argmax (test)
-    positions of the attended proposals, concatenated (§4.3.2: ν)."""
+    """Concatenate a declared attention's slot positions ν to the features:
+    K soft (training) or argmax (test) boxes of the attended proposals
+    (§4.3.2, Fig 4.3)."""
 
     attention: Decl("attention")
 

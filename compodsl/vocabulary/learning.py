@@ -185,12 +185,12 @@ class GoalQLearning(Params):
 
 @register("method", "cpv")
 class Cpv(Params):
-    """One-shot imitation with compositional plan vectors (§6.3): behavioural
-    cloning of the policy conditioned on `g(ref) - g(progress)`, plus the train
-    block's constraints as regularisers; `pairs` reference/demo pairs per task."""
+    """One-shot imitation with compositional plan vectors (§6.3): the policy,
+    conditioned on `g(ref) - g(progress)`, is trained on the train block's
+    `losses` (behavioural cloning) and `constraints` (homomorphism, pair);
+    `pairs` reference/demonstration pairs per task."""
 
     pairs: PositiveInt = 1
-    bc_weight: float = Field(default=1.0, gt=0)
 
 
 # ---- optimisers ------------------------------------------------------------------

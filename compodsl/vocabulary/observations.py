@@ -100,6 +100,14 @@ class OutcomeImage(Params):
     camera: Decl("camera")
 
 
+@register("observation", "goal_image", positional=("camera",))
+class GoalImage(Params):
+    """The outcome image of the episode's goal object, drawn from the goal set
+    of earlier grasps (§5.4, Algorithm 2: the goal `g` of instance grasping)."""
+
+    camera: Decl("camera")
+
+
 # ---- cost terms ------------------------------------------------------------------
 @register("cost", "distance", positional=("a", "b"))
 class Distance(Params):

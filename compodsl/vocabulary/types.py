@@ -150,7 +150,7 @@ def _range(v: Any) -> tuple[float, float]:
 
 def _ordered(v: tuple[float, float]) -> tuple[float, float]:
     if v[0] > v[1]:
-        raise ValueError(f"range {v[0]}..{v[1]} is empty: the low end is above the high end")
+        raise ValueError(f"expected a range whose low end is not above its high end, found {v[0]}..{v[1]}")
     return v
 
 
@@ -186,7 +186,7 @@ def _int_range(v: Any) -> tuple[int, int]:
     lo, hi = _range(v)
     lo_i, hi_i = _whole(lo), _whole(hi)
     if lo_i > hi_i:
-        raise ValueError(f"range {lo_i}..{hi_i} is empty: the low end is above the high end")
+        raise ValueError(f"expected a range whose low end is not above its high end, found {lo_i}..{hi_i}")
     if lo_i < 0:
         raise ValueError(f"expected a range of non-negative whole numbers, found {lo_i}..{hi_i}")
     return (lo_i, hi_i)
@@ -202,10 +202,10 @@ def _data_file(v: Any) -> str:
     if not isinstance(v, str):
         raise ValueError(f"expected a data file path such as \"kuka_iiwa/model.urdf\", found {describe(v)}")
     if not v or v.startswith(("/", "\\")) or (len(v) > 1 and v[1] == ":"):
-        raise ValueError(f"data file \"{v}\" must be a relative path inside the data folder")
+        raise ValueError(f"expected a path relative to the data folder, found \"{v}\"")
     parts = v.replace("\\", "/").split("/")
     if any(p in ("", ".", "..") for p in parts):
-        raise ValueError(f"data file \"{v}\" may not contain empty, `.` or `..` path parts")
+        raise ValueError(f"expected a path inside the data folder (no empty, `.` or `..` parts), found \"{v}\"")
     return v
 
 

@@ -4,10 +4,18 @@ of embedding arithmetic (`dot`, `cosine`). Lengths in metres."""
 
 from __future__ import annotations
 
-from pydantic import Field, model_validator
+from typing import Annotated
+
+from pydantic import AfterValidator, Field
 
 from compodsl.registry import Params, register
 from compodsl.vocabulary.types import Decl, Expr, Interval, Positive, Probability, Vec2
+
+
+def _positive_sizes(v: tuple[float, float]) -> tuple[float, float]:
+    if min(v) <= 0:
+        raise ValueError(f"expected positive sizes, found {list(v)}")
+    return v
 
 
 @register("value", "rgba", positional=("r", "g", "b", "a"))
@@ -66,13 +74,7 @@ class Region(Params):
     (width, depth) in metres (a place or goal region, §6.4.2)."""
 
     center: Vec2 = (0.0, 0.0)
-    size: Vec2 = (0.1, 0.1)
-
-    @model_validator(mode="after")
-    def _positive(self) -> Region:
-        if min(self.size) <= 0:
-            raise ValueError(f"a region needs a positive size, found {list(self.size)}")
-        return self
+    size: Annotated[Vec2, AfterValidator(_positive_sizes)] = (0.1, 0.1)
 
 
 @register("value", "corners")
