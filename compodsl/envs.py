@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -64,6 +64,8 @@ class Context:
     scene: Scene
     sim: Sim
     ctrl: Array  # the last (clipped) control, updated in place each step
+    t: int = 0  # control steps since reset
+    start: dict[str, Any] = field(default_factory=dict)  # where placed elements started this episode
 
 
 SourceBuilder = Callable[[Context, Any], Source]
@@ -302,25 +304,31 @@ def _task_distance(c: CostCompiler, call: ir.Call) -> Scalar:
         return lambda: math.dist(sim.element_position(blk)[:2], sim.element_position(goal)[:2])
     if task.kind == "slide":
         name = el["drawer"]
-        sign = -1.0 if task.params.direction == "pull" else 1.0  # type: ignore[attr-defined]
-        want = sign * float(task.params.distance)  # type: ignore[attr-defined]
-        start: dict[str, Array] = {}
+        drawer = c.ctx.scene.element(name)
+        axis = 0 if getattr(drawer.params, "slide", "horizontal") == "horizontal" else 1
+        dist = float(task.params.distance)  # type: ignore[attr-defined]
+        pull = task.params.direction == "pull"  # type: ignore[attr-defined]
 
         def slide() -> float:
+            """Error of the drawer's displacement along its axis against `distance`
+            towards the robot's base (`pull`) or away from it (`push`)."""
             pos = sim.element_position(name)
-            start.setdefault("p", pos.copy())
-            d = c.ctx.scene.element(name)
-            axis = 0 if getattr(d.params, "slide", "horizontal") == "horizontal" else 1
-            return abs(float(pos[axis] - start["p"][axis]) - want)
+            p0 = c.ctx.start.get(name, (0.0, 0.0, 0.0))
+            away = 1.0 if p0[axis] >= 0 else -1.0
+            want = (-dist if pull else dist) * away
+            return abs(float(pos[axis] - p0[axis]) - want)
 
         return slide
     if task.kind == "insert":
-        tip, hole = _robot_tip(c.ctx), el["hole"]
+        peg = c.ctx.scene.element(el["peg"])
+        tip = f"{peg.path}/tip" if peg.kind == "peg" else _robot_tip(c.ctx)
+        hole = el["hole"]
         depth = float(task.params.depth)  # type: ignore[attr-defined]
 
         def insert() -> float:
+            """Peg tip to the point `depth` into the slot (which runs along +y from its opening)."""
             h = sim.element_position(hole)
-            return math.dist(sim.site_position(tip), (h[0], h[1], h[2] - depth))
+            return math.dist(sim.site_position(tip), (h[0], h[1] + depth, h[2]))
 
         return insert
     raise CompoError(Diagnostic("E443", f"`task_distance()` is not defined for task `{task.kind}`", call.span))
@@ -383,7 +391,8 @@ class CompoEnv(gym.Env[dict[str, Array], Array]):
         super().reset(seed=seed)
         state = self.scene.sample(self.np_random)
         self.sim.reset(state)
-        self.t = 0
+        self.ctx.start = state.positions
+        self.t = self.ctx.t = 0
         self.ctx.ctrl[:] = 0
         self._observe()
         return self._obs(), {"positions": state.positions}
@@ -398,6 +407,7 @@ class CompoEnv(gym.Env[dict[str, Array], Array]):
             info["action_fault"] = "the action had NaN or Inf entries; they were replaced by 0"
         self.sim.step(ctrl)
         self.t += 1
+        self.ctx.t = self.t
         fault = self.sim.faulted()
         self._observe()
         obs = self._obs()

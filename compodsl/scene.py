@@ -193,6 +193,8 @@ class SceneElement:
     fingertip: str | None = None  # site name, for robots
     mount: Literal["fingertip"] | None = None  # tools such as a peg ride on the robot's fingertip
     parent: str | None = None  # body the element is welded to (set by `lower` from `mount`); None: the world
+    rests_on: str | None = None  # element this one starts on top of (a closed lid on its box)
+    offset: Vec3 = (0.0, 0.0, 0.0)  # start position relative to `rests_on`
 
     @property
     def free(self) -> bool:
@@ -321,6 +323,10 @@ class Scene:
                     break
                 pos = _draw(rng, p)
             positions[e.name] = pos
+        for e in self.elements:
+            if e.rests_on is not None and e.rests_on in positions:
+                base = positions[e.rests_on]
+                positions[e.name] = (base[0] + e.offset[0], base[1] + e.offset[1], base[2] + e.offset[2])
         return InitialState(positions)
 
     def default_state(self) -> InitialState:
@@ -330,6 +336,9 @@ class Scene:
             if e.placement is not None and e.body is not None:
                 lo, hi = np.array(e.placement.low), np.array(e.placement.high)
                 out[e.name] = _vec3((lo + hi) / 2)
+        for e in self.elements:
+            if e.rests_on is not None and e.rests_on in out:
+                out[e.name] = _vec3(np.add(out[e.rests_on], e.offset))
         return InitialState(out)
 
 
@@ -358,10 +367,20 @@ def lower(spec: ir.Spec, world: World | str, universe: str | None = None) -> Sce
                 dov_elements.append((dv.name, el, spec, dv.span))
             elif k.role == "task":
                 task = _task(val, spec, dv.span, space, w)
-    scene_ref: DeclRef = us.scene  # type: ignore[attr-defined]
+    # A universe may fix the robot or the task instead of varying it in a DoV.
+    fixed_robot = getattr(us, "robot", None)
+    if isinstance(fixed_robot, DeclRef) and isinstance(d := spec.lookup(fixed_robot.target), ir.Element):
+        dov_elements.append((d.name, d, owner_of(spec, fixed_robot.target), d.span))
+    fixed_task = _setting_call(u, "task")
+    if task is None and fixed_task is not None:
+        task = _task(fixed_task, spec, fixed_task.span, space, w)
+    scene_ref: DeclRef | None = us.scene  # type: ignore[attr-defined]
     task_scene = getattr(task.params, "scene", None) if task is not None else None
     if isinstance(task_scene, DeclRef):
         scene_ref = task_scene
+    if scene_ref is None:
+        raise CompoError(Diagnostic("E400", f"world `{w.name}` has no scene", u.span,
+                                    "give the universe `scene = ...`, or give its task `scene = ...`"))
     scene_decl = spec.lookup(scene_ref.target)
     if not isinstance(scene_decl, ir.Scene):
         raise CompoError(Diagnostic("E401", f"`{scene_ref.target}` is not a scene", scene_ref.span))
@@ -383,6 +402,7 @@ def lower(spec: ir.Spec, world: World | str, universe: str | None = None) -> Sce
     for name, d, owner, span in decls:
         p = params(d.value, owner)
         elements.append(lower_element(d.value.fn, d.role, name, f"{prefix}/{name}", p, span))
+    elements = [_size_lid(e, elements) for e in elements]
     elements = [_mount(e, elements) for e in elements]
     for el in elements:
         span = el.span
@@ -397,6 +417,34 @@ def lower(spec: ir.Spec, world: World | str, universe: str | None = None) -> Sce
         costs=tuple(_costs(spec, us.cost)),  # type: ignore[attr-defined]
         spans=spans,
     )
+
+
+def _size_lid(el: SceneElement, elements: list[SceneElement]) -> SceneElement:
+    """A lid takes its plate from its box: outer size plus overhang, on top when closed."""
+    if el.kind != "lid" or el.body is None:
+        return el
+    box = next((e for e in elements if e.name == el.rests_on), None)
+    if box is None or box.kind != "box":
+        raise CompoError(Diagnostic("E407", f"lid `{el.name}` names `{el.rests_on}`, which is not a box of this world",
+                                    el.span, "name a `box(...)` element of the same scene"))
+    p, bp = el.params, box.params
+    t = float(p.thickness) / 2  # type: ignore[attr-defined]
+    ov = float(p.overhang)  # type: ignore[attr-defined]
+    wall = float(bp.wall)  # type: ignore[attr-defined]
+    bx, by, bz = (float(v) for v in bp.size)  # type: ignore[attr-defined]
+    half = (bx / 2 + wall + ov, by / 2 + wall + ov, t)
+    geom = Geom(f"{el.path}/geom", "box", half, rgba=tuple(p.color))  # type: ignore[attr-defined]
+    body = Body(el.body.name, joint=el.body.joint, geoms=(geom,), inertial=box_inertial(float(p.mass), half))  # type: ignore[attr-defined]
+    if p.closed:  # type: ignore[attr-defined]
+        return dataclasses.replace(el, body=body, offset=(0.0, 0.0, bz + wall + t))
+    return dataclasses.replace(el, body=body, rests_on=None, placement=Placement((0.3, 0.0, t), (0.3, 0.0, t)))
+
+
+def _setting_call(u: ir.Universe, name: str) -> ir.Call | None:
+    for st in u.settings:
+        if st.name == name and isinstance(st.value, ir.Call):
+            return st.value
+    return None
 
 
 def _mount(el: SceneElement, elements: list[SceneElement]) -> SceneElement:
@@ -627,6 +675,143 @@ def _camera(path: str, p: Any) -> dict[str, Any]:
 @lowering("light")
 def _light(path: str, p: Any) -> dict[str, Any]:
     return {"light": Light(path, _vec3(p.position), _vec3(p.direction), float(p.diffuse))}
+
+
+@lowering("cube")
+def _cube(path: str, p: Any) -> dict[str, Any]:
+    """A small free cube resting on the floor."""
+    half = _half(float(p.size))
+    geom = Geom(f"{path}/geom", "box", half, rgba=tuple(p.color), friction=float(p.friction))
+    body = Body(path, geoms=(geom,), joint=Joint(f"{path}/free", "free"), inertial=box_inertial(float(p.mass), half))
+    return {"body": body, "placement": placement_of(p.place, half[2])}
+
+
+@lowering("ball")
+def _ball(path: str, p: Any) -> dict[str, Any]:
+    r = float(p.radius)
+    geom = Geom(f"{path}/geom", "sphere", (r,), rgba=tuple(p.color))
+    k = 0.4 * float(p.mass) * r * r
+    body = Body(path, geoms=(geom,), joint=Joint(f"{path}/free", "free"), inertial=Inertial(float(p.mass), (k, k, k)))
+    return {"body": body, "placement": placement_of(p.place, r)}
+
+
+@lowering("drawer")
+def _drawer(path: str, p: Any) -> dict[str, Any]:
+    """A box on a slide joint (x for `horizontal`, y for `vertical`) that can
+    move `travel` metres either way, with a T-shaped handle on the face towards
+    the robot's base (the -x or -y face) that the fingertip can hook."""
+    hx, hy, hz = (float(v) / 2 for v in p.size)
+    horizontal = p.slide == "horizontal"
+    axis: Vec3 = (1.0, 0.0, 0.0) if horizontal else (0.0, 1.0, 0.0)
+    color, fr = tuple(p.color), float(p.friction)
+    geoms = [Geom(f"{path}/geom", "box", (hx, hy, hz), (0.0, 0.0, hz), rgba=color, friction=fr)]
+    h = float(p.handle)
+    if h > 0:
+        t = 0.01  # handle bar half thickness
+        if horizontal:
+            geoms.append(Geom(f"{path}/handle", "box", (h / 2, t, t), (-hx - h / 2, 0.0, hz), rgba=color, friction=fr))
+            geoms.append(Geom(f"{path}/grip", "box", (t, hy * 0.6, t), (-hx - h - t, 0.0, hz), rgba=color, friction=fr))
+        else:
+            geoms.append(Geom(f"{path}/handle", "box", (t, h / 2, t), (0.0, -hy - h / 2, hz), rgba=color, friction=fr))
+            geoms.append(Geom(f"{path}/grip", "box", (hx * 0.6, t, t), (0.0, -hy - h - t, hz), rgba=color, friction=fr))
+    travel = float(p.travel)
+    body = Body(path, joint=Joint(f"{path}/slide", "slide", axis, (-travel, travel), float(p.damping)),
+                geoms=tuple(geoms), inertial=box_inertial(1.0, (hx, hy, hz), (0.0, 0.0, hz)))
+    return {"body": body, "placement": placement_of(p.place)}
+
+
+@lowering("peg")
+def _peg(path: str, p: Any) -> dict[str, Any]:
+    """A cylinder continuing the robot's last link from its fingertip (mounted
+    by `lower`), with a `tip` site at its far end."""
+    length, r = float(p.length), float(p.radius)
+    geom = Geom(f"{path}/geom", "cylinder", (r, length / 2), (length / 2, 0.0, 0.0), Z_TO_X, tuple(p.color), "robot")
+    mass = DENSITY * math.pi * r * r * length
+    body = Body(path, geoms=(geom,), sites=(Site(f"{path}/tip", (length, 0.0, 0.0)),),
+                inertial=rod_inertial(mass, r, length, (length / 2, 0.0, 0.0)))
+    return {"body": body, "mount": "fingertip"}
+
+
+@lowering("hole")
+def _hole(path: str, p: Any) -> dict[str, Any]:
+    """A slot in the arm's plane: two side walls and a back wall, `width` apart
+    and `depth` deep along +y, opening towards -y (towards the robot's base),
+    with a flat marker square of `marker_color` at the opening. The element's
+    position is the middle of the opening."""
+    w, d, t, hz = float(p.width) / 2, float(p.depth), 0.01, 0.05
+    wall = (0.2, 0.2, 0.2, 1.0)
+    m = float(p.marker_size) / 2
+    geoms = (
+        Geom(f"{path}/left", "box", (t, d / 2, hz), (-w - t, d / 2, hz), rgba=wall),
+        Geom(f"{path}/right", "box", (t, d / 2, hz), (w + t, d / 2, hz), rgba=wall),
+        Geom(f"{path}/back", "box", (w + 2 * t, t, hz), (0.0, d + t, hz), rgba=wall),
+        Geom(f"{path}/marker", "box", (m, m, 0.002), (0.0, 0.0, 0.002), rgba=tuple(p.marker_color), collision="none"),
+    )
+    return {"body": Body(path, geoms=geoms), "placement": placement_of(p.place)}
+
+
+def _open_box(path: str, inner: Vec3, wall: float, color: Rgba, collision: Collision) -> tuple[Geom, ...]:
+    """A floor plate and four walls around an inner (x, y, z) volume whose bottom is z = wall."""
+    x, y, z = (v / 2 for v in inner)
+    t = wall / 2
+    return (
+        Geom(f"{path}/bottom", "box", (x + wall, y + wall, t), (0.0, 0.0, t), rgba=color, collision=collision),
+        Geom(f"{path}/wall_x0", "box", (t, y + wall, z), (-x - t, 0.0, wall + z), rgba=color, collision=collision),
+        Geom(f"{path}/wall_x1", "box", (t, y + wall, z), (x + t, 0.0, wall + z), rgba=color, collision=collision),
+        Geom(f"{path}/wall_y0", "box", (x, t, z), (0.0, -y - t, wall + z), rgba=color, collision=collision),
+        Geom(f"{path}/wall_y1", "box", (x, t, z), (0.0, y + t, wall + z), rgba=color, collision=collision),
+    )
+
+
+@lowering("box")
+def _box(path: str, p: Any) -> dict[str, Any]:
+    """An open-topped free box (§6.4.2) standing on the floor."""
+    inner = _vec3(p.size)
+    wall = float(p.wall)
+    outer = (inner[0] / 2 + wall, inner[1] / 2 + wall, (inner[2] + wall) / 2)
+    body = Body(path, geoms=_open_box(path, inner, wall, tuple(p.color), "object"),
+                joint=Joint(f"{path}/free", "free"), inertial=box_inertial(float(p.mass), outer, (0.0, 0.0, outer[2])))
+    return {"body": body, "placement": placement_of(p.place)}
+
+
+@lowering("tray")
+def _tray(path: str, p: Any) -> dict[str, Any]:
+    """A static open bin (§5.5). A tray from a data `file` is not lowered here."""
+    if p.file is not None:
+        return {}
+    body = Body(path, geoms=_open_box(path, _vec3(p.size), float(p.wall), tuple(p.color), "object"))
+    return {"body": body, "placement": placement_of(p.place)}
+
+
+@lowering("dustpan")
+def _dustpan(path: str, p: Any) -> dict[str, Any]:
+    """A static plate with walls on three sides, open towards -y (§4.5.5)."""
+    x, y, hz, t = float(p.width) / 2, float(p.depth) / 2, float(p.wall_height) / 2, 0.005
+    c = tuple(p.color)
+    geoms = (
+        Geom(f"{path}/plate", "box", (x, y, t), (0.0, 0.0, t), rgba=c),
+        Geom(f"{path}/wall_x0", "box", (t, y, hz), (-x + t, 0.0, hz), rgba=c),
+        Geom(f"{path}/wall_x1", "box", (t, y, hz), (x - t, 0.0, hz), rgba=c),
+        Geom(f"{path}/wall_y1", "box", (x, t, hz), (0.0, y - t, hz), rgba=c),
+    )
+    return {"body": Body(path, geoms=geoms), "placement": placement_of(p.place)}
+
+
+@lowering("table")
+def _table(path: str, p: Any) -> dict[str, Any]:
+    """A static table top at `height` on four legs."""
+    x, y, h, t = float(p.size[0]) / 2, float(p.size[1]) / 2, float(p.height), 0.02
+    c = tuple(p.color)
+    legs = tuple(Geom(f"{path}/leg{i}", "box", (t, t, (h - 2 * t) / 2), (sx * (x - t), sy * (y - t), (h - 2 * t) / 2),
+                      rgba=c) for i, (sx, sy) in enumerate(((-1, -1), (-1, 1), (1, -1), (1, 1))))
+    top = Geom(f"{path}/top", "box", (x, y, t), (0.0, 0.0, h - t), rgba=c)
+    return {"body": Body(path, geoms=(top, *legs)), "placement": placement_of(p.place)}
+
+
+@lowering("lid")
+def _lid(path: str, p: Any) -> dict[str, Any]:
+    """A free plate; `lower` sizes it from its box and, when `closed`, sets it on the box."""
+    return {"body": Body(path, joint=Joint(f"{path}/free", "free")), "rests_on": str(p.box).rpartition(".")[2]}
 
 
 # ---- small geometry helpers --------------------------------------------------------
