@@ -102,6 +102,167 @@ def check(
     raise typer.Exit(1 if any(d.severity == "error" for d in diagnostics) else 0)
 
 
+# ---- compiler commands (worlds, compile, graph) -------------------------------------
+def _compile_or_exit(spec: Path, lib: list[Path] | None, universe: str | None) -> object:
+    """Load and compile a spec, or print its diagnostics and exit 1."""
+    from compodsl.errors import CompoError
+    from compodsl.passes import run as run_passes
+    from compodsl.resolve import Loader, env_lib_paths
+
+    if not spec.exists():
+        raise _usage(f"no such file: {spec}")
+    sources = SourceMap()
+    loader = Loader(lib_paths=list(lib or []) + env_lib_paths(), sources=sources)
+    ir_spec = loader.load(spec)
+    diagnostics = list(loader.diagnostics)
+    if not diagnostics and ir_spec is not None:
+        try:
+            return run_passes(ir_spec, universe=universe)
+        except CompoError as e:
+            diagnostics = e.diagnostics
+    for d in diagnostics:
+        typer.echo(d.render(sources), err=True)
+    raise typer.Exit(1)
+
+
+UniverseOption = Annotated[Optional[str], typer.Option("--universe", help="Which universe (default: the trained one).")]
+
+
+@app.command()
+def worlds(
+    spec: Annotated[Path, typer.Argument(help="Spec file.")],
+    format: Annotated[OutputFormat, typer.Option("--format", help="Text table or JSON list.")] = OutputFormat.text,
+    universe: UniverseOption = None,
+    lib: LibOption = None,
+) -> None:
+    """List the worlds of a universe with their split (train / holdout)."""
+    from compodsl.passes.state import Compilation
+
+    c = _compile_or_exit(spec, lib, universe)
+    assert isinstance(c, Compilation)
+    table, plan = c.need_worlds(), c.need_splits()
+    if format is OutputFormat.json:
+        out = sys.stdout
+        out.write("[")
+        for i, w in enumerate(table.space):
+            item = {"name": w.name, "values": w.as_dict(), "split": plan.split(w)}
+            out.write(("," if i else "") + "\n  " + json.dumps(item))
+        out.write("\n]\n" if len(table.space) else "]\n")
+        return
+    for w in table.space:
+        typer.echo(f"{w.name}\t{plan.split(w)}")
+
+
+@app.command(name="compile")
+def compile_(
+    spec: Annotated[Path, typer.Argument(help="Spec file.")],
+    dump_after: Annotated[Optional[str], typer.Option("--dump-after", help="Print the state after this pass.")] = None,
+    universe: UniverseOption = None,
+    lib: LibOption = None,
+) -> None:
+    """Run the compiler passes; print a summary or the state after one pass."""
+    from compodsl.errors import CompoError
+    from compodsl.passes import NAMES, dump_of
+    from compodsl.passes.state import Compilation
+
+    if dump_after is not None and dump_after not in NAMES:
+        try:
+            dump_of(dump_after)
+        except CompoError as e:
+            raise _usage(e.first.message + (f"; {e.first.hint}" if e.first.hint else "")) from None
+    c = _compile_or_exit(spec, lib, universe)
+    assert isinstance(c, Compilation)
+    for w in c.warnings:
+        typer.echo(w.render(), err=True)
+    if dump_after is not None:
+        typer.echo(dump_of(dump_after)(c))
+        return
+    for name in NAMES:
+        typer.echo(f"== after {name}")
+        typer.echo(dump_of(name)(c))
+
+
+@app.command()
+def graph(
+    spec: Annotated[Path, typer.Argument(help="Spec file.")],
+    output: Annotated[Path, typer.Option("-o", "--output", help="FILE.dot, FILE.png or FILE.svg")],
+    universe: UniverseOption = None,
+    lib: LibOption = None,
+) -> None:
+    """Draw the module DAG (shared modules visibly shared) and the world grid."""
+    from compodsl.passes.figure import write_graph
+    from compodsl.passes.state import Compilation
+
+    if output.suffix.lower() not in (".dot", ".png", ".svg", ".pdf"):
+        raise _usage(f"cannot write `{output.suffix or output.name}`: give -o FILE.dot, FILE.png or FILE.svg")
+    c = _compile_or_exit(spec, lib, universe)
+    assert isinstance(c, Compilation)
+    write_graph(c, output)
+    typer.echo(f"wrote {output}", err=True)
+
+
+@app.command()
+def fmt(
+    files: Annotated[list[Path], typer.Argument(help="Spec files or folders of them.")],
+    check: Annotated[bool, typer.Option("--check", help="Write nothing; list files that would change, exit 1 if any.")] = False,
+    write: Annotated[bool, typer.Option("--write", "-w", help="Rewrite the files in place.")] = False,
+) -> None:
+    """Print spec files in canonical form (gofmt semantics); comments are kept."""
+    from compodsl.errors import CompoError
+    from compodsl.formatter import format_text
+    from compodsl.parser import parse_source
+
+    if check and write:
+        raise _usage("--check and --write exclude each other")
+    paths = spec_files(files)
+    missing = [p for p in paths if not p.exists()]
+    if missing:
+        raise _usage(f"no such file: {missing[0]}")
+    if not paths:
+        raise _usage("no .compo files found")
+    failed = changed = False
+    sources = SourceMap()
+    for path in paths:
+        try:
+            text = path.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as e:
+            typer.echo(Diagnostic("E103", f"cannot read {path}: {getattr(e, 'strerror', None) or e}").render(), err=True)
+            failed = True
+            continue
+        sources.add(str(path), text)
+        try:
+            out = format_text(text, str(path))
+            parse_source(out, str(path))  # never write text that does not parse back
+        except CompoError as e:
+            for d in e.diagnostics:
+                typer.echo(d.render(sources), err=True)
+            failed = True
+            continue
+        if out == text:
+            if not check and not write:
+                typer.echo(out, nl=False)
+            continue
+        changed = True
+        if check:
+            typer.echo(str(path))
+        elif write:
+            tmp = path.with_name(path.name + ".fmt-tmp")
+            tmp.write_text(out, encoding="utf-8")
+            tmp.replace(path)
+            typer.echo(f"formatted {path}", err=True)
+        else:
+            typer.echo(out, nl=False)
+    raise typer.Exit(1 if failed or (check and changed) else 0)
+
+
+@app.command()
+def schema() -> None:
+    """Print the JSON Schema of the spec IR (what JSON specs must match)."""
+    from compodsl.jsonio import json_schema
+
+    typer.echo(json.dumps(json_schema(), indent=2))
+
+
 def run() -> None:
     """Console entry point: no traceback ever reaches the user."""
     try:

@@ -335,6 +335,12 @@ class FileResolver:
     def pipeline(self, p: ast.Pipeline) -> ir.Pipeline:
         layers = []
         for layer in p.layers:
+            missing_arrow = next((a for a in layer.args if self._is_layer_word(a)), None)
+            if missing_arrow is not None:
+                word = missing_arrow.dotted  # type: ignore[attr-defined]
+                self.sink.error("E017", f"missing `->` before layer `{word}`", missing_arrow.span,
+                                f"write `{layer.name} ... -> {word}`: layers of a pipeline are joined by `->`")
+                continue
             args = tuple(self.expr(a) for a in layer.args)
             kwargs = tuple(ir.KwArg.make(kind="kwarg", name=k.name, value=self.expr(k.value), span=k.span)
                            for k in layer.kwargs)
@@ -348,6 +354,14 @@ class FileResolver:
                 self.validate(kind, node.args, node.kwargs, layer, f"layer `{layer.name}`")
             layers.append(node)
         return ir.Pipeline.make(kind="pipeline", layers=tuple(layers), span=p.span)
+
+    def _is_layer_word(self, arg: ast.Node) -> bool:
+        """A bare layer name among a layer's arguments (`dense 80 relu`)."""
+        if not isinstance(arg, ast.Name) or len(arg.parts) != 1:
+            return False
+        word = arg.parts[0]
+        kind = registry.get(word)
+        return kind is not None and kind.role == "layer" and word not in self.in_scope()
 
     # ---- names and expressions ---------------------------------------------
     class _Scope:
@@ -795,7 +809,7 @@ class Loader:
             return None
         self.sources.add(display, text)
         try:
-            src = parse_source(text, display)
+            src = json_source_file(text, display) if path.suffix == ".json" else parse_source(text, display)
         except CompoError as e:
             self.diagnostics.extend(_chained(e.diagnostics, chain))
             self.failed.add(path)
@@ -855,6 +869,13 @@ class Loader:
         self.diagnostics.append(Diagnostic("E103", f"cannot find \"{d.path}\" (looked in {searched})", d.span,
                                            "check the path, or add a library folder with --lib / COMPODSL_PATH"))
         return None
+
+
+def json_source_file(text: str, file: str) -> ast.SourceFile:
+    """A JSON spec (`compodsl.jsonio`) as the AST its DSL text parses to."""
+    from compodsl.jsonio import json_source_file as from_json
+
+    return from_json(text, file)
 
 
 def _mentions_alias(d: Diagnostic, aliases: set[str]) -> bool:
