@@ -156,6 +156,7 @@ class CompositionSetting:
     parts: tuple[TaskFamily, ...]
     horizon: int
     episodes: int
+    combine: Literal["sum", "mean"] = "sum"
 
 
 EvalSetting = SequenceSetting | CompositionSetting
@@ -239,7 +240,7 @@ class _Builder:
         parts = [self.family_ref(t, self.spec) for t in p.parts]
         if any(f is None for f in parts):
             return None
-        return CompositionSetting(case.name, tuple(f for f in parts if f is not None), p.horizon, p.episodes)
+        return CompositionSetting(case.name, tuple(f for f in parts if f is not None), p.horizon, p.episodes, p.combine)
 
     def family_ref(self, ref: DeclRef, spec: ir.Spec) -> TaskFamily | None:
         d = spec.lookup(ref.target)

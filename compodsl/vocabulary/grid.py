@@ -10,7 +10,7 @@ object or rule is a spec edit, never a code change.
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Literal
 
 from pydantic import AfterValidator, Field, model_validator
 
@@ -45,6 +45,15 @@ class GridWorld(Params):
     rules: list[Decl("rule")] = []
     hunger: Probability = 1.0
     reachable: bool = True
+
+    @property
+    def height(self) -> int:
+        """Image rows: the grid and its status row."""
+        return (self.rows + 1) * self.cell
+
+    @property
+    def width(self) -> int:
+        return self.cols * self.cell
 
 
 @register("element", "grid_object")
@@ -135,8 +144,11 @@ def _two_or_more(v: list[object]) -> list[object]:
 @register("case", "compose", positional=("parts",))
 class ComposeCase(Params):
     """Evaluation setting "a + b": one reference per family in `parts`, each in
-    its own world; the policy is conditioned on their sum and must do all."""
+    its own world; the policy must do all of them. `combine = "sum"` conditions
+    it on the sum of the references' plan vectors; `"mean"` averages their
+    frames instead, for models without a plan vector (Table 6.1's Naive)."""
 
     parts: Annotated[list[Decl("tasks")], AfterValidator(_two_or_more)]
     horizon: PositiveInt
     episodes: PositiveInt = 100
+    combine: Literal["sum", "mean"] = "sum"
