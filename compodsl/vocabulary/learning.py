@@ -171,13 +171,18 @@ class MetricLearning(Params):
 @register("method", "goal_q_learning")
 class GoalQLearning(Params):
     """Goal-conditioned Q-learning for instance grasping (§5.4, Algorithm 2).
-    `labels` choose the relabelling: `posthoc` (PL), `embedding` similarity
-    (ES, rewarded by `reward`, e.g. a `let` of `dot(phi_o(...), phi_o(...))`), `auxiliary` goals (Aux),
-    `oracle` (true object identity). `goal` is what conditions Q: the raw
-    goal image or its embedding `phi_o(g)`. `goals` = the goal set's size."""
 
+    Q(s, a, g) is the `critic` architecture on the policy module's inputs and
+    the action; actions maximise it by cross-entropy search started at the
+    policy module's output, which is trained towards the maximiser. `labels`
+    choose the relabelling: `posthoc` (PL), `embedding` similarity (ES,
+    rewarded by `reward`, e.g. a `let` of `dot(phi_o(...), phi_o(...))`),
+    `auxiliary` goals (Aux), `oracle` (true object identity). `goals` is the
+    goal set's size (10 in Algorithm 2), `gamma` the discount. What the goal
+    conditions on (its image or `phi_o(g)`) is the module graph's choice."""
+
+    critic: Decl("arch")
     labels: list[Literal["posthoc", "embedding", "auxiliary", "oracle"]] = ["posthoc", "embedding"]
-    goal: Literal["image", "embedding"] = "image"
     reward: Expr | None = None
     goals: PositiveInt = 10
     gamma: float = Field(default=0.9, gt=0, le=1)

@@ -102,6 +102,13 @@ class Cosine(Params):
     b: Expr
 
 
+@register("value", "norm", positional=("of",))
+class Norm(Params):
+    """The L2 norm of an embedding, a scalar."""
+
+    of: Expr
+
+
 @register("value", "argmax", positional=("of",))
 class Argmax(Params):
     """The (row, column) of a heatmap's maximum, in image coordinates (§5.5.1)."""
