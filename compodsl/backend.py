@@ -133,6 +133,8 @@ def check_scene(scene: Scene, backend: Backend) -> list[Diagnostic]:
     caps = backend.capabilities
     out: list[Diagnostic] = []
     for e in scene.elements:
+        if e.unsupported is not None and caps.supports(e.kind):
+            out.append(Diagnostic("E420", f"`{e.name}` ({e.kind}) cannot be built: {e.unsupported}", e.span))
         if not caps.supports(e.kind):
             out.append(Diagnostic(
                 "E420", f"backend `{backend.name}` does not support `{e.kind}` (element `{e.name}`): "

@@ -125,7 +125,7 @@ def _compile_or_exit(spec: Path, lib: list[Path] | None, universe: str | None) -
     raise typer.Exit(1)
 
 
-UniverseOption = Annotated[Optional[str], typer.Option("--universe", help="Which universe (default: the trained one).")]
+UniverseOption = Annotated[str | None, typer.Option("--universe", help="Which universe (default: the trained one).")]
 
 
 @app.command()
@@ -156,7 +156,7 @@ def worlds(
 @app.command(name="compile")
 def compile_(
     spec: Annotated[Path, typer.Argument(help="Spec file.")],
-    dump_after: Annotated[Optional[str], typer.Option("--dump-after", help="Print the state after this pass.")] = None,
+    dump_after: Annotated[str | None, typer.Option("--dump-after", help="Print the state after this pass.")] = None,
     universe: UniverseOption = None,
     lib: LibOption = None,
 ) -> None:
@@ -261,6 +261,86 @@ def schema() -> None:
     from compodsl.jsonio import json_schema
 
     typer.echo(json.dumps(json_schema(), indent=2))
+
+
+# ---- backend commands (export, render) ------------------------------------------------
+def _scene_spec_or_exit(spec: Path, lib: list[Path] | None) -> tuple[object, SourceMap]:
+    """Load a spec (imports followed) for scene lowering, or print its diagnostics and exit 1."""
+    from compodsl.resolve import Loader, env_lib_paths
+
+    if not spec.exists():
+        raise _usage(f"no such file: {spec}")
+    sources = SourceMap()
+    loader = Loader(lib_paths=list(lib or []) + env_lib_paths(), sources=sources)
+    ir_spec = loader.load(spec)
+    if loader.diagnostics or ir_spec is None:
+        for d in loader.diagnostics:
+            typer.echo(d.render(sources), err=True)
+        raise typer.Exit(1)
+    return ir_spec, sources
+
+
+BackendOption = Annotated[str, typer.Option("--backend", help="Simulator backend plugin (mujoco, pybullet).")]
+
+
+@app.command()
+def export(
+    spec: Annotated[Path, typer.Argument(help="Spec file.")],
+    out: Annotated[Path, typer.Option("-o", "--out", help="Folder to write the engine files into.")],
+    backend: BackendOption = "mujoco",
+    world: Annotated[list[str] | None, typer.Option("--world", help="World to export (repeatable; default: all).")] = None,
+    universe: UniverseOption = None,
+    lib: LibOption = None,
+) -> None:
+    """Write each world's scene as engine files: MJCF for mujoco, URDF for pybullet."""
+    from compodsl.backend import check_scene, get_backend
+    from compodsl.errors import CompoError
+    from compodsl.scene import find_universe, lower
+    from compodsl.worlds import WorldSpace
+
+    ir_spec, sources = _scene_spec_or_exit(spec, lib)
+    try:
+        b = get_backend(backend)
+        space = WorldSpace(ir_spec, find_universe(ir_spec, universe))  # type: ignore[arg-type]
+        names = world or [w.name for w in space]
+        for name in names:
+            scene = lower(ir_spec, space.world(name), space.universe.name)  # type: ignore[arg-type]
+            diags = check_scene(scene, b)
+            if diags:
+                raise CompoError(diags)
+            for f in b.export(scene, out):
+                typer.echo(str(f))
+    except CompoError as e:
+        for d in e.diagnostics:
+            typer.echo(d.render(sources), err=True)
+        raise typer.Exit(1) from None
+
+
+@app.command()
+def render(
+    spec: Annotated[Path, typer.Argument(help="Spec file.")],
+    out: Annotated[Path, typer.Option("-o", "--out", help="PNG file to write.")],
+    world: Annotated[list[str] | None, typer.Option("--world", help="World to render (repeatable: a grid; default: all).")] = None,
+    backend: BackendOption = "mujoco",
+    seed: Annotated[int, typer.Option("--seed", help="Placement seed (world i of a grid uses seed + i).")] = 0,
+    columns: Annotated[int, typer.Option("--columns", help="Grid columns.")] = 4,
+    universe: UniverseOption = None,
+    lib: LibOption = None,
+) -> None:
+    """Render worlds at their reset state through the first declared camera (a grid for several)."""
+    from compodsl.envs import render_worlds
+    from compodsl.errors import CompoError
+
+    if out.suffix.lower() != ".png":
+        raise _usage(f"the output must be a .png file, found {out}")
+    ir_spec, sources = _scene_spec_or_exit(spec, lib)
+    try:
+        render_worlds(ir_spec, world, backend, out, seed=seed, columns=columns, universe=universe)  # type: ignore[arg-type]
+    except CompoError as e:
+        for d in e.diagnostics:
+            typer.echo(d.render(sources), err=True)
+        raise typer.Exit(1) from None
+    typer.echo(str(out))
 
 
 def run() -> None:

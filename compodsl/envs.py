@@ -611,3 +611,41 @@ def make_multi_env(spec: ir.Spec | str | Path, worlds: Sequence[World | str], ba
 
         spec = compodsl.load(spec)
     return MultiWorldEnv([make_env(spec, w, backend, **kw) for w in worlds])
+
+
+def render_worlds(spec: ir.Spec, worlds: Sequence[str] | None, backend: str | None, out: Path, *, seed: int = 0,
+                  columns: int = 4, universe: str | None = None) -> Array:
+    """Render worlds at their reset state (world i with seed + i) through the
+    figure camera, tiled in a labelled grid when there are several; write a PNG."""
+    from PIL import Image, ImageDraw
+
+    from compodsl.scene import find_universe
+    from compodsl.worlds import WorldSpace
+
+    space = WorldSpace(spec, find_universe(spec, universe))
+    names = list(worlds) if worlds else [w.name for w in space]
+    tiles = []
+    for i, name in enumerate(names):
+        env = make_env(spec, space.world(name), backend, universe=space.universe.name)
+        try:
+            env.reset(seed=seed + i)
+            tiles.append((name, space.split(space.world(name)), env.render()))
+        finally:
+            env.close()
+    if len(tiles) == 1:
+        grid = tiles[0][2]
+    else:
+        h, w = tiles[0][2].shape[:2]
+        label = 18
+        cols = min(columns, len(tiles))
+        rows = -(-len(tiles) // cols)
+        canvas = Image.new("RGB", (cols * (w + 4), rows * (h + label + 4)), "white")
+        draw = ImageDraw.Draw(canvas)
+        for k, (name, split, img) in enumerate(tiles):
+            x, y = (k % cols) * (w + 4), (k // cols) * (h + label + 4)
+            canvas.paste(Image.fromarray(img).resize((w, h)), (x, y + label))
+            draw.text((x + 4, y + 3), f"{name}" + ("  (held out)" if split == "holdout" else ""), fill="black")
+        grid = np.asarray(canvas)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(grid).save(out)
+    return grid

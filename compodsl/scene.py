@@ -195,6 +195,7 @@ class SceneElement:
     parent: str | None = None  # body the element is welded to (set by `lower` from `mount`); None: the world
     rests_on: str | None = None  # element this one starts on top of (a closed lid on its box)
     offset: Vec3 = (0.0, 0.0, 0.0)  # start position relative to `rests_on`
+    unsupported: str | None = None  # why these parameters of a known kind cannot be lowered
 
     @property
     def free(self) -> bool:
@@ -668,6 +669,8 @@ def _camera(path: str, p: Any) -> dict[str, Any]:
     up = _vec3(getattr(p, "up", (0.0, 1.0, 0.0)))
     if np.linalg.norm(np.cross(f, up)) < 1e-6:  # up along the view: pick +y, or +z when looking along y
         up = (0.0, 0.0, 1.0) if abs(f[1]) > 0.99 else (0.0, 1.0, 0.0)
+    if getattr(p, "mount", "fixed") != "fixed":
+        return {"unsupported": "a `wrist` camera is not lowered yet; use `mount = \"fixed\"`"}
     return {"camera": Camera(path, int(p.width), int(p.height), pos, at, up, float(p.fovy),
                              float(getattr(p, "near", 0.01)), float(getattr(p, "far", 10.0)))}
 
@@ -778,7 +781,7 @@ def _box(path: str, p: Any) -> dict[str, Any]:
 def _tray(path: str, p: Any) -> dict[str, Any]:
     """A static open bin (§5.5). A tray from a data `file` is not lowered here."""
     if p.file is not None:
-        return {}
+        return {"unsupported": "a tray from a data `file` is not lowered to scene primitives yet; give `size`"}
     body = Body(path, geoms=_open_box(path, _vec3(p.size), float(p.wall), tuple(p.color), "object"))
     return {"body": body, "placement": placement_of(p.place)}
 

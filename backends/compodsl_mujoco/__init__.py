@@ -37,9 +37,12 @@ MIN_OFFSCREEN = (640, 480)
 ELEMENTS: dict[str, str | None] = {
     "planar_arm": None, "floor": None, "block": None, "cube": None, "ball": None, "target": None,
     "drawer": None, "peg": None, "hole": None, "box": None, "lid": None, "table": None, "tray": None,
-    "camera": None, "light": None,
+    "dustpan": None, "camera": None, "light": None,
+    **{k: "a crafting-world element, simulated by the `grid` backend" for k in ("grid_world", "grid_object", "grid_agent")},
     "kuka_iiwa": "the KUKA model ships as pybullet_data SDF/URDF with Bullet-specific tags, which MuJoCo cannot load",
-    "mesh_object": "pybullet_data mesh objects are loaded from URDF files only PyBullet reads",
+    "mesh_object": "mesh assets from pybullet_data are not lowered to scene primitives yet",
+    "urdf_object": "objects defined as pybullet_data URDF files are not translated to MJCF",
+    "object_set": "sets of pybullet_data URDF objects are not translated to MJCF",
 }
 
 

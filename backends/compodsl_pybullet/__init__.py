@@ -44,9 +44,12 @@ COLLISION_BITS = {"none": (0, 0), "ground": (1, 4), "robot": (2, 4), "object": (
 ELEMENTS: dict[str, str | None] = {
     "planar_arm": None, "floor": None, "block": None, "cube": None, "ball": None, "target": None,
     "drawer": None, "peg": None, "hole": None, "box": None, "lid": None, "table": None, "tray": None,
-    "camera": None, "light": None,
+    "dustpan": None, "camera": None, "light": None,
+    **{k: "a crafting-world element, simulated by the `grid` backend" for k in ("grid_world", "grid_object", "grid_agent")},
     "kuka_iiwa": "the KUKA gripper robot and its controllers are not lowered to scene primitives yet",
     "mesh_object": "mesh assets are not lowered to scene primitives yet",
+    "urdf_object": "pybullet_data URDF objects are not loaded by this backend yet",
+    "object_set": "sets of pybullet_data URDF objects are not loaded by this backend yet",
 }
 
 

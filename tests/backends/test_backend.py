@@ -1,0 +1,204 @@
+"""Backend protocol: plugin discovery, capability matrix, diagnostics, export, golden MJCF, rendering."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from importlib.metadata import EntryPoint
+from pathlib import Path
+
+import numpy as np
+import pytest
+from backend_cases import BACKENDS, REACH_COLORS, ROOT, env_for, load
+
+import compodsl
+from compodsl import backend as backends
+from compodsl import registry
+from compodsl.envs import make_env
+from compodsl.errors import BackendError
+from compodsl.scene import lower
+
+GOLDEN = Path(__file__).parent / "golden" / "reach_colors_arm3_red.xml"
+
+
+def cli(*args: str) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    return subprocess.run([sys.executable, "-m", "compodsl", *args], capture_output=True, text=True, cwd=ROOT, env=env)
+
+
+def test_plugins_are_discovered_through_entry_points() -> None:
+    assert {"mujoco", "pybullet"} <= set(backends.available())
+    for name in BACKENDS:
+        b = backends.get_backend(name)
+        assert b.name == name and isinstance(b, backends.Backend)
+
+
+def test_a_plugin_that_fails_to_import_is_a_diagnostic(monkeypatch: pytest.MonkeyPatch) -> None:
+    broken = EntryPoint(name="broken", value="compodsl_no_such_module:Backend", group=backends.GROUP)
+    monkeypatch.setattr(backends, "entry_points", lambda group: [broken])
+    with pytest.raises(BackendError) as e:
+        backends.get_backend("broken")
+    d = e.value.first
+    assert d.code == "E411" and "`broken`" in d.message and "ModuleNotFoundError" in d.message and d.hint
+
+
+def test_an_unknown_backend_suggests_the_installed_ones() -> None:
+    with pytest.raises(BackendError) as e:
+        backends.get_backend("mujocco")
+    assert e.value.first.code == "E410" and "mujoco" in (e.value.first.hint or "")
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_every_registered_kind_is_implemented_or_declared_unsupported(backend: str) -> None:
+    from compodsl.scene import LOWERINGS
+
+    caps = backends.get_backend(backend).capabilities
+    for kind in registry.kinds("robot", "element", "camera"):
+        assert kind.name in caps.elements, f"{backend} says nothing about `{kind.name}`"
+        if caps.supports(kind.name):
+            assert kind.name in LOWERINGS, f"{backend} claims `{kind.name}` but the core cannot lower it"
+        else:
+            assert caps.reason(kind.name)
+
+
+SPEC_WITH_KUKA = """compodsl 1
+
+element ground = floor(size = [4, 4])
+robot kuka = kuka_iiwa()
+scene bin { ground kuka gravity = 0 timestep = 0.01 }
+observation state { intrinsic qpos = joint_positions() }
+dov task { t = reach(target = ground) }
+universe u = task { scene = bin observe = state }
+"""
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_unsupported_kind_is_a_diagnostic_naming_backend_and_span(backend: str, tmp_path: Path) -> None:
+    f = tmp_path / "kuka.compo"
+    f.write_text(SPEC_WITH_KUKA)
+    spec = compodsl.load(f)
+    with pytest.raises(BackendError) as e:
+        make_env(spec, "t", backend)
+    d = e.value.first
+    assert d.code == "E420" and f"`{backend}`" in d.message and "kuka_iiwa" in d.message
+    assert d.span is not None and d.span.line == 4 and d.span.file.endswith("kuka.compo")
+    out = cli("export", str(f), "--backend", backend, "-o", str(tmp_path / "out"))
+    assert out.returncode == 1 and "E420" in out.stderr and ":4:1:" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_mujoco_compile_error_points_at_the_spec_line(tmp_path: Path) -> None:
+    f = tmp_path / "tiny.compo"
+    f.write_text(SPEC_WITH_KUKA.replace("robot kuka = kuka_iiwa()",
+                                        "element speck = block(size = 0.0000001, free = true, mass = 0.0000000001)")
+                 .replace("ground kuka", "ground speck"))
+    with pytest.raises(BackendError) as e:
+        make_env(compodsl.load(f), "t", "mujoco")
+    d = e.value.first
+    assert d.code == "E430" and "mjMINVAL" in d.message and d.span is not None and d.span.line == 4
+
+
+def test_hierarchical_names_and_span_table(reach_colors: compodsl.ir.Spec) -> None:
+    scene = lower(reach_colors, "arm3/red")
+    assert scene.element("red_block").path == "arm3/red/red_block"
+    assert "arm3/red/arm3/joint0" in scene.spans and scene.span_of("arm3/red/arm3/link2/geom").file.endswith("arms.compo")  # type: ignore[union-attr]
+    m = env_for(REACH_COLORS, "arm3/red", "mujoco").sim.model
+    assert {m.body(i).name for i in range(m.nbody)} >= {"arm3/red/red_block", "arm3/red/arm3/link0"}
+
+
+def test_exported_mjcf_loads_with_mujoco_alone(tmp_path: Path) -> None:
+    out = cli("export", REACH_COLORS, "--backend", "mujoco", "-o", str(tmp_path))
+    assert out.returncode == 0, out.stderr
+    files = sorted(tmp_path.glob("*.xml"))
+    assert len(files) == 12
+    code = ("import mujoco, sys\n"
+            "for f in sys.argv[1:]:\n"
+            "    m = mujoco.MjModel.from_xml_path(f); assert m.nu >= 3 and m.nsite == 1, f\n"
+            "print('ok', len(sys.argv) - 1)")
+    r = subprocess.run([sys.executable, "-c", code, *map(str, files)], capture_output=True, text=True)
+    assert r.returncode == 0 and "ok 12" in r.stdout, r.stderr
+
+
+def test_exported_urdf_loads_with_pybullet_alone(tmp_path: Path) -> None:
+    out = cli("export", "specs/modular/visual_manipulation.compo", "--backend", "pybullet", "--world", "arm3/peg",
+              "--world", "arm4/push", "-o", str(tmp_path))
+    assert out.returncode == 0, out.stderr
+    files = sorted(tmp_path.glob("*.urdf"))
+    # arm3/peg: floor, hole, arm with the peg welded on; arm4/push: floor, block, goal, arm
+    assert len(files) == 7
+    assert "arm3/peg/tip_peg/tip" in (tmp_path / "arm3_peg__arm3.urdf").read_text()
+    code = ("import pybullet as p, sys\n"
+            "c = p.connect(p.DIRECT)\n"
+            "for f in sys.argv[1:]:\n"
+            "    assert p.loadURDF(f, flags=p.URDF_USE_INERTIA_FROM_FILE) >= 0, f\n"
+            "print('ok', p.getNumBodies())")
+    r = subprocess.run([sys.executable, "-c", code, *map(str, files)], capture_output=True, text=True)
+    assert r.returncode == 0 and f"ok {len(files)}" in r.stdout, r.stderr
+
+
+def test_golden_mjcf(reach_colors: compodsl.ir.Spec, tmp_path: Path) -> None:
+    """The MJCF of one world is pinned: a change to the lowering shows up here.
+    Regenerate with COMPODSL_UPDATE_GOLDEN=1 after checking the diff."""
+    [path] = backends.get_backend("mujoco").export(lower(reach_colors, "arm3/red"), tmp_path)
+    text = path.read_text()
+    if os.environ.get("COMPODSL_UPDATE_GOLDEN"):
+        GOLDEN.parent.mkdir(exist_ok=True)
+        GOLDEN.write_text(text)
+    assert text == GOLDEN.read_text()
+
+
+BLOCKS = {"red_block": (1, 0, 0), "green_block": (0, 0.5, 0), "yellow_block": (1, 1, 0), "black_block": (0, 0, 0)}
+
+
+def chroma(rgb: np.ndarray) -> np.ndarray:
+    """Colour with the lighting's brightness divided out (dark stays black)."""
+    m = float(rgb.max())
+    return rgb / m if m > 0.15 else np.zeros(3)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("seed", [0, 5])
+def test_each_block_colour_is_found_at_its_projected_position(backend: str, seed: int) -> None:
+    env = env_for(REACH_COLORS, "arm4/yellow", backend)
+    env.reset(seed=seed)
+    cam = env.scene.cameras[0]
+    seg = env.sim.segmentation(cam)
+    rgb = env.sim.render(cam).astype(float) / 255
+    names = [e.name for e in env.scene.elements]
+    for name in BLOCKS:
+        idx = names.index(name) + 1
+        pos = env.sim.element_position(name)
+        col, row = cam.project((pos[0], pos[1], 0.1))  # the block's top face
+        r, c = int(row), int(col)
+        assert seg[r, c] == idx, f"{name} not at its projected pixel {(r, c)}"
+        mean = chroma(rgb[seg == idx].mean(axis=0))
+        nearest = min(BLOCKS, key=lambda n: float(np.linalg.norm(mean - chroma(np.array(BLOCKS[n])))))
+        assert nearest == name, f"{name}: mean colour {mean} is closest to {nearest}"
+
+
+def test_render_cli_writes_a_grid(tmp_path: Path) -> None:
+    out = tmp_path / "grid.png"
+    r = cli("render", REACH_COLORS, "--world", "arm3/red", "--world", "arm4/black", "--backend", "pybullet",
+            "-o", str(out))
+    assert r.returncode == 0, r.stderr
+    from PIL import Image
+
+    img = np.asarray(Image.open(out))
+    assert img.shape[1] > img.shape[0] and img.std() > 10
+    bad = cli("render", REACH_COLORS, "--world", "arm9/red", "-o", str(tmp_path / "x.png"))
+    assert bad.returncode == 1 and "E113" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_check_scene_reports_every_unsupported_observation(reach_colors: compodsl.ir.Spec) -> None:
+    scene = lower(reach_colors, "arm3/red")
+    b = backends.get_backend("mujoco")
+    assert backends.check_scene(scene, b) == []
+    limited = type("Limited", (), {"name": "limited", "capabilities": backends.Capabilities(
+        elements={"planar_arm": None, "floor": None, "block": None, "camera": None},
+        observations=frozenset({"joint_positions"}))})()
+    diags = backends.check_scene(scene, limited)  # type: ignore[arg-type]
+    assert {d.code for d in diags} == {"E421"} and len(diags) == 4
+    assert all(d.span is not None for d in diags)
+
+
+_ = load

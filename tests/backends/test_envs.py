@@ -1,0 +1,111 @@
+"""Every world of every shipped Chapter 3 spec is a valid Gymnasium env on both backends."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+from backend_cases import BACKENDS, REACH_COLORS, chapter3_worlds, env_for, load
+from gymnasium.utils.env_checker import check_env
+
+from compodsl.envs import make_multi_env
+
+WORLDS = chapter3_worlds()
+
+
+def test_chapter3_specs_are_discovered() -> None:
+    files = {f for f, _ in WORLDS}
+    assert REACH_COLORS in files
+    assert len(WORLDS) >= 12
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("spec_file,world", WORLDS, ids=[f"{f.rsplit('/', 1)[-1]}:{w}" for f, w in WORLDS])
+def test_check_env(spec_file: str, world: str, backend: str) -> None:
+    env = env_for(spec_file, world, backend)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # gymnasium's advice on unbounded / asymmetric boxes
+        check_env(env, skip_render_check=True)
+    img = env.render()
+    assert img.ndim == 3 and img.shape[2] == 3 and img.dtype == np.uint8
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_reset_is_deterministic_and_seed_dependent(backend: str) -> None:
+    env = env_for(REACH_COLORS, "arm3/red", backend)
+    a, ia = env.reset(seed=7)
+    b, ib = env.reset(seed=7)
+    c, ic = env.reset(seed=8)
+    assert ia["positions"] == ib["positions"] != ic["positions"]
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_spaces_reward_and_horizon(backend: str) -> None:
+    env = env_for(REACH_COLORS, "arm4/black", backend)
+    assert env.action_space.shape == (4,)
+    assert float(env.action_space.high[0]) == 2.0
+    assert set(env.observation_space.spaces) == {"qpos", "qvel", "ee", "ee_vel", "image"}
+    assert env.observation_space["image"].shape == (64, 80, 3)
+    assert env.groups == {"intrinsic": ["qpos", "qvel"], "extrinsic": ["ee", "ee_vel", "image"]}
+    obs, _ = env.reset(seed=0)
+    action = np.full(4, 5.0, dtype=np.float32)  # clipped to the torque limit 2
+    truncated = False
+    steps = 0
+    while not truncated:
+        obs, reward, terminated, truncated, info = env.step(action)
+        steps += 1
+        assert not terminated
+    assert steps == 100  # horizon = 100 control steps
+    # reward = -(distance to the black block + 0.1 * sum of squared torques)
+    target = env.sim.element_position("black_block")
+    dist = float(np.linalg.norm(obs["ee"] - target))
+    assert info["cost"]["effort"] == pytest.approx(0.1 * 4 * 2.0**2)
+    assert info["cost"]["distance"] == pytest.approx(dist, abs=1e-5)
+    assert reward == pytest.approx(-(info["cost"]["distance"] + info["cost"]["effort"]))
+    assert info["cost_intrinsic"] == pytest.approx(info["cost"]["effort"])
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_simulator_fault_truncates_with_a_flag_not_a_crash(backend: str) -> None:
+    env = env_for(REACH_COLORS, "arm3/green", backend)
+    env.reset(seed=0)
+    env.sim.set_joint_positions([np.nan, 0.0, 0.0])
+    with pytest.warns(RuntimeWarning, match="truncated"):
+        obs, reward, terminated, truncated, info = env.step(np.zeros(3, dtype=np.float32))
+    assert truncated and "sim_fault" in info
+    assert np.isfinite(reward)
+    assert env.observation_space.contains(obs)
+    env.reset(seed=0)  # the env recovers on reset
+    obs, *_ = env.step(np.zeros(3, dtype=np.float32))
+    assert np.isfinite(obs["qpos"]).all()
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_nan_action_is_replaced_and_reported(backend: str) -> None:
+    env = env_for(REACH_COLORS, "arm3/green", backend)
+    env.reset(seed=0)
+    _, _, _, truncated, info = env.step(np.array([np.nan, 0.0, 1.0], dtype=np.float32))
+    assert "action_fault" in info and not truncated
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_multi_world_stepping_equals_single_envs(backend: str) -> None:
+    spec = load("specs/modular/reach_positions.compo")
+    worlds = ["arm3/red", "arm3/green", "arm3/black"]
+    multi = make_multi_env(spec, worlds, backend)
+    singles = [make_multi_env(spec, [w], backend).envs[0] for w in worlds]
+    multi.reset(seed=3)
+    for i, e in enumerate(singles):
+        e.reset(seed=3 + i)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        acts = [rng.uniform(-2, 2, 3).astype(np.float32) for _ in worlds]
+        obs, rew, _, _, _ = multi.step(acts)
+        for i, e in enumerate(singles):
+            o, r, *_ = e.step(acts[i])
+            for k in o:
+                np.testing.assert_allclose(obs[k][i], o[k], rtol=1e-6, atol=1e-6)
+            assert rew[i] == pytest.approx(r, rel=1e-5, abs=1e-6)
+    multi.close()

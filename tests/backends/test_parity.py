@@ -1,0 +1,106 @@
+"""Cross-backend parity: one spec, world and seed give the same world in MuJoCo and PyBullet."""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+import pybullet as p
+import pytest
+from backend_cases import REACH_COLORS, env_for
+
+# One world per robot of the shipped Chapter 3 specs (arm3, arm3s, arm4, arm5).
+ROBOT_WORLDS = [(REACH_COLORS, "arm3/red"), (REACH_COLORS, "arm3s/red"), (REACH_COLORS, "arm4/red"),
+                ("specs/modular/manipulation.compo", "arm5/block")]
+PLACED_WORLDS = [(REACH_COLORS, "arm4/black"), ("specs/modular/manipulation.compo", "arm3/horizontal"),
+                 ("specs/modular/manipulation.compo", "arm4/vertical"), ("specs/modular/manipulation.compo", "arm5/block"),
+                 ("specs/modular/visual_manipulation.compo", "arm3/peg")]
+
+
+def pair(spec_file: str, world: str):  # type: ignore[no-untyped-def]
+    return env_for(spec_file, world, "mujoco"), env_for(spec_file, world, "pybullet")
+
+
+@pytest.mark.parametrize("spec_file,world", PLACED_WORLDS)
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_same_seed_same_initial_positions(spec_file: str, world: str, seed: int) -> None:
+    mj, pb = pair(spec_file, world)
+    _, a = mj.reset(seed=seed)
+    _, b = pb.reset(seed=seed)
+    assert a["positions"] == b["positions"] and a["positions"]
+    for el in mj.scene.bodies:
+        np.testing.assert_allclose(mj.sim.element_position(el.name), pb.sim.element_position(el.name), atol=1e-9,
+                                   err_msg=el.name)
+
+
+def planar_fk(links: list[float], q: np.ndarray) -> np.ndarray:
+    """The fingertip of a planar arm by hand: an independent reference."""
+    angles = np.cumsum(q)
+    return np.array([np.sum(np.asarray(links) * np.cos(angles)), np.sum(np.asarray(links) * np.sin(angles)), 0.0])
+
+
+@pytest.mark.parametrize("spec_file,world", ROBOT_WORLDS)
+def test_fingertip_kinematics_agree_to_1e_5(spec_file: str, world: str) -> None:
+    mj, pb = pair(spec_file, world)
+    robot = mj.scene.robot
+    assert robot is not None and robot.fingertip is not None
+    links = list(robot.params.links)  # type: ignore[attr-defined]
+    lo, hi = np.array([j.range for j in robot.joints]).T
+    rng = np.random.default_rng(0)
+    worst = 0.0
+    for _ in range(120):
+        q = rng.uniform(lo, hi)
+        mj.sim.set_joint_positions(q)
+        pb.sim.set_joint_positions(q)
+        a, b = mj.sim.site_position(robot.fingertip), pb.sim.site_position(robot.fingertip)
+        worst = max(worst, float(np.abs(a - b).max()))
+        np.testing.assert_allclose(a, planar_fk(links, q), atol=1e-9)
+    assert worst < 1e-5
+
+
+@pytest.mark.parametrize("spec_file,world", ROBOT_WORLDS)
+def test_joint_limits_and_actuator_ranges_agree(spec_file: str, world: str) -> None:
+    mj, pb = pair(spec_file, world)
+    m = mj.sim.model
+    robot = mj.scene.robot
+    assert robot is not None
+    for j in robot.joints:
+        jid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j.name)
+        uid, idx = pb.sim.joints[j.name]
+        info = p.getJointInfo(uid, idx, physicsClientId=pb.sim.client)
+        np.testing.assert_allclose(m.jnt_range[jid], [info[8], info[9]], atol=1e-12)
+        assert m.jnt_range[jid][1] == pytest.approx(math.radians(robot.params.joint_range))  # type: ignore[attr-defined]
+    np.testing.assert_allclose(m.actuator_ctrlrange[:, 0], pb.action_space.low, atol=1e-6)
+    np.testing.assert_allclose(m.actuator_ctrlrange[:, 1], pb.action_space.high, atol=1e-6)
+    np.testing.assert_allclose(m.actuator_ctrlrange, m.actuator_forcerange)
+    assert mj.action_space == pb.action_space
+
+
+@pytest.mark.parametrize("spec_file,world", ROBOT_WORLDS[:3])
+def test_free_arm_dynamics_agree(spec_file: str, world: str) -> None:
+    """Away from contacts and joint limits (where the engines' constraint models
+    differ) both integrate semi-implicit Euler on the same explicit inertia:
+    torque-driven trajectories agree closely."""
+    mj, pb = pair(spec_file, world)
+    mj.reset(seed=0)
+    pb.reset(seed=0)
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        a = rng.uniform(-0.5, 0.5, mj.action_space.shape).astype(np.float32)
+        o1, r1, *_ = mj.step(a)
+        o2, r2, *_ = pb.step(a)
+    assert np.abs(o1["qpos"]).max() < 2.5  # no joint reached its limit
+    np.testing.assert_allclose(o1["qpos"], o2["qpos"], atol=1e-4)
+    np.testing.assert_allclose(o1["ee_vel"], o2["ee_vel"], atol=1e-3)
+    assert r1 == pytest.approx(r2, abs=1e-4)
+
+
+@pytest.mark.parametrize("spec_file,world", ROBOT_WORLDS[:2])
+def test_fingertip_jacobians_agree(spec_file: str, world: str) -> None:
+    mj, pb = pair(spec_file, world)
+    tip = mj.scene.robot.fingertip  # type: ignore[union-attr]
+    q = np.array([0.3, -0.5, 0.9])
+    mj.sim.set_joint_positions(q)
+    pb.sim.set_joint_positions(q)
+    np.testing.assert_allclose(mj.sim.site_jacobian(tip), pb.sim.site_jacobian(tip), atol=1e-6)
