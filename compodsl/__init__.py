@@ -24,7 +24,7 @@ try:
 except PackageNotFoundError:  # running from a source tree
     __version__ = "0.0.0+source"
 
-__all__ = ["CompoError", "Diagnostic", "__version__", "format", "ir", "load", "parse"]
+__all__ = ["CompoError", "Diagnostic", "__version__", "compile", "format", "ir", "load", "parse"]
 
 
 def parse(text: str, filename: str = "<string>") -> ir.Spec:
@@ -51,6 +51,13 @@ def format(spec: ir.Spec) -> str:  # noqa: A001 - the contract's name
     from compodsl.formatter import format_spec
 
     return format_spec(spec)
+
+
+def compile(spec: ir.Spec | str | Path, universe: str | None = None, seed: int = 0) -> Any:  # noqa: A001
+    """Check a spec with every compiler pass and return its `Program` (compodsl.program)."""
+    from compodsl.program import compile as compile_program
+
+    return compile_program(spec, universe=universe, seed=seed)
 
 
 def __getattr__(name: str) -> Any:

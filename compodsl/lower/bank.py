@@ -96,20 +96,15 @@ class ModuleBank(nn.Module):
     def _member(fs: FamilyShapes, value: str | None, label: str, spec: ir.Spec, seed: int) -> BankModule:
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(member_seed(seed, label))
-            return BankModule(label, fs.pipeline, fs.input_names, fs.member(value), spec, fs.family.decl.span,
+            return BankModule(label, fs.pipeline, fs.input_names, fs.member(value), fs.owner, fs.family.decl.span,
                               fs.family.name, fs.family.dov, value)
 
     @staticmethod
     def _embedding(es: EmbeddingShapes, spec: ir.Spec, seed: int) -> BankModule:
         name = es.decl.name
-        params = es.decl.params
-        if es.decl.arch is not None:
-            a = spec.lookup(es.decl.arch.target)
-            assert isinstance(a, ir.Arch)
-            params = a.params
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(member_seed(seed, "embedding:" + name))
-            return BankModule(name, es.pipeline, params, MemberShapes(es.inputs, es.layers, es.out), spec,
+            return BankModule(name, es.pipeline, es.names, MemberShapes(es.inputs, es.layers, es.out), es.owner,
                               es.decl.span, name, None, None)
 
     def member(self, family: str, value: str | None) -> BankModule:

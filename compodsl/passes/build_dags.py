@@ -140,6 +140,11 @@ def build_dags(c: Compilation) -> Compilation:
                    "a module may not depend on its own output; break the cycle by removing one of these inputs")
         sink.raise_if_any(CompileError)
     roots = [f for f in cov.families if f.decl.output == "action"]
+    if not cov.families:  # an embedding-only program (metric learning): no policy DAG
+        return c.with_(graph=ModuleGraph(g, (), "", inputs, fams))
+    if not roots:  # no action (e.g. a Q-function): the one module nothing else reads
+        roots = [f for f in cov.families if fg.out_degree(f.name) == 0] if len(cov.families) else []
+        roots = roots if len(roots) == 1 else []
     if len(roots) != 1:
         span = roots[1].decl.span if len(roots) > 1 else None
         sink.error("E323", f"the policy needs exactly one module with output `action`, found {len(roots)}", span,

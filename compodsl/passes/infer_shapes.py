@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 from compodsl import ir, registry
 from compodsl.errors import CompileError, Diagnostic, DiagnosticSink
-from compodsl.evaluate import call_data, params, py_value, setting
+from compodsl.evaluate import call_data, owner_of, params, py_value, setting
 from compodsl.passes.build_dags import OBS_ROOTS, ModuleGraph, expr_text
 from compodsl.passes.check_coverage import Family
 from compodsl.passes.layer_shapes import RULES, Shape, ShapeMismatch, fmt, other_name
@@ -72,6 +72,9 @@ def robot_facts(call: ir.Call, spec: ir.Spec) -> RobotFacts:
     links = getattr(p, "links", None)
     if links is not None:
         return RobotFacts(len(links), len(links))
+    if call.fn == "kuka_iiwa":
+        # joint targets for 7 joints; cartesian: dx, dy, dz, wrist yaw, gripper; pick_place: (x0, y0, x1, y1)
+        return RobotFacts(7, {"joint": 7, "cartesian": 5, "pick_place": 4}[str(getattr(p, "control", "joint"))])
     joints = getattr(p, "joints", None) or getattr(p, "dof", None)
     if joints is not None:
         n = int(joints) if not isinstance(joints, list) else len(joints)
@@ -93,13 +96,14 @@ class ObsField:
 ROBOT_OBS = {"joint_positions": "joints", "joint_velocities": "joints", "joint_torques": "actions",
              "previous_action": "actions"}
 FIXED_OBS = {"fingertip_position": 3, "fingertip_velocity": 3, "target_position": 3, "gripper_position": 3,
-             "end_effector_position": 3, "target_velocity": 3}
+             "end_effector_position": 3, "target_velocity": 3, "object_position": 3,
+             "gripper_state": 2}  # opening in [0, 1], holding flag
 
 
 def _camera_shape(ref: DeclRef, spec: ir.Spec) -> Shape:
     cam = spec.lookup(ref.target)
     assert isinstance(cam, ir.Element)
-    p = params(cam.value, spec)
+    p = params(cam.value, owner_of(spec, ref.target))
     return (int(p.height), int(p.width), 3)  # type: ignore[attr-defined]
 
 
@@ -114,8 +118,11 @@ def obs_shape(call: ir.Call, spec: ir.Spec, robot: RobotFacts | None) -> tuple[S
         return (FIXED_OBS[call.fn],), False
     p = params(call, spec)
     cam = getattr(p, "camera", None)
+    if call.fn == "instance_boxes":
+        return (int(p.max), 4), False  # type: ignore[attr-defined]
     if isinstance(cam, DeclRef):
-        return _camera_shape(cam, spec), False
+        h, w, _ = _camera_shape(cam, spec)
+        return ((h, w, 1) if call.fn == "segmentation" else (h, w, 3)), False
     elements = getattr(p, "elements", None)
     if isinstance(elements, list):
         return (3 * len(elements),), False
@@ -143,6 +150,7 @@ class FamilyShapes:
     input_paths: tuple[str, ...]  # where each input comes from (`obs.image`, `task`, an expression)
     members: dict[str | None, MemberShapes]  # None: the same for every member
     out: Fact
+    owner: ir.Spec  # the file whose names the pipeline uses
 
     def member(self, value: str | None) -> MemberShapes:
         return self.members.get(value) or self.members[None]
@@ -155,6 +163,13 @@ class EmbeddingShapes:
     inputs: tuple[Shape, ...]
     layers: tuple[Shape, ...]
     out: Shape
+    names: tuple[str, ...]
+    owner: ir.Spec  # the file whose names the pipeline uses
+
+    @property
+    def spatial_index(self) -> int | None:
+        """Index of the `spatial_map` layer: `phi.spatial(x)` is the map there."""
+        return next((i for i, layer in enumerate(self.pipeline.layers) if layer.name == "spatial_map"), None)
 
 
 @dataclass
@@ -171,13 +186,15 @@ class ShapeTable:
         return self.robots[world.value(self.robot_dov)].actions
 
 
-def arch_of(decl: ir.Module | ir.Embedding, spec: ir.Spec) -> tuple[ir.Pipeline, tuple[str, ...] | None]:
+def arch_of(decl: ir.Module | ir.Embedding, spec: ir.Spec) -> tuple[ir.Pipeline, tuple[str, ...] | None, ir.Spec]:
+    """The pipeline, the architecture's parameter names (None when inline) and
+    the spec (file) whose names the pipeline uses."""
     if decl.pipeline is not None:
-        return decl.pipeline, None
+        return decl.pipeline, None, spec
     assert decl.arch is not None
     a = spec.lookup(decl.arch.target)
     assert isinstance(a, ir.Arch)
-    return a.pipeline, a.params
+    return a.pipeline, a.params, owner_of(spec, decl.arch.target)
 
 
 def layer_params(layer: ir.Layer, spec: ir.Spec) -> registry.Params | None:
@@ -190,9 +207,22 @@ def layer_params(layer: ir.Layer, spec: ir.Spec) -> registry.Params | None:
 
 
 class _Ctx:
-    def __init__(self, names: dict[str, Shape], actions: int | None) -> None:
+    def __init__(self, names: dict[str, Shape], actions: int | None, spec: ir.Spec, root: ir.Spec) -> None:
         self.names = names
         self.actions = actions
+        self.spec = spec
+        self.root = root
+
+    def slot_output(self, attention: str) -> tuple[int, int]:
+        """Slots K of a declared attention and numbers per slot (a box: 4, a centre: 2)."""
+        a = self.spec.lookup(attention) or self.root.lookup(attention)
+        if not isinstance(a, ir.Attention):
+            raise ShapeMismatch(f"`{attention}` is not a declared attention", "declare `attention NAME { ... }`")
+        k = setting(a.settings, "slots")
+        pos = setting(a.settings, "position")
+        slots = int(py_value(k.value, self.spec)) if k is not None else 1
+        per = 2 if pos is not None and py_value(pos.value, self.spec) == "center" else 4
+        return slots, per
 
     def named(self, name: str) -> Shape:
         if name in self.names:
@@ -207,9 +237,10 @@ class _Ctx:
 
 
 def run_pipeline(pipeline: ir.Pipeline, inputs: Sequence[Shape], names: Sequence[str], spec: ir.Spec,
-                 actions: int | None) -> tuple[tuple[Shape, ...], Shape]:
-    """Each layer's input shape and the output shape; raises (ShapeMismatch, layer)."""
-    ctx = _Ctx(dict(zip(names, inputs, strict=False)), actions)
+                 actions: int | None, root: ir.Spec | None = None) -> tuple[tuple[Shape, ...], Shape]:
+    """Each layer's input shape and the output shape; raises (ShapeMismatch, layer).
+    `spec` is the file the pipeline is written in, `root` the program's."""
+    ctx = _Ctx(dict(zip(names, inputs, strict=False)), actions, spec, root or spec)
     s = inputs[0]
     seen = []
     for layer in pipeline.layers:
@@ -243,25 +274,34 @@ class ShapeInference:
         self.robots: dict[str, RobotFacts] = {}
         if rd is not None:
             for v in rd.decl.values:
-                el = self.spec.lookup(v.value.target)  # type: ignore[union-attr]
+                target = v.value.target  # type: ignore[union-attr]
+                el = self.spec.lookup(target)
                 assert isinstance(el, ir.Element)
-                self.robots[v.name] = robot_facts(el.value, self.spec)
+                self.robots[v.name] = robot_facts(el.value, owner_of(self.spec, target))
         else:
-            for el in self._scene_robots():
-                self.robots[el.name] = robot_facts(el.value, self.spec)
+            for el, owner in self._scene_robots():
+                self.robots[el.name] = robot_facts(el.value, owner)
         self.fields: dict[str, ObsField] = {}
         self.embeddings: dict[str, EmbeddingShapes] = {}
         self.outputs: dict[str, Fact] = {}
 
-    def _scene_robots(self) -> list[ir.Element]:
+    def _scene_robots(self) -> list[tuple[ir.Element, ir.Spec]]:
+        r = setting(self.worlds.universe.settings, "robot")
+        if r is not None and isinstance(r.value, ir.Ref):
+            el = self.spec.lookup(r.value.target)
+            if isinstance(el, ir.Element):
+                return [(el, owner_of(self.spec, r.value.target))]
         s = setting(self.worlds.universe.settings, "scene")
-        scene = self.spec.lookup(s.value.target) if s and isinstance(s.value, ir.Ref) else None
+        if s is None or not isinstance(s.value, ir.Ref):
+            return []
+        scene = self.spec.lookup(s.value.target)
+        scene_owner = owner_of(self.spec, s.value.target)
         out = []
         if isinstance(scene, ir.Scene):
             for m in scene.members:
-                el = self.spec.lookup(m.target)
+                el = scene_owner.lookup(m.target)
                 if isinstance(el, ir.Element) and el.role == "robot":
-                    out.append(el)
+                    out.append((el, owner_of(scene_owner, m.target)))
         return out[:1]
 
     # ---- observations -------------------------------------------------------
@@ -276,11 +316,12 @@ class ShapeInference:
             o = self.spec.lookup(r.target)
             if not isinstance(o, ir.Observation):
                 continue
+            owner = owner_of(self.spec, r.target)
             for f in o.fields:
                 if not isinstance(f.value, ir.Call):
                     continue
                 try:
-                    fact = self._field_fact(f.value)
+                    fact = self._field_fact(f.value, owner)
                 except ShapeMismatch as e:
                     self.sink.error("E333", f"observation `{f.name}`: {e.message}", f.span, e.hint)
                     continue
@@ -289,12 +330,12 @@ class ShapeInference:
                                     f"the first is at {self.fields[f.name].span}; rename one")
                 self.fields[f.name] = ObsField(f.name, f.side, fact, f.value, f.span)
 
-    def _field_fact(self, call: ir.Call) -> Fact:
+    def _field_fact(self, call: ir.Call, owner: ir.Spec) -> Fact:
         robots = list(self.robots.values())
-        shape, robot_dependent = obs_shape(call, self.spec, robots[0] if robots else None)
+        shape, robot_dependent = obs_shape(call, owner, robots[0] if robots else None)
         if not robot_dependent or self.robot_dov is None:
             return Fact.const(shape)
-        return Fact.table(self.robot_dov, [obs_shape(call, self.spec, r)[0] for r in robots])
+        return Fact.table(self.robot_dov, [obs_shape(call, owner, r)[0] for r in robots])
 
     def path_fact(self, ref: ir.Ref) -> Fact:
         """The shape of `obs.image`, `obs.intrinsic`, `ref.image.first`, `demo.pre`..."""
@@ -345,6 +386,9 @@ class ShapeInference:
             return self._binop(v, a, b)
         if isinstance(v, ir.Call) and v.declared:
             return Fact.const(self.embedding_out(v))
+        if isinstance(v, ir.Call) and v.fn == "argmax" and len(v.args) == 1:
+            s = self._const(self.expr_fact(v.args[0]), v.args[0])
+            return Fact.const((2,) if len(s) == 3 else ())
         if isinstance(v, ir.Call) and v.fn in ("dot", "cosine") and len(v.args) == 2:
             sa, sb = (self._const(self.expr_fact(x), x) for x in v.args)
             if sa == sb and len(sa) == 1:
@@ -377,10 +421,22 @@ class ShapeInference:
         return Fact.const(sa)
 
     def embedding_out(self, call: ir.Call) -> Shape:
-        decl = self.spec.lookup(call.fn)
+        spatial = call.fn.endswith(".spatial")
+        name = call.fn[: -len(".spatial")] if spatial else call.fn
+        decl = self.spec.lookup(name)
         if not isinstance(decl, ir.Embedding):
-            raise ShapeMismatch(f"`{call.fn}` is not an embedding", None)
-        args = tuple(self._const(self.expr_fact(a), a) for a in call.args)
+            raise ShapeMismatch(f"`{name}` is not an embedding", None)
+        out = self._embedding(decl, tuple(self._const(self.expr_fact(a), a) for a in call.args))
+        if not spatial:
+            return out
+        es = self.embeddings[decl.name]
+        i = es.spatial_index
+        if i is None:
+            raise ShapeMismatch(f"`{call.fn}`: embedding `{name}` has no `spatial_map` layer",
+                                "mark the feature map to expose with `-> spatial_map` in its pipeline")
+        return es.layers[i]
+
+    def _embedding(self, decl: ir.Embedding, args: tuple[Shape, ...]) -> Shape:
         done = self.embeddings.get(decl.name)
         if done is not None:
             if done.inputs != args:
@@ -388,16 +444,16 @@ class ShapeInference:
                                     f"{', '.join(map(fmt, done.inputs))} elsewhere (one network takes one shape)",
                                     "apply it to inputs of one shape")
             return done.out
-        pipeline, names = arch_of(decl, self.spec)
+        pipeline, names, owner = arch_of(decl, self.spec)
         pnames = names if names is not None else decl.params
         if len(args) != len(pnames):
             raise ShapeMismatch(f"embedding `{decl.name}` takes {len(pnames)} input(s), given {len(args)}", None)
         try:
-            layers, out = run_pipeline(pipeline, args, pnames, self.spec, None)
+            layers, out = run_pipeline(pipeline, args, pnames, owner, None, self.spec)
         except _LayerError as e:
             raise ShapeMismatch(f"in embedding `{decl.name}`, layer `{e.layer.name}` at {e.layer.span}: "
                                 f"{e.error.message}", e.error.hint) from None
-        self.embeddings[decl.name] = EmbeddingShapes(decl, pipeline, args, layers, out)
+        self.embeddings[decl.name] = EmbeddingShapes(decl, pipeline, args, layers, out, pnames, owner)
         return out
 
     # ---- module families ----------------------------------------------------------
@@ -421,7 +477,7 @@ class ShapeInference:
 
     def _family(self, fam: Family) -> FamilyShapes | None:
         decl = fam.decl
-        pipeline, arch_params = arch_of(decl, self.spec)
+        pipeline, arch_params, owner = arch_of(decl, self.spec)
         if arch_params is not None and len(arch_params) != len(decl.inputs):
             self.sink.error("E330", f"module `{fam.name}` passes {len(decl.inputs)} input(s) to architecture "
                             f"`{decl.arch.text if decl.arch else ''}`, which takes {len(arch_params)} "
@@ -432,7 +488,7 @@ class ShapeInference:
         # An inline pipeline may read an observation it does not list as an input (`concat obs.ee`).
         for layer in pipeline.layers:
             if layer.name in ("concat", "stack"):
-                o = other_name(layer_params(layer, self.spec))
+                o = other_name(layer_params(layer, owner))
                 if o not in names and o.split(".")[0] in OBS_ROOTS:
                     head, *attrs = o.split(".")
                     names.append(o)
@@ -466,7 +522,7 @@ class ShapeInference:
             ins = tuple(f.at(i) if f.dov is not None else f.shapes[0] for f in facts)
             actions = action_fact.at(i)[0] if needs_action and action_fact.shapes else None
             try:
-                seen, out_shape = run_pipeline(pipeline, ins, names, self.spec, actions)
+                seen, out_shape = run_pipeline(pipeline, ins, names, owner, actions, self.spec)
             except _LayerError as e:
                 who = fam.label(key) if key is not None else fam.name
                 self.sink.error("E337", f"module `{who}`, layer `{e.layer.name}`: {e.error.message}",
@@ -476,7 +532,7 @@ class ShapeInference:
         out = (Fact.table(fam.dov, [m.out for m in members.values()]) if per_value and fam.dov is not None
                else Fact.const(members[None].out))
         paths = tuple(expr_text(v) for v in values)
-        return FamilyShapes(fam, pipeline, tuple(names), paths, members, out)
+        return FamilyShapes(fam, pipeline, tuple(names), paths, members, out, owner)
 
     def _action_fact(self) -> Fact:
         if not self.robots:

@@ -30,6 +30,8 @@ class ShapeContext(Protocol):
 
     def action_size(self) -> int: ...
 
+    def slot_output(self, attention: str) -> tuple[int, int]: ...
+
 
 Rule = Callable[[Any, Shape, ShapeContext], Shape]
 RULES: dict[str, Rule] = {}
@@ -66,13 +68,14 @@ def _get(p: Any, name: str, default: Any) -> Any:
     return getattr(p, name, default) if p is not None else default
 
 
-def conv_out(h: int, w: int, kernel: tuple[int, int], stride: int, padding: str) -> tuple[int, int]:
-    if padding == "valid":
-        h, w = h - kernel[0] + 1, w - kernel[1] + 1
-        if h <= 0 or w <= 0:
-            raise ShapeMismatch(f"a {kernel[0]}x{kernel[1]} kernel does not fit a {h + kernel[0] - 1}x"
-                                f"{w + kernel[1] - 1} map", "use a smaller kernel or `padding = \"same\"`")
-    return math.ceil(h / stride), math.ceil(w / stride)
+def conv_out(h: int, w: int, kernel: tuple[int, int], stride: int, padding: int) -> tuple[int, int]:
+    """Output size of a convolution with zero padding `padding` on each side."""
+    h2 = (h + 2 * padding - kernel[0]) // stride + 1
+    w2 = (w + 2 * padding - kernel[1]) // stride + 1
+    if h2 <= 0 or w2 <= 0:
+        raise ShapeMismatch(f"a {kernel[0]}x{kernel[1]} kernel does not fit a {h}x{w} map",
+                            "use a smaller kernel, a smaller stride or `padding = 1`")
+    return h2, w2
 
 
 @shape_rule("dense", "linear")
@@ -91,14 +94,14 @@ def _bottleneck(p: Any, s: Shape, ctx: ShapeContext) -> Shape:
 def _conv(p: Any, s: Shape, ctx: ShapeContext) -> Shape:
     h, w, _ = spatial(s, "conv")
     k = tuple(_get(p, "kernel", (3, 3)))
-    h2, w2 = conv_out(h, w, (int(k[0]), int(k[1])), int(_get(p, "stride", 1)), str(_get(p, "padding", "same")))
+    h2, w2 = conv_out(h, w, (int(k[0]), int(k[1])), int(_get(p, "stride", 1)), int(_get(p, "padding", 0)))
     return (h2, w2, int(p.channels))
 
 
-ACTIVATIONS = ("relu", "tanh", "sigmoid", "elu", "leaky_relu", "softplus", "gelu", "identity", "layer_norm")
+ACTIVATIONS = ("relu", "tanh", "sigmoid", "elu", "leaky_relu", "softplus", "gelu", "identity")
 
 
-@shape_rule(*ACTIVATIONS, "dropout")
+@shape_rule(*ACTIVATIONS, "dropout", "normalize", "spatial_map")
 def _same(p: Any, s: Shape, ctx: ShapeContext) -> Shape:
     return s
 
@@ -146,15 +149,50 @@ def _stack(p: Any, s: Shape, ctx: ShapeContext) -> Shape:
     return (s[0], s[1], s[2] + o[2])
 
 
-@shape_rule("resnet_block", "resnet")
-def _resnet(p: Any, s: Shape, ctx: ShapeContext) -> Shape:
-    h, w, c = spatial(s, "resnet_block")
+@shape_rule("max_pool")
+def _max_pool(p: Any, s: Shape, ctx: ShapeContext) -> Shape:
+    h, w, c = spatial(s, "max_pool")
+    kh, kw = (int(x) for x in _get(p, "kernel", (2, 2)))
+    if h < kh or w < kw:
+        raise ShapeMismatch(f"a {kh}x{kw} pool does not fit a {h}x{w} map", "pool less or earlier")
+    return (h // kh, w // kw, c)
+
+
+@shape_rule("resnet_block")
+def _resnet_block(p: Any, s: Shape, ctx: ShapeContext) -> Shape:
+    h, w, _ = spatial(s, "resnet_block")
     stride = int(_get(p, "stride", 1))
-    blocks = int(_get(p, "blocks", 1))
-    for _ in range(max(1, blocks)):
-        h, w = math.ceil(h / stride), math.ceil(w / stride)
-        stride = 1
-    return (h, w, int(_get(p, "channels", c)))
+    return (math.ceil(h / stride), math.ceil(w / stride), int(p.channels))
+
+
+def resnet_v2_plan(stages: int, width: float) -> list[tuple[int, int, int]]:
+    """(blocks, bottleneck width, output channels) of the first `stages` stages of ResNet-50 v2."""
+    blocks = (3, 4, 6, 3)
+    return [(blocks[i], max(1, int(64 * 2**i * width)), max(4, int(256 * 2**i * width))) for i in range(stages)]
+
+
+@shape_rule("resnet_v2")
+def _resnet_v2(p: Any, s: Shape, ctx: ShapeContext) -> Shape:
+    # stem: 7x7 stride-2 conv and 3x3 stride-2 max pool; stages after the first halve the map.
+    h, w, _ = spatial(s, "resnet_v2")
+    plan = resnet_v2_plan(int(p.stages), float(p.width))
+    h, w = math.ceil(h / 4), math.ceil(w / 4)
+    for _ in plan[1:]:
+        h, w = math.ceil(h / 2), math.ceil(w / 2)
+    return (h, w, plan[-1][2])
+
+
+@shape_rule("attention_slots")
+def _attention_slots(p: Any, s: Shape, ctx: ShapeContext) -> Shape:
+    flat(s, "attention_slots")
+    k, per_slot = ctx.slot_output(str(p.attention))
+    return (s[0] + k * per_slot,)
+
+
+@shape_rule("object_pointer")
+def _object_pointer(p: Any, s: Shape, ctx: ShapeContext) -> Shape:
+    flat(s, "object_pointer")
+    return (2 * int(p.coords),)
 
 
 @shape_rule("action")
@@ -166,26 +204,13 @@ def _action(p: Any, s: Shape, ctx: ShapeContext) -> Shape:
 @shape_rule("gaussian")
 def _gaussian(p: Any, s: Shape, ctx: ShapeContext) -> Shape:
     flat(s, "gaussian")
-    n = _get(p, "size", None) or _get(p, "units", None)
-    return (int(n) if n else ctx.action_size(),)
+    return (ctx.action_size(),)
 
 
 @shape_rule("categorical")
 def _categorical(p: Any, s: Shape, ctx: ShapeContext) -> Shape:
     flat(s, "categorical")
-    n = _get(p, "classes", None) or _get(p, "size", None) or _get(p, "units", None)
-    return (int(n) if n else ctx.action_size(),)
-
-
-@shape_rule("attention_slot", "attention")
-def _attention(p: Any, s: Shape, ctx: ShapeContext) -> Shape:
-    # Input: N proposals, each a feature of width D followed by a 4-number box
-    # (x0, y0, x1, y1); output: K soft box positions (2 numbers each).
-    if len(s) != 2:
-        raise ShapeMismatch(f"`attention_slot` needs proposals (N x (D+4)), found {fmt(s)}",
-                            "feed it object proposals with features")
-    k = int(_get(p, "slots", 1))
-    return (2 * k,)
+    return (int(p.n),)
 
 
 @dataclass(frozen=True)
@@ -205,3 +230,6 @@ class FixedContext:
         if self.actions is None:
             raise ShapeMismatch("`action` has no robot to size it", "use `action` only in a robot module")
         return self.actions
+
+    def slot_output(self, attention: str) -> tuple[int, int]:
+        return (1, 4)

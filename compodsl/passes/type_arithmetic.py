@@ -39,6 +39,7 @@ class SlotType:
 class ExprTypes:
     constraints: tuple[ConstraintType, ...]
     slots: tuple[SlotType, ...]
+    lets: dict[str, Shape]  # `let`s that compute on embeddings (heatmaps, similarities)
 
 
 def _scalar(s: Shape) -> str:
@@ -65,13 +66,44 @@ def type_arithmetic(c: Compilation) -> Compilation:
                            "both sides of `~` must have the same width")
             continue
         constraints.append(ConstraintType(k.name, ls, rs))
+    lets: dict[str, Shape] = {}
+    for let in c.spec.of_kind(ir.Let):
+        if not _computes(let.value):
+            continue
+        try:
+            lets[let.name] = inf._const(inf.expr_fact(_inline(let.value, c.spec)), let.value)
+        except ShapeMismatch as e:
+            inf.sink.error("E344", f"`let {let.name}`: {e.message}", let.span, e.hint)
     slots = []
     for a in c.spec.of_kind(ir.Attention):
         t = _slot(a, c, inf)
         if t is not None:
             slots.append(t)
     inf.sink.raise_if_any(CompileError)
-    return c.with_(types=ExprTypes(tuple(constraints), tuple(slots)))
+    return c.with_(types=ExprTypes(tuple(constraints), tuple(slots), lets))
+
+
+def _computes(v: ir.Value) -> bool:
+    """Does this value compute on embeddings (rather than being a plain constant)?"""
+    if isinstance(v, ir.Call):
+        return v.declared or v.fn in ("dot", "cosine", "argmax", "norm") or any(_computes(a) for a in v.args)
+    if isinstance(v, ir.BinOp):
+        return _computes(v.left) or _computes(v.right)
+    return False
+
+
+def _inline(v: ir.Value, spec: ir.Spec) -> ir.Value:
+    """Replace references to other computing `let`s by their values."""
+    if isinstance(v, ir.Ref) and not v.attrs:
+        d = spec.lookup(v.target)
+        if isinstance(d, ir.Let) and _computes(d.value):
+            return _inline(d.value, spec)
+        return v
+    if isinstance(v, ir.Call):
+        return v.model_copy(update={"args": tuple(_inline(a, spec) for a in v.args)})
+    if isinstance(v, ir.BinOp):
+        return v.model_copy(update={"left": _inline(v.left, spec), "right": _inline(v.right, spec)})
+    return v
 
 
 def _slot(a: ir.Attention, c: Compilation, inf: ShapeInference) -> SlotType | None:
@@ -85,12 +117,7 @@ def _slot(a: ir.Attention, c: Compilation, inf: ShapeInference) -> SlotType | No
     if feat is not None:
         v = feat.value
         try:
-            if isinstance(v, ir.Ref) and isinstance(c.spec.lookup(v.target), ir.Embedding):
-                emb = inf.embeddings.get(c.spec.lookup(v.target).name)  # type: ignore[union-attr]
-                d = emb.out[-1] if emb is not None else None
-            elif isinstance(v, (ir.Call, ir.Ref)):
-                shape = inf._const(inf.expr_fact(v), v) if isinstance(v, ir.Ref) or v.declared else None
-                d = shape[-1] if shape else None
+            d = _feature_width(v, c, inf)
         except ShapeMismatch as e:
             inf.sink.error("E342", f"attention `{a.name}` features: {e.message}", feat.span, e.hint)
             return None
@@ -103,10 +130,31 @@ def _slot(a: ir.Attention, c: Compilation, inf: ShapeInference) -> SlotType | No
     return SlotType(a.name, k, width or d or 0)
 
 
+def _feature_width(v: ir.Value, c: Compilation, inf: ShapeInference) -> int | None:
+    """D, the width of f(o_i): a fixed featurizer's size, or an embedding's on a crop."""
+    crop = 64
+    if isinstance(v, ir.Call) and v.fn == "color_histogram":
+        b = v.kwarg("bins")
+        bins = int(py_value(b, c.spec)) if b is not None else 4
+        return bins**3  # joint RGB histogram
+    if isinstance(v, ir.Call) and v.fn == "embedding_features":
+        cv = v.kwarg("crop")
+        crop = int(py_value(cv, c.spec)) if cv is not None else crop
+        v = v.args[0] if v.args else v.kwarg("embedding")  # type: ignore[assignment]
+    if isinstance(v, ir.Ref):
+        decl = c.spec.lookup(v.target)
+        if isinstance(decl, ir.Embedding):
+            done = inf.embeddings.get(decl.name)
+            shape = done.out if done is not None else inf._embedding(decl, ((crop, crop, 3),))
+            return shape[-1]
+    return None
+
+
 def dump(c: Compilation) -> str:
     t = c.types
     assert t is not None
     lines = [f"{len(t.constraints)} constraint(s), {len(t.slots)} attention slot(s)"]
     lines += [f"  constraint {k.name}: {_scalar(k.lhs)} ~ {_scalar(k.rhs)}" for k in t.constraints]
     lines += [f"  attention {s.name}: W is {s.slots}x{s.width}" for s in t.slots]
+    lines += [f"  let {n}: {_scalar(s)}" for n, s in t.lets.items()]
     return "\n".join(lines)
