@@ -43,19 +43,19 @@ class Diagnostic:
         }
 
     def render(self, sources: SourceMap | None = None) -> str:
-        """`file:line:col: error[E104]: message`, the source line, a caret, hint."""
+        """`file:line:col: error[E104]: message`, the source line with a caret
+        under the span, the import chain (innermost importer first), the hint."""
         where = f"{self.span}: " if self.span else ""
         lines = [f"{where}{self.severity}[{self.code}]: {self.message}"]
         text = sources.line(self.span) if (sources and self.span) else None
         if text is not None and self.span is not None:
+            shown = "".join(" " if ch == "\t" or not ch.isprintable() else ch for ch in text)
             gutter = f"{self.span.line:>4} | "
-            lines.append(gutter + text)
-            width = (
-                self.span.end_column - self.span.column
-                if self.span.end_line == self.span.line
-                else len(text) - self.span.column + 1
-            )
-            lines.append(" " * (len(gutter) + self.span.column - 1) + "^" * max(1, width))
+            lines.append((gutter + shown).rstrip())
+            start = min(max(1, self.span.column), len(shown) + 1)
+            end = self.span.end_column if self.span.end_line == self.span.line else len(shown) + 1
+            width = max(1, min(end, len(shown) + 1) - start)
+            lines.append(" " * (len(gutter) + start - 1) + "^" * width)
         for link in reversed(self.chain):
             lines.append(f"  imported from {link}")
         if self.hint:
@@ -120,7 +120,7 @@ class DiagnosticSink:
         self.items.extend(diagnostics)
 
     def raise_if_any(self, cls: type[CompoError] = CompoError) -> None:
-        errors = [d for d in self.items if d.severity == "error"]
+        errors = list(dict.fromkeys(d for d in self.items if d.severity == "error"))
         if errors:
             raise cls(sorted(errors, key=_order))
 
@@ -148,7 +148,8 @@ class SourceMap:
         self._lines: dict[str, list[str]] = {}
 
     def add(self, file: str, text: str) -> None:
-        self._lines[file] = text.splitlines()
+        # Lines as the lexer counts them: only "\n" ends a line (not \f, \v, U+2028).
+        self._lines[file] = text.split("\n")
 
     def line(self, span: Span) -> str | None:
         lines = self._lines.get(span.file)

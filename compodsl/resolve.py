@@ -454,11 +454,11 @@ class FileResolver:
     # ---- checks against the registry ---------------------------------------
     def expect_decl(self, ref: ir.Ref, node: ast.Node, kinds: tuple[str, ...], what: str) -> None:
         kind, role = self.decl_kind(ref)
-        if kind in ("?", "unknown"):
+        if kind in ("?", "unknown", "alias"):  # an alias alone is reported by `name`
             return
         if kind not in kinds and role not in kinds:
-            self.sink.error("E106", f"`{ref.text}` is a {role or kind}, but {what} must be a "
-                            + " or ".join(kinds), node.span,
+            self.sink.error("E106", f"`{ref.text}` is {_a(role or kind)}, but {what} must be {_a(kinds[0])}"
+                            + "".join(f" or {k}" for k in kinds[1:]), node.span,
                             did_you_mean(ref.text, [n for n, s in self.symbols.items()
                                                     if s.kind in kinds or s.role in kinds]))
 
@@ -550,7 +550,7 @@ class FileResolver:
             if isinstance(v, ir.Call) and not v.declared:
                 k = registry.get(v.fn)
                 if k is not None and k.role not in top_roles:
-                    self.sink.error("E205", f"`{v.fn}` is a {k.role}, expected a " + " or ".join(top_roles),
+                    self.sink.error("E205", f"`{v.fn}` is {_a(k.role)}, expected {_a(' or '.join(top_roles))}",
                                     node.span, did_you_mean(v.fn, registry.names(*top_roles)))
                     return
         self._walk_calls(v, node, roles)
@@ -585,7 +585,7 @@ class FileResolver:
         if k is None:
             return  # already reported by `call`
         if k.role not in roles:
-            self.sink.error("E205", f"`{call.fn}` is a {k.role}, but {context} needs a " + " or ".join(roles),
+            self.sink.error("E205", f"`{call.fn}` is {_a(k.role)}, but {context} needs {_a(' or '.join(roles))}",
                             node.callee.span, did_you_mean(call.fn, registry.names(*roles)))
             return
         self._walk_calls(call, node, roles)
@@ -608,7 +608,7 @@ class FileResolver:
                 data[name] = self.to_py(a)
                 spans[name] = n.span
             for k in kwargs:
-                if k.name in data:
+                if k.name in data and k.name in kind.positional[:len(args)]:  # name twice: see `call`
                     self.sink.error("E207", f"parameter `{k.name}` of {what} is given twice", kw_nodes[k.name].span,
                                     "give it either by position or by name")
                 data[k.name] = self.to_py(k.value)
@@ -752,6 +752,11 @@ def _pydantic_words(e: Any) -> str:
     return words.get(t, str(e["msg"]).lower())
 
 
+def _a(noun: str) -> str:
+    """`a robot`, `an element`."""
+    return ("an " if noun[:1] in "aeiou" else "a ") + noun
+
+
 def _outputs(spec: ir.Spec) -> set[str]:
     return {d.output for d in spec.decls if isinstance(d, ir.Module)}
 
@@ -839,7 +844,7 @@ class Loader:
         spec = r.run()
         # Imports that failed to load leave their names unknown; don't cascade.
         missing = {d.alias or import_alias(d.path) for d in src.decls if isinstance(d, ast.Import)} - set(library)
-        errors = [x for x in r.sink.items if not _mentions_alias(x, missing)]
+        errors = list(dict.fromkeys(x for x in r.sink.items if not _mentions_alias(x, missing)))
         self.diagnostics.extend(_chained(errors, chain))
         if errors:
             self.failed.add(path)

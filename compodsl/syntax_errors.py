@@ -178,12 +178,17 @@ MISTAKES: tuple[Mistake, ...] = (
              "let x f()", "let x \"s\"")),
     Mistake("E028", "expected a value after `{prev}`, found {found}",
             "write a value after `{prev}`",
-            (*_blocks("a = }"), *_blocks("a = b = 1"), "let x =", "let x = \nlet y = 1",
+            (*_blocks("a = }"), "let x =", "let x = \nlet y = 1",
              "let x = f(a = )", "let x = [1, , 2]", "let x = f(1, , 2)", "let x = 1 +", "let x = 1 + }",
              "element e =", "let x = (1 + )", "let x = 1 * \nlet y = 1")),
 )
 
 
+MISTAKES += (
+    Mistake("E029", "unexpected `=` after `{prev}`: the statement before it has no value",
+            "give it a value (`name = value`), or remove the stray `=`",
+            (*_blocks("a = b = 1"), *_blocks("a = b.c = 1"), "let x = b = 1", "let x = f(a = b = 1)")),
+)
 MISTAKES_BY_CODE = {m.code: m for m in MISTAKES}
 _PYTHON_WORDS = frozenset({"def", "class", "return", "from", "function", "fn", "lambda", "if", "for", "while"})
 
@@ -298,11 +303,13 @@ class _Tokens:
                 return e.token  # type: ignore[no-any-return]
             except UnexpectedCharacters as e:
                 self._inner = None
-                self.rec.bad_character(e)
+                skip, stands_for = self.rec.bad_character(e)
                 state = self.thread.state
                 pos = state.line_ctr.char_pos
                 if e.pos_in_stream is None or pos == e.pos_in_stream:
-                    state.line_ctr.feed(state.text.text[pos:pos + 1])
+                    state.line_ctr.feed(state.text.text[pos:pos + skip])
+                if stands_for is not None:
+                    return stands_for
 
 
 class Recovery:
@@ -314,7 +321,6 @@ class Recovery:
         self.keywords = keyword_types(parser)
         self._last_error_line = 0
         self._shifted_since_error = 99
-        self._bad_run: tuple[int, int] | None = None  # (pos, length) of the last reported bad characters
         self._last_error_key: tuple[Any, ...] | None = None
 
     # -- the loop --
@@ -353,43 +359,53 @@ class Recovery:
         self.diagnostics.append(d)
 
     # -- characters --
-    def bad_character(self, e: UnexpectedCharacters) -> None:
+    def bad_character(self, e: UnexpectedCharacters) -> tuple[int, Token | None]:
+        """Report characters no token starts with; how many to skip, and the
+        token they stand for, if any.
+
+        A run of them is one diagnostic. An unclosed or single-quoted string
+        is read as the string it was meant to be, so parsing goes on as if it
+        were written right."""
         pos: int = e.pos_in_stream or 0
-        if self._bad_run is not None and pos == self._bad_run[0] + self._bad_run[1] and \
-                self.text[pos] not in "\n\"" and not self.text[pos].isspace():
-            # Extend the previous diagnostic over a run of bad characters.
-            start, length = self._bad_run
-            self._bad_run = (start, length + 1)
-            prev = self.diagnostics[-1]
-            assert prev.span is not None
-            run = self.text[start:start + length + 1]
-            self.diagnostics[-1] = Diagnostic(prev.code, f"unexpected characters `{run}`",
-                                              Span(self.file, prev.span.line, prev.span.column, prev.span.line,
-                                                   prev.span.column + length + 1), prev.hint)
-            return
-        self._last_error_line = e.line or 0
-        self._shifted_since_error = 0
-        ch = self.text[pos] if pos < len(self.text) else "?"
+        text = self.text
         line, column = max(1, e.line or 1), max(1, e.column or 1)
-        span = Span.point(self.file, line, column)
-        self._bad_run = (pos, 1)
-        if ch == ";":
-            self.report(Diagnostic("E021", "`;` ends nothing in compodsl: statements are separated by "
-                                   "spaces or new lines", span, "remove the `;`"))
-        elif ch == '"':
-            rest = self.text[pos:].split("\n", 1)[0]
+        self._last_error_line, self._shifted_since_error = line, 0
+        ch = text[pos] if pos < len(text) else "?"
+        rest = text[pos:].split("\n", 1)[0]
+        if ch == '"':
             self.report(Diagnostic("E022", "string is not closed on its line",
                                    Span(self.file, line, column, line, column + max(1, len(rest))),
                                    "add the closing `\"` (strings cannot span lines)"))
-            self._bad_run = None
-        elif ch == "'":
-            self.report(Diagnostic("E023", "strings are written in double quotes, found `'`", span,
+            width = max(1, len(rest.rstrip()))
+            return width, self._string_token(rest[:width] + '"', pos, line, column, width)
+        if ch == "'":
+            close = rest.find("'", 1)
+            width = close + 1 if close > 0 else 1
+            self.report(Diagnostic("E023", "strings are written in double quotes, found `'`",
+                                   Span(self.file, line, column, line, column + width),
                                    "write \"...\" instead of '...'"))
-            self._bad_run = None
-        else:
-            shown = ch if ch.isprintable() else repr(ch)[1:-1]
-            self.report(Diagnostic("E002", f"unexpected character `{shown}`", span,
-                                   "remove it" if ch.isprintable() else "remove this invisible character"))
+            if close > 0:
+                body = rest[1:close].replace("\\", "\\\\").replace('"', '\\"')
+                return width, self._string_token(f'"{body}"', pos, line, column, width)
+            return width, None
+        if ch == ";":
+            self.report(Diagnostic("E021", "`;` ends nothing in compodsl: statements are separated by "
+                                   "spaces or new lines", Span.point(self.file, line, column), "remove the `;`"))
+            return 1, None
+        width = 1
+        while width < len(rest) and _cannot_start_token(rest[width]):
+            width += 1
+        run = rest[:width] if ch != "\n" else ch
+        shown = "".join(c if c.isprintable() else repr(c)[1:-1] for c in run)
+        what = f"character `{shown}`" if width == 1 else f"characters `{shown}`"
+        invisible = not all(c.isprintable() for c in run)
+        self.report(Diagnostic("E002", f"unexpected {what}", Span(self.file, line, column, line, column + width),
+                               "remove this invisible character" if invisible else "remove it"))
+        return width, None
+
+    @staticmethod
+    def _string_token(value: str, pos: int, line: int, column: int, width: int) -> Token:
+        return Token("STRING", value, pos, line, column, line, column + width, pos + width)
 
     # -- tokens --
     def unexpected(self, e: UnexpectedToken, ps: Any, tokens: _Tokens) -> None:
@@ -400,8 +416,11 @@ class Recovery:
         if not quiet:
             self.report(self.describe(e, ps, tokens))
             self._last_error_line = tok.line or 0
-        self._shifted_since_error = 0
         self.resynchronise(tok, ps, tokens)
+        # Errors right after resuming at the very token that failed are
+        # likely echoes of this one; after a fresh statement they are real.
+        echo = tokens.pending[:1] == [tok] and not tokens.at_line_start(tok)
+        self._shifted_since_error = 0 if echo else 99
 
     def unclosed_block(self, tok: Token, ps: Any, tokens: _Tokens) -> bool:
         """An error on a later line that starts, at column 1, with a top-level
@@ -499,11 +518,9 @@ class Recovery:
 
     @staticmethod
     def open_bracket(values: list[Any], kinds: tuple[str, ...]) -> Token | None:
-        """The innermost bracket still open on the parser stack."""
-        for v in reversed(values):
-            if isinstance(v, Token) and v.type in kinds:
-                return v
-        return None
+        """The innermost bracket of `kinds` still open on the parser stack."""
+        i = _open_index(values, kinds)
+        return values[i] if i is not None else None
 
     # -- resynchronisation --
     def resynchronise(self, tok: Token, ps: Any, tokens: _Tokens) -> None:
@@ -585,11 +602,8 @@ class Recovery:
 
     @staticmethod
     def brace_index(values: list[Any]) -> int | None:
-        for i in range(len(values) - 1, -1, -1):
-            v = values[i]
-            if isinstance(v, Token) and v.type == "LBRACE":
-                return i
-        return None
+        """Stack index of the innermost `{` still open."""
+        return _open_index(values, ("LBRACE",))
 
     def _top(self, ps: Any, below: int | None = None) -> int:
         frame = self.top_frame(ps, below)
@@ -614,6 +628,24 @@ class Recovery:
                                self.token_span(brace), f"add `}}` before line {line}"))
 
 
+def _open_index(values: list[Any], kinds: tuple[str, ...]) -> int | None:
+    """Index of the innermost opener of `kinds` on the value stack whose closer
+    is not on the stack too (a closed block may wait there for its reduction)."""
+    closed = 0
+    for i in range(len(values) - 1, -1, -1):
+        v = values[i]
+        if not isinstance(v, Token):
+            continue
+        if v.type in _CLOSERS:
+            closed += 1
+        elif v.type in _OPENERS:
+            if closed:
+                closed -= 1
+            elif v.type in kinds:
+                return i
+    return None
+
+
 def _shifts_on(states: Any, stack: list[Any], terminal: str) -> bool:
     """Would a parser with this state stack shift `terminal`, after reductions?"""
     stack = list(stack)
@@ -628,6 +660,10 @@ def _shifts_on(states: Any, stack: list[Any], terminal: str) -> bool:
         if size:
             del stack[-size:]
         stack.append(states[stack[-1]][arg.origin.name][1])
+
+
+def _cannot_start_token(ch: str) -> bool:
+    return not (ch.isspace() or ch.isalnum() or ch in "_\"'#;()[]{}=,.:/*+-~")
 
 
 def _leading_word(text: str, start: int) -> str:
