@@ -18,7 +18,7 @@ from torch import Tensor, nn
 
 from compodsl import ir
 from compodsl.lower.layers import BuildContext, build_layer
-from compodsl.passes.infer_shapes import EmbeddingShapes, FamilyShapes, MemberShapes, layer_params
+from compodsl.passes.infer_shapes import EmbeddingShapes, FamilyShapes, MemberShapes, layer_params, slot_output
 from compodsl.spans import Span
 
 if TYPE_CHECKING:
@@ -29,7 +29,8 @@ class BankModule(nn.Module):
     """One member of a module family (or one embedding): a layer pipeline on named inputs."""
 
     def __init__(self, name: str, pipeline: ir.Pipeline, names: tuple[str, ...], shapes: MemberShapes,
-                 spec: ir.Spec, span: Span | None, family: str, dov: str | None, value: str | None) -> None:
+                 spec: ir.Spec, span: Span | None, family: str, dov: str | None, value: str | None,
+                 root: ir.Spec | None = None) -> None:
         super().__init__()
         self.name = name
         self.family = family
@@ -41,7 +42,12 @@ class BankModule(nn.Module):
         self.out_shape = shapes.out
         self.spatial_in = tuple(len(s) == 3 for s in shapes.inputs)
         self.spatial_out = len(shapes.out) == 3
-        ctx = BuildContext(dict(zip(names, shapes.inputs, strict=False)), span)
+        slots = {}
+        for layer in pipeline.layers:
+            if layer.name == "attention_slots":
+                att = str(layer_params(layer, spec).attention)  # type: ignore[union-attr]
+                slots[att] = slot_output(att, spec, root or spec)
+        ctx = BuildContext(dict(zip(names, shapes.inputs, strict=False)), span, slots)
         outs = shapes.layers[1:] + (shapes.out,)
         self.layers = nn.ModuleList(
             build_layer(layer.name, layer_params(layer, spec), s_in, s_out, ctx, layer.span or span)
@@ -97,7 +103,7 @@ class ModuleBank(nn.Module):
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(member_seed(seed, label))
             return BankModule(label, fs.pipeline, fs.input_names, fs.member(value), fs.owner, fs.family.decl.span,
-                              fs.family.name, fs.family.dov, value)
+                              fs.family.name, fs.family.dov, value, spec)
 
     @staticmethod
     def _embedding(es: EmbeddingShapes, spec: ir.Spec, seed: int) -> BankModule:
@@ -105,7 +111,7 @@ class ModuleBank(nn.Module):
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(member_seed(seed, "embedding:" + name))
             return BankModule(name, es.pipeline, es.names, MemberShapes(es.inputs, es.layers, es.out), es.owner,
-                              es.decl.span, name, None, None)
+                              es.decl.span, name, None, None, spec)
 
     def member(self, family: str, value: str | None) -> BankModule:
         return self.members[family if value is None else f"{family}[{value}]"]  # type: ignore[return-value]

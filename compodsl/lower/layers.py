@@ -11,6 +11,7 @@ as cameras deliver them.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -19,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from compodsl.passes.layer_shapes import ACTIVATIONS, Shape, other_name
+from compodsl.passes.layer_shapes import ACTIVATIONS, Shape, other_name, resnet_v2_plan
 from compodsl.spans import Span
 
 
@@ -27,6 +28,7 @@ from compodsl.spans import Span
 class BuildContext:
     names: dict[str, Shape]  # the module's named inputs and their compile-time shapes
     span: Span | None
+    slots: dict[str, tuple[int, int]]  # attention name -> (K slots, numbers per slot position)
 
 
 Builder = Callable[[Any, Shape, Shape, BuildContext], "Layer"]
@@ -66,7 +68,7 @@ def _get(p: Any, name: str, default: Any) -> Any:
     return getattr(p, name, default) if p is not None else default
 
 
-@layer_impl("dense", "linear")
+@layer_impl("dense")
 def _dense(p: Any, s: Shape, out: Shape, ctx: BuildContext) -> Layer:
     return Apply(nn.Linear(s[0], out[0]))
 
@@ -77,7 +79,8 @@ def _action(p: Any, s: Shape, out: Shape, ctx: BuildContext) -> Layer:
 
 
 class Bottleneck(Layer):
-    """Linear to a narrow width, ReLU, dropout: the module interface of §3.3.4."""
+    """Linear to a narrow width, ReLU, dropout: the module interface of §3.3.4
+    (§3.4.3: "12-unit bottleneck, ReLU, dropout keep 0.8")."""
 
     def __init__(self, n_in: int, n_out: int, dropout: float) -> None:
         super().__init__()
@@ -90,38 +93,15 @@ class Bottleneck(Layer):
 
 @layer_impl("bottleneck")
 def _bottleneck(p: Any, s: Shape, out: Shape, ctx: BuildContext) -> Layer:
-    return Bottleneck(s[0], out[0], float(_get(p, "dropout", 0.0)))
-
-
-def _padding(kernel: tuple[int, int], padding: str) -> tuple[int, int, int, int]:
-    if padding == "valid":
-        return (0, 0, 0, 0)
-    kh, kw = kernel
-    return ((kw - 1) // 2, kw // 2, (kh - 1) // 2, kh // 2)
-
-
-class Conv(Layer):
-    def __init__(self, c_in: int, c_out: int, kernel: tuple[int, int], stride: int, padding: str) -> None:
-        super().__init__()
-        self.pad = _padding(kernel, padding)
-        self.conv = nn.Conv2d(c_in, c_out, kernel, stride=stride)
-
-    def forward(self, x: Tensor, env: dict[str, Tensor]) -> Tensor:
-        if any(self.pad):
-            x = F.pad(x, self.pad)
-        return self.conv(x)  # type: ignore[no-any-return]
+    return Bottleneck(s[0], out[0], float(p.dropout))
 
 
 @layer_impl("conv")
 def _conv(p: Any, s: Shape, out: Shape, ctx: BuildContext) -> Layer:
-    k = tuple(int(v) for v in _get(p, "kernel", (3, 3)))
-    return Conv(s[2], out[2], (k[0], k[1]), int(_get(p, "stride", 1)), str(_get(p, "padding", "same")))
+    return Apply(nn.Conv2d(s[2], out[2], tuple(p.kernel), stride=p.stride, padding=p.padding))
 
 
-_ACT: dict[str, Callable[[], nn.Module]] = {
-    "relu": nn.ReLU, "tanh": nn.Tanh, "sigmoid": nn.Sigmoid, "elu": nn.ELU, "leaky_relu": nn.LeakyReLU,
-    "softplus": nn.Softplus, "gelu": nn.GELU, "identity": nn.Identity,
-}
+_ACT: dict[str, Callable[[], nn.Module]] = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}
 
 
 def _activation(cls: Callable[[], nn.Module]) -> Builder:
@@ -129,26 +109,39 @@ def _activation(cls: Callable[[], nn.Module]) -> Builder:
 
 
 for _name in ACTIVATIONS:
-    if _name in _ACT:
-        layer_impl(_name)(_activation(_ACT[_name]))
-
-
-@layer_impl("layer_norm")
-def _layer_norm(p: Any, s: Shape, out: Shape, ctx: BuildContext) -> Layer:
-    return Apply(nn.LayerNorm(s[0]) if len(s) == 1 else nn.GroupNorm(1, s[2]))
+    layer_impl(_name)(_activation(_ACT[_name]))
 
 
 @layer_impl("dropout")
 def _dropout(p: Any, s: Shape, out: Shape, ctx: BuildContext) -> Layer:
-    rate = _get(p, "rate", None)
-    rate = _get(p, "p", None) if rate is None else rate
-    rate = _get(p, "dropout", 0.5) if rate is None else rate
-    return Apply(nn.Dropout(float(rate)))
+    return Apply(nn.Dropout(float(p.p)))
+
+
+class Normalize(Layer):
+    def forward(self, x: Tensor, env: dict[str, Tensor]) -> Tensor:
+        return F.normalize(x, dim=-1)
+
+
+@layer_impl("normalize")
+def _normalize(p: Any, s: Shape, out: Shape, ctx: BuildContext) -> Layer:
+    return Normalize()
+
+
+class SpatialMap(Layer):
+    """Marks the map that `<embedding>.spatial(x)` returns; identity otherwise."""
+
+    def forward(self, x: Tensor, env: dict[str, Tensor]) -> Tensor:
+        return x
+
+
+@layer_impl("spatial_map")
+def _spatial_map(p: Any, s: Shape, out: Shape, ctx: BuildContext) -> Layer:
+    return SpatialMap()
 
 
 class SpatialSoftmax(Layer):
     """Feature points: each channel's expected image position under a softmax
-    over its activations (Levine et al.; §3.4.3). Output [x_1..x_C, y_1..y_C]."""
+    over its activations (§3.4.3). Output [x_1..x_C, y_1..y_C] in [-1, 1]."""
 
     def __init__(self, h: int, w: int) -> None:
         super().__init__()
@@ -173,9 +166,14 @@ class MeanPool(Layer):
         return x.mean(dim=(2, 3))
 
 
-@layer_impl("mean_pool", "global_mean_pool")
+@layer_impl("mean_pool")
 def _mean_pool(p: Any, s: Shape, out: Shape, ctx: BuildContext) -> Layer:
     return MeanPool()
+
+
+@layer_impl("max_pool")
+def _max_pool(p: Any, s: Shape, out: Shape, ctx: BuildContext) -> Layer:
+    return Apply(nn.MaxPool2d(tuple(p.kernel)))
 
 
 class Flatten(Layer):
@@ -207,40 +205,68 @@ def _join(p: Any, s: Shape, out: Shape, ctx: BuildContext) -> Layer:
 
 
 class ResnetBlock(Layer):
-    """Pre-activation residual block(s) (ResNet v2, as Grasp2Vec's encoders), no
-    batch norm so a sample's output does not depend on the rest of its batch."""
+    """A pre-activation (v2) bottleneck residual block: 1x1 -> 3x3 (stride) ->
+    1x1 to `c_out` channels, bottleneck width c_out / 4. No batch norm, so a
+    sample's output does not depend on the rest of its batch (grouped
+    execution equals the per-world loop)."""
 
-    def __init__(self, c_in: int, c_out: int, stride: int, blocks: int) -> None:
+    def __init__(self, c_in: int, c_out: int, stride: int, width: int | None = None) -> None:
         super().__init__()
-        self.convs = nn.ModuleList()
-        self.skips = nn.ModuleList()
-        for _ in range(max(1, blocks)):
-            self.convs.append(nn.ModuleList([nn.Conv2d(c_in, c_out, 3, stride=stride, padding=1),
-                                             nn.Conv2d(c_out, c_out, 3, padding=1)]))
-            self.skips.append(nn.Conv2d(c_in, c_out, 1, stride=stride) if (c_in != c_out or stride != 1)
-                              else nn.Identity())
-            c_in, stride = c_out, 1
+        mid = width or max(1, c_out // 4)
+        self.a = nn.Conv2d(c_in, mid, 1)
+        self.b = nn.Conv2d(mid, mid, 3, stride=stride, padding=1)
+        self.c = nn.Conv2d(mid, c_out, 1)
+        self.skip = nn.Conv2d(c_in, c_out, 1, stride=stride) if (c_in != c_out or stride != 1) else None
 
     def forward(self, x: Tensor, env: dict[str, Tensor]) -> Tensor:
-        for pair, skip in zip(self.convs, self.skips, strict=False):
-            a, b = pair[0], pair[1]  # type: ignore[index]
-            y = b(F.relu(a(F.relu(x))))
-            x = skip(x) + y
+        pre = F.relu(x)
+        y = self.c(F.relu(self.b(F.relu(self.a(pre)))))
+        return (self.skip(pre) if self.skip is not None else x) + y
+
+
+@layer_impl("resnet_block")
+def _resnet_block(p: Any, s: Shape, out: Shape, ctx: BuildContext) -> Layer:
+    return ResnetBlock(s[2], out[2], int(p.stride))
+
+
+class ResnetV2(Layer):
+    """The first stages of ResNet-50 v2 (§5.3): a 7x7 stride-2 stem, a 3x3
+    stride-2 max pool, then bottleneck blocks per stage (3, 4, 6, 3)."""
+
+    def __init__(self, c_in: int, stages: int, width: float) -> None:
+        super().__init__()
+        plan = resnet_v2_plan(stages, width)
+        stem = max(4, int(64 * width))
+        self.stem = nn.Conv2d(c_in, stem, 7, stride=2, padding=3)
+        self.pool = nn.MaxPool2d(3, stride=2, padding=1)
+        blocks: list[nn.Module] = []
+        c = stem
+        for i, (n, mid, c_out) in enumerate(plan):
+            for j in range(n):
+                blocks.append(ResnetBlock(c, c_out, 2 if (i > 0 and j == 0) else 1, mid))
+                c = c_out
+        self.blocks = nn.ModuleList(blocks)
+
+    def forward(self, x: Tensor, env: dict[str, Tensor]) -> Tensor:
+        x = self.pool(self.stem(x))
+        for b in self.blocks:
+            x = b(x, env)
         return x
 
 
-@layer_impl("resnet_block", "resnet")
-def _resnet(p: Any, s: Shape, out: Shape, ctx: BuildContext) -> Layer:
-    return ResnetBlock(s[2], out[2], int(_get(p, "stride", 1)), int(_get(p, "blocks", 1)))
+@layer_impl("resnet_v2")
+def _resnet_v2(p: Any, s: Shape, out: Shape, ctx: BuildContext) -> Layer:
+    return ResnetV2(s[2], int(p.stages), float(p.width))
 
 
 class GaussianHead(Layer):
-    """Mean of a diagonal Gaussian over actions; `log_std` is a free parameter."""
+    """Mean of a diagonal Gaussian over actions; `log_std` a learned vector
+    starting at log(init_std) (state independent)."""
 
-    def __init__(self, n_in: int, n_out: int) -> None:
+    def __init__(self, n_in: int, n_out: int, init_std: float) -> None:
         super().__init__()
         self.mean = nn.Linear(n_in, n_out)
-        self.log_std = nn.Parameter(torch.zeros(n_out))
+        self.log_std = nn.Parameter(torch.full((n_out,), math.log(init_std)))
 
     def forward(self, x: Tensor, env: dict[str, Tensor]) -> Tensor:
         return self.mean(x)  # type: ignore[no-any-return]
@@ -248,7 +274,7 @@ class GaussianHead(Layer):
 
 @layer_impl("gaussian")
 def _gaussian(p: Any, s: Shape, out: Shape, ctx: BuildContext) -> Layer:
-    return GaussianHead(s[0], out[0])
+    return GaussianHead(s[0], out[0], float(p.init_std))
 
 
 @layer_impl("categorical")
@@ -256,43 +282,81 @@ def _categorical(p: Any, s: Shape, out: Shape, ctx: BuildContext) -> Layer:
     return Apply(nn.Linear(s[0], out[0]))  # logits; the loss or sampler applies the softmax
 
 
-class AttentionSlot(Layer):
-    """K task-specific slots over N proposals (§4.3).
+class AttentionSlots(Layer):
+    """K task-specific slots W in R^{K x D} over N proposals (§4.3); their
+    positions are concatenated to the features.
 
-    Input (B, N, D+4): a feature f(o_i) of width D and a box g(o_i) = (x0, y0,
-    x1, y1). p(o_i|w_j) = softmax_i(w_j . f(o_i) / |f(o_i)|); W is not
+    The proposals arrive as the module input named after the attention
+    declaration, (B, N, D + 4): a feature f(o_i) of width D and a box g(o_i) =
+    (x0, y0, x1, y1). p(o_i|w_j) = softmax_i(w_j . f(o_i) / |f(o_i)|); W is not
     normalised (it sets the peakiness). Training: the soft position
-    sum_i centre(g(o_i)) p(o_i|w_j); evaluation: the centre of the argmax box.
+    nu_j = sum_i g(o_i) p(o_i|w_j); evaluation: the argmax proposal's box.
     The last probabilities are kept for the entropy regulariser.
     """
 
-    def __init__(self, slots: int, width: int) -> None:
+    def __init__(self, attention: str, slots: int, width: int, per_slot: int) -> None:
         super().__init__()
+        self.attention = attention
         self.weight = nn.Parameter(torch.randn(slots, width) * 0.1)
         self.width = width
+        self.per_slot = per_slot
         self.last_probs: Tensor | None = None
 
-    def probs(self, x: Tensor) -> Tensor:
-        f = x[..., : self.width]
+    def probs(self, proposals: Tensor) -> Tensor:
+        f = proposals[..., : self.width]
         f = f / f.norm(dim=-1, keepdim=True).clamp_min(1e-8)
         return torch.softmax(torch.einsum("bnd,kd->bkn", f, self.weight), dim=-1)  # (B, K, N)
 
-    def forward(self, x: Tensor, env: dict[str, Tensor]) -> Tensor:
-        p = self.probs(x)
-        box = x[..., self.width:self.width + 4]
-        centre = torch.stack([(box[..., 0] + box[..., 2]) / 2, (box[..., 1] + box[..., 3]) / 2], dim=-1)
+    def positions(self, proposals: Tensor) -> Tensor:
+        p = self.probs(proposals)
+        box = proposals[..., self.width:self.width + 4]
+        if self.per_slot == 2:
+            box = torch.stack([(box[..., 0] + box[..., 2]) / 2, (box[..., 1] + box[..., 3]) / 2], dim=-1)
         if self.training:
             self.last_probs = p
-            pos = torch.einsum("bkn,bnc->bkc", p, centre)
+            pos = torch.einsum("bkn,bnc->bkc", p, box)
         else:
             idx = p.argmax(dim=-1)  # (B, K)
-            pos = torch.gather(centre, 1, idx.unsqueeze(-1).expand(-1, -1, 2))
+            pos = torch.gather(box, 1, idx.unsqueeze(-1).expand(-1, -1, box.shape[-1]))
         return pos.flatten(1)
 
+    def forward(self, x: Tensor, env: dict[str, Tensor]) -> Tensor:
+        return torch.cat([x, self.positions(env[self.attention])], dim=-1)
 
-@layer_impl("attention_slot", "attention")
-def _attention(p: Any, s: Shape, out: Shape, ctx: BuildContext) -> Layer:
-    return AttentionSlot(int(_get(p, "slots", 1)), s[1] - 4)
+
+@layer_impl("attention_slots")
+def _attention_slots(p: Any, s: Shape, out: Shape, ctx: BuildContext) -> Layer:
+    name = str(p.attention)
+    n, d4 = ctx.names[name]  # proposals (N, D + 4), added as an input by shape inference
+    k, per_slot = ctx.slots[name]
+    return AttentionSlots(name, k, d4 - 4, per_slot)
+
+
+class ObjectPointer(Layer):
+    """Object-centric pick and place (§6.4.2): a softmax over `objects`
+    positions picks the grasp point (weighted average in training, argmax at
+    test); a dense layer on the features and weights gives the place point."""
+
+    def __init__(self, n_in: int, objects: int, coords: int) -> None:
+        super().__init__()
+        self.objects = objects
+        self.coords = coords
+        self.logits = nn.Linear(n_in, objects)
+        self.place = nn.Linear(n_in + objects, coords)
+
+    def forward(self, x: Tensor, env: dict[str, Tensor]) -> Tensor:
+        w = torch.softmax(self.logits(x), dim=-1)
+        pos = x[..., : 3 * self.objects].reshape(x.shape[0], self.objects, 3)[..., : self.coords]
+        if self.training:
+            grasp = torch.einsum("bo,boc->bc", w, pos)
+        else:
+            grasp = torch.gather(pos, 1, w.argmax(-1)[:, None, None].expand(-1, 1, self.coords))[:, 0]
+        return torch.cat([grasp, self.place(torch.cat([x, w], dim=-1))], dim=-1)
+
+
+@layer_impl("object_pointer")
+def _object_pointer(p: Any, s: Shape, out: Shape, ctx: BuildContext) -> Layer:
+    return ObjectPointer(s[0], int(p.objects), int(p.coords))
 
 
 def build_layer(name: str, params: Any, in_shape: Shape, out_shape: Shape, ctx: BuildContext,

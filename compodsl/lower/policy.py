@@ -50,6 +50,8 @@ def input_plans(table: ShapeTable, family: str, outputs: dict[str, str]) -> tupl
             plans.append(InputPlan("field", name))
         elif path in outputs:
             plans.append(InputPlan("module", outputs[path]))
+        elif path.endswith(".proposals"):  # an attention's proposals, given under its name
+            plans.append(InputPlan("field", path[: -len(".proposals")]))
         else:
             decl = next(v for v in fs.family.decl.inputs if _text(v) == path)
             plans.append(InputPlan("expr", path, expr=decl))

@@ -123,6 +123,13 @@ def obs_shape(call: ir.Call, spec: ir.Spec, robot: RobotFacts | None) -> tuple[S
     if isinstance(cam, DeclRef):
         h, w, _ = _camera_shape(cam, spec)
         return ((h, w, 1) if call.fn == "segmentation" else (h, w, 3)), False
+    world = getattr(p, "world", None)  # a rendered element, e.g. a crafting grid
+    if isinstance(world, DeclRef):
+        el = spec.lookup(world.target)
+        if isinstance(el, ir.Element):
+            wp = params(el.value, owner_of(spec, world.target))
+            if hasattr(wp, "height") and hasattr(wp, "width"):
+                return (int(wp.height), int(wp.width), 3), False
     elements = getattr(p, "elements", None)
     if isinstance(elements, list):
         return (3 * len(elements),), False
@@ -214,15 +221,8 @@ class _Ctx:
         self.root = root
 
     def slot_output(self, attention: str) -> tuple[int, int]:
-        """Slots K of a declared attention and numbers per slot (a box: 4, a centre: 2)."""
-        a = self.spec.lookup(attention) or self.root.lookup(attention)
-        if not isinstance(a, ir.Attention):
-            raise ShapeMismatch(f"`{attention}` is not a declared attention", "declare `attention NAME { ... }`")
-        k = setting(a.settings, "slots")
-        pos = setting(a.settings, "position")
-        slots = int(py_value(k.value, self.spec)) if k is not None else 1
-        per = 2 if pos is not None and py_value(pos.value, self.spec) == "center" else 4
-        return slots, per
+        return slot_output(attention, self.spec, self.root)
+
 
     def named(self, name: str) -> Shape:
         if name in self.names:
@@ -234,6 +234,18 @@ class _Ctx:
             raise ShapeMismatch("`action` is sized by the robot, and this module's members serve robots with "
                                 "different action sizes", "end the robot module, indexed by the robot dov, with `action`")
         return self.actions
+
+
+def slot_output(attention: str, spec: ir.Spec, root: ir.Spec) -> tuple[int, int]:
+    """Slots K of a declared attention and numbers per slot position (a box: 4, a centre: 2)."""
+    a = spec.lookup(attention) or root.lookup(attention)
+    if not isinstance(a, ir.Attention):
+        raise ShapeMismatch(f"`{attention}` is not a declared attention", "declare `attention NAME { ... }`")
+    k = setting(a.settings, "slots")
+    pos = setting(a.settings, "position")
+    slots = int(py_value(k.value, root)) if k is not None else 1
+    per = 2 if pos is not None and py_value(pos.value, root) == "center" else 4
+    return slots, per
 
 
 def run_pipeline(pipeline: ir.Pipeline, inputs: Sequence[Shape], names: Sequence[str], spec: ir.Spec,
@@ -338,10 +350,12 @@ class ShapeInference:
         return Fact.table(self.robot_dov, [obs_shape(call, owner, r)[0] for r in robots])
 
     def path_fact(self, ref: ir.Ref) -> Fact:
-        """The shape of `obs.image`, `obs.intrinsic`, `ref.image.first`, `demo.pre`..."""
+        """The shape of `obs.image`, `obs.intrinsic`, `ref.image.first`, `demo.action`..."""
         for a in ref.attrs:
             if a in self.fields:
                 return self.fields[a].fact
+        if ref.attrs and ref.attrs[-1] == "action" and "action" in self.outputs:
+            return self.outputs["action"]  # the demonstrated action has the policy's action size
         if ref.target == "obs" and ref.attrs and ref.attrs[0] in ("intrinsic", "extrinsic"):
             return self._side_fact(ref.attrs[0], ref)
         images = [f for f in self.fields.values() if len(f.fact.shapes[0]) == 3]
@@ -374,6 +388,8 @@ class ShapeInference:
         if isinstance(v, ir.Ref):
             if v.target in OBS_ROOTS:
                 return self.path_fact(v)
+            if v.attrs == ("proposals",) and isinstance(self.spec.lookup(v.target), ir.Attention):
+                return Fact.const(self.proposals_shape(self.spec.lookup(v.target)))  # type: ignore[arg-type]
             if not v.attrs and v.target in self.outputs:
                 return self.outputs[v.target]
             raise ShapeMismatch(f"`{v.text}` is not an observation, module output or embedding", None)
@@ -402,6 +418,39 @@ class ShapeInference:
             self.expr_fact(v.args[0])
             return Fact.const(())
         raise ShapeMismatch(f"`{expr_text(v)}` cannot be typed as a tensor", None)
+
+    def proposals_shape(self, a: ir.Attention) -> Shape:
+        """(N, D + 4): N proposals, each a feature of width D and a box."""
+        prop = setting(a.settings, "proposals")
+        n = 60
+        if prop is not None and isinstance(prop.value, ir.Call):
+            m = prop.value.kwarg("max")
+            n = int(py_value(m, self.spec)) if m is not None else n
+        feat = setting(a.settings, "features")
+        d = self.feature_width(feat.value) if feat is not None else None
+        if d is None:
+            raise ShapeMismatch(f"attention `{a.name}`: cannot tell the width of its features",
+                                "use `features = color_histogram(...)` or an embedding")
+        return (n, d + 4)
+
+    def feature_width(self, v: ir.Value) -> int | None:
+        """D, the width of f(o_i): a fixed featurizer's size, or an embedding's on a crop."""
+        crop = 64
+        if isinstance(v, ir.Call) and v.fn == "color_histogram":
+            b = v.kwarg("bins")
+            bins = int(py_value(b, self.spec)) if b is not None else 4
+            return int(bins**3)  # joint RGB histogram
+        if isinstance(v, ir.Call) and v.fn == "embedding_features":
+            cv = v.kwarg("crop")
+            crop = int(py_value(cv, self.spec)) if cv is not None else crop
+            v = v.args[0] if v.args else v.kwarg("embedding")  # type: ignore[assignment]
+        if isinstance(v, ir.Ref):
+            decl = self.spec.lookup(v.target)
+            if isinstance(decl, ir.Embedding):
+                done = self.embeddings.get(decl.name)
+                shape = done.out if done is not None else self._embedding(decl, ((crop, crop, 3),))
+                return shape[-1]
+        return None
 
     def _const(self, f: Fact, v: ir.Value) -> Shape:
         if f.dov is not None:
@@ -493,6 +542,12 @@ class ShapeInference:
                     head, *attrs = o.split(".")
                     names.append(o)
                     values.append(ir.Ref.make(kind="ref", target=head, attrs=tuple(attrs), span=layer.span))
+            if layer.name == "attention_slots":
+                # the attention's proposals (features and boxes) enter under the attention's name
+                att = str(layer_params(layer, owner).attention)  # type: ignore[union-attr]
+                if att not in names:
+                    names.append(att)
+                    values.append(ir.Ref.make(kind="ref", target=att, attrs=("proposals",), span=layer.span))
         facts = []
         for v in values:
             try:

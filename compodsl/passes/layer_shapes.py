@@ -78,7 +78,7 @@ def conv_out(h: int, w: int, kernel: tuple[int, int], stride: int, padding: int)
     return h2, w2
 
 
-@shape_rule("dense", "linear")
+@shape_rule("dense")
 def _dense(p: Any, s: Shape, ctx: ShapeContext) -> Shape:
     flat(s, "dense")
     return (int(p.units),)
@@ -98,7 +98,7 @@ def _conv(p: Any, s: Shape, ctx: ShapeContext) -> Shape:
     return (h2, w2, int(p.channels))
 
 
-ACTIVATIONS = ("relu", "tanh", "sigmoid", "elu", "leaky_relu", "softplus", "gelu", "identity")
+ACTIVATIONS = ("relu", "tanh", "elu")
 
 
 @shape_rule(*ACTIVATIONS, "dropout", "normalize", "spatial_map")
@@ -112,7 +112,7 @@ def _spatial_softmax(p: Any, s: Shape, ctx: ShapeContext) -> Shape:
     return (2 * c,)
 
 
-@shape_rule("mean_pool", "global_mean_pool")
+@shape_rule("mean_pool")
 def _mean_pool(p: Any, s: Shape, ctx: ShapeContext) -> Shape:
     _, _, c = spatial(s, "mean_pool")
     return (c,)

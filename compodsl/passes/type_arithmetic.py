@@ -56,7 +56,10 @@ def type_arithmetic(c: Compilation) -> Compilation:
     for k in c.spec.of_kind(ir.Constraint):
         try:
             lhs, rhs = inf.expr_fact(k.lhs), inf.expr_fact(k.rhs)
-            ls, rs = inf._const(lhs, k.lhs), inf._const(rhs, k.rhs)
+            if lhs == rhs and lhs.dov is not None:  # per-world sizes that agree (e.g. actions per robot)
+                ls = rs = lhs.shapes[0]
+            else:
+                ls, rs = inf._const(lhs, k.lhs), inf._const(rhs, k.rhs)
         except ShapeMismatch as e:
             inf.sink.error("E340", f"constraint `{k.name}`: {e.message}", k.span, e.hint)
             continue
@@ -117,7 +120,7 @@ def _slot(a: ir.Attention, c: Compilation, inf: ShapeInference) -> SlotType | No
     if feat is not None:
         v = feat.value
         try:
-            d = _feature_width(v, c, inf)
+            d = inf.feature_width(v)
         except ShapeMismatch as e:
             inf.sink.error("E342", f"attention `{a.name}` features: {e.message}", feat.span, e.hint)
             return None
@@ -128,26 +131,6 @@ def _slot(a: ir.Attention, c: Compilation, inf: ShapeInference) -> SlotType | No
                        f"set the slot width to {d}, or drop it and let the compiler infer it")
         return None
     return SlotType(a.name, k, width or d or 0)
-
-
-def _feature_width(v: ir.Value, c: Compilation, inf: ShapeInference) -> int | None:
-    """D, the width of f(o_i): a fixed featurizer's size, or an embedding's on a crop."""
-    crop = 64
-    if isinstance(v, ir.Call) and v.fn == "color_histogram":
-        b = v.kwarg("bins")
-        bins = int(py_value(b, c.spec)) if b is not None else 4
-        return bins**3  # joint RGB histogram
-    if isinstance(v, ir.Call) and v.fn == "embedding_features":
-        cv = v.kwarg("crop")
-        crop = int(py_value(cv, c.spec)) if cv is not None else crop
-        v = v.args[0] if v.args else v.kwarg("embedding")  # type: ignore[assignment]
-    if isinstance(v, ir.Ref):
-        decl = c.spec.lookup(v.target)
-        if isinstance(decl, ir.Embedding):
-            done = inf.embeddings.get(decl.name)
-            shape = done.out if done is not None else inf._embedding(decl, ((crop, crop, 3),))
-            return shape[-1]
-    return None
 
 
 def dump(c: Compilation) -> str:
