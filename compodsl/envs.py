@@ -55,6 +55,7 @@ class Source:
     dtype: Any = F32
     low: float = -np.inf
     high: float = np.inf
+    static: bool = False  # constant within an episode: read once at reset
 
 
 @dataclass
@@ -138,7 +139,7 @@ def _target_position(ctx: Context, p: Any) -> Source:
     if task is None or task.target is None:
         raise CompoError(Diagnostic("E442", f"world `{ctx.scene.world}` has no task with a target to observe", None))
     name, sim = task.target, ctx.sim
-    return Source("target_position", (3,), lambda: sim.element_position(name))
+    return Source("target_position", (3,), lambda: sim.element_position(name), static=_static(ctx, [name]))
 
 
 @observation("object_position")
@@ -153,7 +154,7 @@ def _object_position(ctx: Context, p: Any) -> Source:
                                         "name one: `object_position(my_block)`"))
         name = objs[0]
     sim = ctx.sim
-    return Source(f"object_position:{name}", (3,), lambda: sim.element_position(name))
+    return Source(f"object_position:{name}", (3,), lambda: sim.element_position(name), static=_static(ctx, [name]))
 
 
 @observation("object_positions")
@@ -161,7 +162,16 @@ def _object_positions(ctx: Context, p: Any) -> Source:
     names = [_element_name(ctx, e) for e in p.elements]
     sim = ctx.sim
     return Source("object_positions:" + ",".join(names), (3 * len(names),),
-                  lambda: np.concatenate([sim.element_position(n) for n in names]))
+                  lambda: np.concatenate([sim.element_position(n) for n in names]), static=_static(ctx, names))
+
+
+def _static(ctx: Context, names: list[str]) -> bool:
+    """Elements welded to the world (no joint anywhere) do not move during an episode."""
+    for n in names:
+        el = ctx.scene.element(n)
+        if el.body is None or el.parent is not None or any(b.joint is not None for b in el.body.walk()):
+            return False
+    return True
 
 
 def _camera_of(ctx: Context, ref: Any) -> Camera:
@@ -381,9 +391,13 @@ class CompoEnv(gym.Env[dict[str, Array], Array]):
         for t in scene.costs:
             cc = CostCompiler(self.ctx, t.owner, self.sources, self._values, shaping)
             self.costs.append((t.name, t.side, cc.compile(t.expr)))
-        self._read = [(s.key, s.read, s.dtype) for s in self.sources.values()]
+        self._read = [(s.key, s.read) for s in self.sources.values() if not s.static]
+        self._read_static = [(s.key, s.read) for s in self.sources.values() if s.static]
         self._dtypes = {k: s.dtype for k, s in self.sources.items()}
         self.t = 0
+        self._horizon = scene.settings.horizon
+        self._intrinsic_terms = [n for n, side, _ in self.costs if side == "intrinsic"]
+        self._extrinsic_terms = [n for n, side, _ in self.costs if side == "extrinsic"]
         self._render_camera = _figure_camera(scene)
 
     # -- gymnasium API
@@ -394,15 +408,16 @@ class CompoEnv(gym.Env[dict[str, Array], Array]):
         self.ctx.start = state.positions
         self.t = self.ctx.t = 0
         self.ctx.ctrl[:] = 0
+        for key, read in self._read_static:
+            self._values[key] = read()
         self._observe()
         return self._obs(), {"positions": state.positions}
 
     def step(self, action: Array) -> tuple[dict[str, Array], float, bool, bool, dict[str, Any]]:
-        a = np.asarray(action, dtype=np.float64)
         ctrl = self.ctx.ctrl
-        np.clip(a, self._low, self._high, out=ctrl)
+        np.minimum(np.maximum(action, self._low, out=ctrl), self._high, out=ctrl)
         info: dict[str, Any] = {}
-        if not np.isfinite(ctrl).all():
+        if not math.isfinite(ctrl.sum()):
             ctrl[~np.isfinite(ctrl)] = 0.0
             info["action_fault"] = "the action had NaN or Inf entries; they were replaced by 0"
         self.sim.step(ctrl)
@@ -410,14 +425,12 @@ class CompoEnv(gym.Env[dict[str, Array], Array]):
         self.ctx.t = self.t
         fault = self.sim.faulted()
         self._observe()
-        obs = self._obs()
-        total, terms, sides = 0.0, {}, {"intrinsic": 0.0, "extrinsic": 0.0}
-        for name, side, fn in self.costs:
-            v = fn()
-            terms[name] = v
-            sides[side] += v
-            total += v
-        truncated = self.t >= self.scene.settings.horizon
+        obs = self._obs(sanitize=fault is not None)
+        terms = {name: fn() for name, _, fn in self.costs}
+        intrinsic = sum(terms[n] for n in self._intrinsic_terms)
+        extrinsic = sum(terms[n] for n in self._extrinsic_terms)
+        total = intrinsic + extrinsic
+        truncated = self.t >= self._horizon
         if fault is not None or not math.isfinite(total):
             fault = fault or "the cost is NaN or Inf"
             warnings.warn(f"world {self.scene.world} ({self.backend}), step {self.t}: {fault}; "
@@ -426,7 +439,7 @@ class CompoEnv(gym.Env[dict[str, Array], Array]):
             truncated = True
             total = 0.0 if not math.isfinite(total) else total
         info["cost"] = terms
-        info["cost_intrinsic"], info["cost_extrinsic"] = sides["intrinsic"], sides["extrinsic"]
+        info["cost_intrinsic"], info["cost_extrinsic"] = intrinsic, extrinsic
         return obs, -total, False, truncated, info
 
     def render(self) -> Array:  # type: ignore[override]
@@ -438,16 +451,18 @@ class CompoEnv(gym.Env[dict[str, Array], Array]):
     # -- internals
     def _observe(self) -> None:
         values = self._values
-        for key, read, _ in self._read:
+        for key, read in self._read:
             values[key] = read()
 
-    def _obs(self) -> dict[str, Array]:
-        out: dict[str, Array] = {}
-        for name, key in self.fields:
-            v = np.array(self._values[key], dtype=self._dtypes[key])
-            if v.dtype.kind == "f" and not np.isfinite(v).all():
-                v = np.nan_to_num(v, nan=0.0, posinf=0.0, neginf=0.0)
-            out[name] = v
+    def _obs(self, sanitize: bool = False) -> dict[str, Array]:
+        """Fresh arrays of the fields; after a fault, NaN and Inf become 0 so the
+        observation stays inside its space."""
+        values, dtypes = self._values, self._dtypes
+        out = {name: np.array(values[key], dtype=dtypes[key]) for name, key in self.fields}
+        if sanitize:
+            for name, v in out.items():
+                if v.dtype.kind == "f":
+                    out[name] = np.nan_to_num(v, nan=0.0, posinf=0.0, neginf=0.0)
         return out
 
 
@@ -500,9 +515,10 @@ class MultiWorldEnv:
             if len(shapes) == 1 and None not in shapes:
                 src = self.envs[0].sources[key]
                 self.batched[name] = np.zeros((self.n, *src.shape), dtype=src.dtype)
-        self._plans = [[(buf, i, e.sources[dict(e.fields)[name]].read) for name, buf in self.batched.items()]
-                       for i, e in enumerate(self.envs)]
+        self._plans = [[(buf, i, e.sources[dict(e.fields)[name]].read) for name, buf in self.batched.items()
+                        if not e.sources[dict(e.fields)[name]].static] for i, e in enumerate(self.envs)]
         self._steps = [e.sim.step for e in self.envs]
+        self._faulted = [e.sim.faulted for e in self.envs]
         self._ctrls = [e.ctx.ctrl for e in self.envs]
         self._lows = [e._low for e in self.envs]
         self._highs = [e._high for e in self.envs]
@@ -553,14 +569,14 @@ class MultiWorldEnv:
         """Step every world once; returns (batched observations, rewards,
         terminated, truncated, info). `info["faults"]` maps world index -> fault."""
         faults: dict[int, str] = {}
+        minimum, maximum = np.minimum, np.maximum
         for i, step in enumerate(self._steps):
             ctrl = self._ctrls[i]
-            np.clip(actions[i], self._lows[i], self._highs[i], out=ctrl)
+            minimum(maximum(actions[i], self._lows[i], out=ctrl), self._highs[i], out=ctrl)
             step(ctrl)
             for buf, j, read in self._plans[i]:
                 buf[j] = read()
-        for i, e in enumerate(self.envs):
-            f = e.sim.faulted()
+            f = self._faulted[i]()
             if f is not None:
                 faults[i] = f
         self.t += 1
@@ -572,7 +588,7 @@ class MultiWorldEnv:
                     d = obs[a] - obs[b]
                     total += w * np.sqrt(np.einsum("ij,ij->i", d, d))
                 else:
-                    total += w * np.array([c @ c for c in self._ctrls])
+                    total += w * np.einsum("ij,ij->i", self._ctrl_batch(), self._ctrl_batch())
         else:
             total = np.zeros(self.n)
             for i, e in enumerate(self.envs):
@@ -587,6 +603,10 @@ class MultiWorldEnv:
             total[bad] = 0.0
             truncated |= bad
         return obs, -total, np.zeros(self.n, dtype=bool), truncated, {"faults": faults}
+
+    def _ctrl_batch(self) -> Array:
+        return np.array(self._ctrls) if len({len(c) for c in self._ctrls}) == 1 else np.array(
+            [np.pad(c, (0, self.ctrl.shape[1] - len(c))) for c in self._ctrls])
 
     def close(self) -> None:
         for e in self.envs:

@@ -12,6 +12,7 @@ offscreen buffer): MuJoCo's defaults render ~25 frames/s here, these ~2,000.
 
 from __future__ import annotations
 
+import math
 import re
 from collections.abc import Sequence
 from pathlib import Path
@@ -209,8 +210,12 @@ class MujocoSim:
                 for g in b.geoms:
                     self.seg_lut[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, g.name)] = idx + 1
         self._renderers: dict[tuple[int, int, bool], mujoco.Renderer] = {}
-        self._bad_qacc = 0
-        self._fault: str | None = None
+        self._bad_qacc = self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC]  # a live view
+        self._bad_qacc_seen = self._bad_qacc.number
+        # MjData's arrays are fixed views: take them once (each attribute access costs a binding call)
+        self._qpos_view, self._qvel_view, self._ctrl_view = self.data.qpos, self.data.qvel, self.data.ctrl
+        self._site_xpos, self._sensordata = self.data.site_xpos, self.data.sensordata
+        self._xpos = self.data.xpos
         mujoco.mj_forward(m, self.data)
 
     # -- control
@@ -227,8 +232,7 @@ class MujocoSim:
         for jname, q in state.qpos.items():
             jid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, jname)
             d.qpos[m.jnt_qposadr[jid]] = q
-        self._bad_qacc = int(d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number)
-        self._fault = None
+        self._bad_qacc_seen = self._bad_qacc.number
         mujoco.mj_forward(m, d)
 
     def step(self, ctrl: np.ndarray) -> None:
@@ -238,30 +242,32 @@ class MujocoSim:
         rest, and a final `mj_step1` leaves kinematics and sensors current for
         the observation (`mj_step1` + `mj_step2` is exactly `mj_step`)."""
         m, d = self.model, self.data
-        np.clip(ctrl, self.ctrl_low, self.ctrl_high, out=d.ctrl)
+        self._ctrl_view[:] = ctrl  # MuJoCo clamps to ctrlrange itself (ctrllimited)
         mujoco.mj_step2(m, d)
         if self.substeps > 1:
             mujoco.mj_step(m, d, self.substeps - 1)
         mujoco.mj_step1(m, d)
 
     def faulted(self) -> str | None:
-        d = self.data
-        n = int(d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number)
-        if n != self._bad_qacc:
-            self._bad_qacc = n
-            return "mujoco reported a bad acceleration (NaN or Inf) and reset the state"
-        if not (np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()):
-            return "the state has NaN or Inf"
-        if np.abs(d.qvel).max(initial=0.0) > 1e4:
+        """MuJoCo resets the state itself on a NaN/Inf acceleration and counts it in
+        a warning; divergence shows in the velocities. A few scalar reads."""
+        n = self._bad_qacc.number
+        if n != self._bad_qacc_seen:
+            self._bad_qacc_seen = n
+            return "mujoco found a bad acceleration (NaN or Inf) and reset the state"
+        qvel, qpos = self._qvel_view, self._qpos_view
+        if not float(qvel @ qvel) < 1e8 or not math.isfinite(float(qpos @ qpos)):
+            if not (np.isfinite(qpos).all() and np.isfinite(qvel).all()):
+                return "the state has NaN or Inf"
             return "joint velocities above 1e4: the simulation diverged"
         return None
 
     # -- state
     def qpos(self) -> np.ndarray:
-        return self.data.qpos[self.qpos_adr]
+        return self._qpos_view[self.qpos_adr]
 
     def qvel(self) -> np.ndarray:
-        return self.data.qvel[self.dof_adr]
+        return self._qvel_view[self.dof_adr]
 
     def set_joint_positions(self, q: Sequence[float]) -> None:
         self.data.qpos[self.qpos_adr] = q
@@ -269,11 +275,11 @@ class MujocoSim:
         mujoco.mj_forward(self.model, self.data)
 
     def site_position(self, site: str) -> np.ndarray:
-        return self.data.site_xpos[self.site_ids[site]].copy()
+        return self._site_xpos[self.site_ids[site]].copy()
 
     def site_velocity(self, site: str) -> np.ndarray:
         a = self.site_vel_adr[site]
-        return self.data.sensordata[a:a + 3].copy()
+        return self._sensordata[a:a + 3].copy()
 
     def site_jacobian(self, site: str) -> np.ndarray:
         jacp = np.zeros((3, self.model.nv))
@@ -281,7 +287,7 @@ class MujocoSim:
         return jacp[:, self.dof_adr]
 
     def element_position(self, element: str) -> np.ndarray:
-        return self.data.xpos[self.body_ids[element]].copy()
+        return self._xpos[self.body_ids[element]].copy()
 
     # -- images
     def _renderer(self, camera: Camera, segmentation: bool) -> mujoco.Renderer:

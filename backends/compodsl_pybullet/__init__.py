@@ -144,6 +144,8 @@ class PybulletSim:
         self.kp = np.array([a.kp for a in acts])
         self.kv = np.array([a.kv for a in acts])
         self.tip_cache: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self.joint_cache: tuple[np.ndarray, np.ndarray] | None = None
+        self.root_link = {el.name: el.body.name for el in scene.elements if el.body is not None}
         self.static_pos: dict[str, tuple[float, float, float]] = {}
         self._fault: str | None = None
 
@@ -191,6 +193,7 @@ class PybulletSim:
             uid, j = self.joints[jname]
             p.resetJointState(uid, j, q, 0.0, physicsClientId=c)
         self.tip_cache.clear()
+        self.joint_cache = None
         self._fault = None
 
     def step(self, ctrl: np.ndarray) -> None:
@@ -209,11 +212,14 @@ class PybulletSim:
                                             physicsClientId=c)
             p.stepSimulation(physicsClientId=c)
         self.tip_cache.clear()
+        self.joint_cache = None
 
     def faulted(self) -> str | None:
         if self.robot_uid < 0:
             return None
-        q, qd = self._joint_state(self.robot_joints)
+        q, qd = self._robot_state()
+        if float(qd @ qd) < 1e8 and np.isfinite(float(q @ q)):
+            return None
         if not (np.isfinite(q).all() and np.isfinite(qd).all()):
             return "the state has NaN or Inf"
         if np.abs(qd).max(initial=0.0) > 1e4:
@@ -225,18 +231,25 @@ class PybulletSim:
         states = p.getJointStates(self.robot_uid, joints, physicsClientId=self.client)
         return np.array([s[0] for s in states]), np.array([s[1] for s in states])
 
+    def _robot_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """The robot's joint angles and velocities, read once per step."""
+        hit = self.joint_cache
+        if hit is None:
+            states = p.getJointStates(self.robot_uid, self.robot_joints, physicsClientId=self.client)
+            hit = self.joint_cache = (np.array([s[0] for s in states]), np.array([s[1] for s in states]))
+        return hit
+
     def qpos(self) -> np.ndarray:
-        states = p.getJointStates(self.robot_uid, self.robot_joints, physicsClientId=self.client)
-        return np.array([s[0] for s in states])
+        return self._robot_state()[0].copy()
 
     def qvel(self) -> np.ndarray:
-        states = p.getJointStates(self.robot_uid, self.robot_joints, physicsClientId=self.client)
-        return np.array([s[1] for s in states])
+        return self._robot_state()[1].copy()
 
     def set_joint_positions(self, q: Sequence[float]) -> None:
         for j, v in zip(self.robot_joints, q, strict=True):
             p.resetJointState(self.robot_uid, j, float(v), 0.0, physicsClientId=self.client)
         self.tip_cache.clear()
+        self.joint_cache = None
 
     def _link(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         hit = self.tip_cache.get(name)
@@ -272,9 +285,7 @@ class PybulletSim:
         return jac[:, cols]
 
     def element_position(self, element: str) -> np.ndarray:
-        el = self.scene.element(element)
-        assert el.body is not None
-        return self._link(el.body.name)[0].copy()
+        return self._link(self.root_link[element])[0].copy()
 
     # -- images
     def _matrices(self, camera: Camera) -> tuple[list[float], list[float]]:

@@ -1,0 +1,142 @@
+"""Env stepping against raw engine stepping, per backend, on the same compiled models.
+
+For each backend, in one run, on the same compiled model with the same
+substeps (control_dt / timestep physics steps per control step):
+
+(a) single env: `CompoEnv.step` (clip action, step, build the Dict
+    observation, decomposed cost) against a bare loop of `mj_step(m, d,
+    substeps)` / `stepSimulation()` on that env's own model;
+(b) 16 worlds: `MultiWorldEnv.step` (batched observations and costs) against
+    a bare loop stepping the same 16 models once each.
+
+World: `reach_positions` (state observations: joint angles and velocities,
+fingertip position and velocity, four block positions; cost = distance + 0.1
+torque squared). ratio = candidate rate / raw rate (> 1: candidate faster).
+Goals: (a) >= 0.6, (b) >= 0.8.
+
+    python bench/env_step.py [--steps N] [--repeats R]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import compodsl  # noqa: E402
+from compodsl.envs import CompoEnv, MultiWorldEnv, make_env  # noqa: E402
+
+SPEC = Path(__file__).resolve().parent.parent / "specs" / "modular" / "reach_positions.compo"
+
+
+def raw_stepper(env: CompoEnv, backend: str):  # type: ignore[no-untyped-def]
+    """The engine's own step call on this env's model, nothing else."""
+    if backend == "mujoco":
+        import mujoco
+
+        m, d, n = env.sim.model, env.sim.data, env.sim.substeps  # type: ignore[attr-defined]
+        d.ctrl[:] = 0.5
+        return lambda: mujoco.mj_step(m, d, n)
+    import pybullet as p
+
+    c = env.sim.client  # type: ignore[attr-defined]
+    return lambda: p.stepSimulation(physicsClientId=c)
+
+
+def best_rate(fn, steps: int, repeats: int) -> float:  # type: ignore[no-untyped-def]
+    best = 0.0
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn(steps)
+        best = max(best, steps / (time.perf_counter() - t))
+    return best
+
+
+def bench_backend(spec: compodsl.ir.Spec, backend: str, steps: int, repeats: int) -> dict[str, float]:
+    worlds = [w.name for w in __import__("compodsl.worlds", fromlist=["WorldSpace"]).WorldSpace(
+        spec, __import__("compodsl.scene", fromlist=["find_universe"]).find_universe(spec))]
+    env = make_env(spec, "arm3/red", backend)
+    env.reset(seed=0)
+    action = np.full(env.action_space.shape, 0.5, dtype=np.float32)
+
+    def env_loop(n: int) -> None:
+        step = env.step
+        for _ in range(n):
+            step(action)
+
+    raw = raw_stepper(env, backend)
+
+    def raw_loop(n: int) -> None:
+        for _ in range(n):
+            raw()
+
+    # interleave candidate and baseline so machine load hits both alike
+    single_env = single_raw = 0.0
+    for _ in range(repeats):
+        single_raw = max(single_raw, best_rate(raw_loop, steps, 1))
+        single_env = max(single_env, best_rate(env_loop, steps, 1))
+
+    envs = [make_env(spec, worlds[i % len(worlds)], backend) for i in range(16)]
+    multi = MultiWorldEnv(envs)
+    multi.reset(seed=0)
+    actions = [np.full(e.action_space.shape, 0.5, dtype=np.float32) for e in envs]
+    raws = [raw_stepper(e, backend) for e in envs]
+
+    def multi_loop(n: int) -> None:
+        step = multi.step
+        for _ in range(n):
+            step(actions)
+
+    def raw16_loop(n: int) -> None:
+        for _ in range(n):
+            for r in raws:
+                r()
+
+    vec_env = vec_raw = 0.0
+    k = max(1, steps // 16)
+    for _ in range(repeats):
+        vec_raw = max(vec_raw, best_rate(raw16_loop, k, 1))
+        vec_env = max(vec_env, best_rate(multi_loop, k, 1))
+    multi.close()
+    env.close()
+    return {"single_env_steps_per_s": single_env, "single_raw_steps_per_s": single_raw,
+            "single_ratio": single_env / single_raw,
+            "vec16_env_steps_per_s": 16 * vec_env, "vec16_raw_steps_per_s": 16 * vec_raw,
+            "vec16_ratio": vec_env / vec_raw, "substeps": float(env.scene.settings.substeps)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=20000)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--backends", default="mujoco,pybullet")
+    args = ap.parse_args()
+    warnings.simplefilter("ignore")
+    spec = compodsl.load(SPEC)
+    results = {}
+    for b in args.backends.split(","):
+        r = bench_backend(spec, b, args.steps, args.repeats)
+        results[b] = r
+        print(f"{b:9s} single env {r['single_env_steps_per_s']:10.0f} steps/s vs raw {r['single_raw_steps_per_s']:10.0f}"
+              f"  ratio {r['single_ratio']:.2f} (goal 0.6) | 16 worlds {r['vec16_env_steps_per_s']:10.0f} vs raw "
+              f"{r['vec16_raw_steps_per_s']:10.0f}  ratio {r['vec16_ratio']:.2f} (goal 0.8)"
+              f"  [{int(r['substeps'])} substeps]")
+    ratio = min(min(r["single_ratio"] / 0.6, r["vec16_ratio"] / 0.8) for r in results.values())
+    print(json.dumps({
+        "bench": "env_step", "ratio": round(min(r["vec16_ratio"] for r in results.values()), 3),
+        "baseline": "raw engine stepping (mj_step(m, d, substeps) / stepSimulation) of the same models",
+        "candidate": "CompoEnv.step (single) and MultiWorldEnv.step (16 worlds) with observations and costs",
+        "worst_fraction_of_goal": round(ratio, 3),
+        **{f"{b}_{k}": round(v, 3) for b, r in results.items() for k, v in r.items()},
+    }))
+
+
+if __name__ == "__main__":
+    main()
