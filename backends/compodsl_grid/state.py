@@ -143,18 +143,28 @@ def render(model: GridModel, state: GridState) -> NDArray[np.uint8]:
     """Images [B, (R + 1) * cell, C * cell, 3] uint8: the kinds' sprites added
     per cell (a carried object is drawn under the agent), then the status row:
     hunger in the red channel of its first cell, a white second cell while
-    something is held (authors' `get_obs`, rgb mode)."""
+    something is held (authors' `get_obs`, rgb mode).
+
+    Only the agent's cell can hold more than one sprite, so every other cell
+    is a lookup into a table of finished uint8 sprites; the agent's cells are
+    summed in float and clipped."""
     n, R, C = state.cells.shape
     p = model.cell
-    sp = model.sprites
-    grid = sp[state.cells.astype(np.int64)]  # [B, R, C, p, p, 3]
-    img = np.zeros((n, R + 1, p, C, p, 3), np.float32)
-    img[:, :R] = grid.transpose(0, 1, 3, 2, 4, 5)
+    img = np.empty((n, R + 1, p, C, p, 3), np.uint8)
+    img[:, :R] = model.sprites_u8[state.cells.astype(np.intp)].transpose(0, 1, 3, 2, 4, 5)
+    img[:, R:] = 0
     img = img.reshape(n, (R + 1) * p, C * p, 3)
-    rows = state.agent[:, 0:1].astype(np.int64) * p + np.arange(p)  # [B, p]
-    cols = state.agent[:, 1:2].astype(np.int64) * p + np.arange(p)
-    b = np.arange(n)[:, None, None]
-    img[b, rows[:, :, None], cols[:, None, :]] += sp[state.held.astype(np.int64)] + sp[model.n_kinds + 1]
-    img[:, R * p:, :p, 0] = state.hunger[:, None, None]
-    img[:, R * p:, p:2 * p, :] = (state.held > 0).astype(np.float32)[:, None, None, None]
-    return (np.clip(img, 0.0, 1.0) * 255).astype(np.uint8)
+    b = np.arange(n)
+    ar, ac = state.agent[:, 0].astype(np.intp), state.agent[:, 1].astype(np.intp)
+    sp = model.sprites
+    here = sp[state.cells[b, ar, ac].astype(np.intp)] + sp[state.held.astype(np.intp)] + sp[model.n_kinds + 1]
+    rows = (ar * p)[:, None] + np.arange(p)  # [B, p]
+    cols = (ac * p)[:, None] + np.arange(p)
+    img[b[:, None, None], rows[:, :, None], cols[:, None, :]] = _to_u8(here)
+    img[:, R * p:, :p, 0] = _to_u8(state.hunger)[:, None, None]
+    img[:, R * p:, p:2 * p, :] = np.where(state.held > 0, 255, 0).astype(np.uint8)[:, None, None, None]
+    return img
+
+
+def _to_u8(x: NDArray[np.floating]) -> NDArray[np.uint8]:
+    return (np.clip(x, 0.0, 1.0) * 255).astype(np.uint8)

@@ -69,6 +69,7 @@ class GridModel:
     hunger_set: npt.NDArray[np.float32]  # [K + 1, K + 1], NaN where hunger is untouched
     rules: tuple[Rule, ...]
     sprites: npt.NDArray[np.float32]  # [K + 2, cell, cell, 3]; K + 1 is the agent
+    sprites_u8: npt.NDArray[np.uint8]  # the same, as finished pixels (one sprite per cell)
     spans: dict[str, Span] = field(default_factory=dict, compare=False)
 
     @property
@@ -225,7 +226,8 @@ def compile_world(spec: ir.Spec) -> GridModel:
     return GridModel(
         rows=wp.rows, cols=wp.cols, cell=wp.cell, objects=(lo, hi), hunger0=wp.hunger, reachable=wp.reachable,
         kinds=tuple(names), blocking=blocking, pickable=pickable, weight=weight, min_count=min_count,
-        result=result, rule_id=rule_id, hunger_set=hunger_set, rules=tuple(rules), sprites=sprites, spans=spans,
+        result=result, rule_id=rule_id, hunger_set=hunger_set, rules=tuple(rules), sprites=sprites,
+        sprites_u8=(np.clip(sprites, 0.0, 1.0) * 255).astype(np.uint8), spans=spans,
     )
 
 
