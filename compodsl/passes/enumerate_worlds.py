@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from compodsl import ir
 from compodsl.errors import CompileError, Diagnostic
 from compodsl.evaluate import setting
-from compodsl.passes.state import Compilation
+from compodsl.passes.state import Compilation, find
 from compodsl.worlds import World, WorldSpace, universes
 
 
@@ -81,7 +81,7 @@ def choose_universe(spec: ir.Spec, name: str | None) -> ir.Universe:
 def _robots(spec: ir.Spec, dov: ir.Dov) -> tuple[str, ...] | None:
     names = []
     for v in dov.values:
-        d = spec.lookup(v.value.target) if isinstance(v.value, ir.Ref) else None
+        d = find(spec, v.value.target) if isinstance(v.value, ir.Ref) else None
         if not (isinstance(d, ir.Element) and d.role == "robot"):
             return None
         names.append(v.value.target)  # type: ignore[union-attr]

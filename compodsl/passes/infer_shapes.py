@@ -25,7 +25,7 @@ from compodsl.evaluate import call_data, owner_of, params, py_value, setting
 from compodsl.passes.build_dags import OBS_ROOTS, ModuleGraph, expr_text
 from compodsl.passes.check_coverage import Family
 from compodsl.passes.layer_shapes import RULES, Shape, ShapeMismatch, fmt, other_name
-from compodsl.passes.state import Compilation
+from compodsl.passes.state import Compilation, find
 from compodsl.spans import Span
 from compodsl.vocabulary.types import CallValue, DeclRef
 from compodsl.worlds import World
@@ -204,7 +204,20 @@ def arch_of(decl: ir.Module | ir.Embedding, spec: ir.Spec) -> tuple[ir.Pipeline,
     return a.pipeline, a.params, owner_of(spec, decl.arch.target)
 
 
+_LAYER_PARAMS: dict[tuple[int, int], tuple[ir.Layer, ir.Spec, registry.Params | None]] = {}
+
+
 def layer_params(layer: ir.Layer, spec: ir.Spec) -> registry.Params | None:
+    """The validated parameters of a layer (memoised: one pipeline serves every member)."""
+    hit = _LAYER_PARAMS.get((id(layer), id(spec)))
+    if hit is not None and hit[0] is layer and hit[1] is spec:
+        return hit[2]
+    p = _layer_params(layer, spec)
+    _LAYER_PARAMS[(id(layer), id(spec))] = (layer, spec, p)
+    return p
+
+
+def _layer_params(layer: ir.Layer, spec: ir.Spec) -> registry.Params | None:
     kind = registry.get(layer.name)
     if kind is None:
         return None
@@ -287,7 +300,7 @@ class ShapeInference:
         if rd is not None:
             for v in rd.decl.values:
                 target = v.value.target  # type: ignore[union-attr]
-                el = self.spec.lookup(target)
+                el = find(self.spec, target)
                 assert isinstance(el, ir.Element)
                 self.robots[v.name] = robot_facts(el.value, owner_of(self.spec, target))
         else:
@@ -580,7 +593,14 @@ class ShapeInference:
                 seen, out_shape = run_pipeline(pipeline, ins, names, owner, actions, self.spec)
             except _LayerError as e:
                 who = fam.label(key) if key is not None else fam.name
-                self.sink.error("E337", f"module `{who}`, layer `{e.layer.name}`: {e.error.message}",
+                where = ""
+                if e.layer.name in ("concat", "stack"):
+                    o = other_name(layer_params(e.layer, owner))
+                    if o in names and o != expr_text(values[names.index(o)]):
+                        where = f" (`{o}` is `{expr_text(values[names.index(o)])}`)"
+                if decl.arch is not None:
+                    where += f" (module declared at {decl.span}, architecture `{decl.arch.text}`)"
+                self.sink.error("E337", f"module `{who}`, layer `{e.layer.name}`: {e.error.message}{where}",
                                 e.layer.span or decl.span, e.error.hint)
                 return None
             members[key] = MemberShapes(ins, seen, out_shape)

@@ -50,6 +50,10 @@ def fmt(shape: Shape) -> str:
     return "x".join(str(s) for s in shape) if len(shape) > 1 else f"width {shape[0]}"
 
 
+def _a(shape: Shape) -> str:
+    return f"a {fmt(shape)} map" if len(shape) == 3 else f"a vector of {fmt(shape)}"
+
+
 def flat(shape: Shape, layer: str) -> int:
     if len(shape) != 1:
         raise ShapeMismatch(f"`{layer}` needs a flat vector, found a {fmt(shape)} feature map",
@@ -135,7 +139,7 @@ def _concat(p: Any, s: Shape, ctx: ShapeContext) -> Shape:
         return (s[0] + o[0],)
     if len(s) == 3 and len(o) == 3 and s[:2] == o[:2]:
         return (s[0], s[1], s[2] + o[2])
-    raise ShapeMismatch(f"`concat {other_name(p)}` joins a {fmt(s)} input with a {fmt(o)} one",
+    raise ShapeMismatch(f"`concat {other_name(p)}`: the features so far are {_a(s)} but `{other_name(p)}` is {_a(o)}",
                         "concat joins two vectors, or two maps of the same height and width")
 
 
@@ -144,7 +148,7 @@ def _stack(p: Any, s: Shape, ctx: ShapeContext) -> Shape:
     o = ctx.named(other_name(p))
     spatial(s, "stack")
     if len(o) != 3 or o[:2] != s[:2]:
-        raise ShapeMismatch(f"`stack {other_name(p)}` stacks a {fmt(s)} map with a {fmt(o)} input",
+        raise ShapeMismatch(f"`stack {other_name(p)}`: the map so far is {_a(s)} but `{other_name(p)}` is {_a(o)}",
                             "stack joins the channels of two images of the same height and width")
     return (s[0], s[1], s[2] + o[2])
 

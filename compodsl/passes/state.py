@@ -53,3 +53,22 @@ class Compilation:
     def need_shapes(self) -> ShapeTable:
         assert self.shapes is not None, "pass order: infer_shapes first"
         return self.shapes
+
+
+_INDEX: dict[int, tuple[ir.Spec, dict[str, Any]]] = {}
+
+
+def find(spec: ir.Spec, path: str) -> Any:
+    """`spec.lookup(path)` through a per-file name index: `Spec.lookup` scans the
+    declarations, which makes per-value lookups quadratic in large universes."""
+    head, _, rest = path.partition(".")
+    if rest and head in spec.library:
+        return find(spec.library[head], rest)
+    hit = _INDEX.get(id(spec))
+    if hit is None or hit[0] is not spec:
+        index: dict[str, Any] = {}
+        for d in spec.named():
+            index.setdefault(d.name, d)
+        hit = (spec, index)
+        _INDEX[id(spec)] = hit
+    return hit[1].get(path)
