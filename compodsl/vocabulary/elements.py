@@ -12,10 +12,10 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import AfterValidator, Field, ValidationInfo, field_validator
+from pydantic import AfterValidator, BeforeValidator, Field, ValidationInfo, field_validator
 
 from compodsl.registry import Params, register
-from compodsl.vocabulary.types import Color, DataFile, Decl, IntRange, Positive, Role, Vec2, Vec3
+from compodsl.vocabulary.types import Color, DataFile, Decl, IntRange, Positive, Role, Vec2, Vec3, int_range
 
 Placement = Role("value") | Vec3 | None
 
@@ -93,8 +93,8 @@ class Floor(Params):
 
 @register("element", "table")
 class Table(Params):
-    """A table top of `size` (x, y) metres at `height` metres, on four legs;
-    objects placed `on` it start at its top surface."""
+    """A table: a top of `size` (x, y) metres whose surface is `height`
+    metres above the floor, on four legs."""
 
     size: PositiveVec2 = (1.0, 1.0)
     height: Positive = 0.6
@@ -316,15 +316,17 @@ class MeshObject(Params):
     place: Placement = None
 
 
-def _ids(v: tuple[int, int] | list[int]) -> tuple[int, int] | list[int]:
-    if isinstance(v, list):
-        if not v:
-            raise ValueError("expected at least one object id, found an empty list")
-        if len(set(v)) != len(v):
-            raise ValueError(f"expected distinct object ids, found {v}")
-        if any(i < 0 for i in v):
-            raise ValueError(f"expected non-negative object ids, found {v}")
-    return v
+def _ids(v: object) -> tuple[int, int] | list[int]:
+    """An inclusive range `0..43`, or an explicit list of distinct ids."""
+    if not isinstance(v, list):
+        return int_range(v)
+    if not v:
+        raise ValueError("expected at least one object id, found an empty list")
+    if any(isinstance(i, bool) or not isinstance(i, int) or i < 0 for i in v):
+        raise ValueError(f"expected non-negative whole object ids, found {v}")
+    if len(set(v)) != len(v):
+        raise ValueError(f"expected distinct object ids, found {v}")
+    return list(v)
 
 
 @register("element", "object_set")
@@ -339,7 +341,7 @@ class ObjectSet(Params):
     """
 
     files: DataFile
-    ids: Annotated[IntRange | list[int], AfterValidator(_ids)]
+    ids: Annotated[tuple[int, int] | list[int], BeforeValidator(_ids)]
     replacement: bool = False
     per_scene: IntRange = (1, 1)
     scale: Positive = 1.0

@@ -182,7 +182,7 @@ def _whole(v: Any) -> int:
     return int(v)
 
 
-def _int_range(v: Any) -> tuple[int, int]:
+def int_range(v: Any) -> tuple[int, int]:
     lo, hi = _range(v)
     lo_i, hi_i = _whole(lo), _whole(hi)
     if lo_i > hi_i:
@@ -192,7 +192,7 @@ def _int_range(v: Any) -> tuple[int, int]:
     return (lo_i, hi_i)
 
 
-IntRange = Annotated[tuple[int, int], BeforeValidator(_int_range)]
+IntRange = Annotated[tuple[int, int], BeforeValidator(int_range)]
 """An inclusive range of whole numbers, `1..6` (both ends included)."""
 
 
