@@ -42,3 +42,15 @@ def load_text(tmp_path: Path, text: str, name: str = "world.compo") -> ir.Spec:
 
 def kinds_at(model: GridModel, s: GridState) -> dict[tuple[int, int], str]:
     return {(int(r), int(c)): model.kinds[int(s.cells[0, r, c]) - 1] for r, c in zip(*np.nonzero(s.cells[0]), strict=True)}
+
+
+def edit(text: str, old: str, new: str) -> str:
+    """`text` with `old` replaced; fails loudly if the library no longer has `old`."""
+    assert old in text, f"the crafting library no longer contains {old!r}"
+    return text.replace(old, new)
+
+
+def add_rule(text: str, name: str, declaration: str) -> str:
+    """The library with one more rule declared and listed in the grid world."""
+    text = edit(text, "    agent_eats_bread,\n  ],", f"    agent_eats_bread,\n    {name},\n  ],")
+    return edit(text, "\nscene crafting", f"\n{declaration}\nscene crafting")

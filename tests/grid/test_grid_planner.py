@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from compodsl_grid import GridModel, compile_world
-from grid_helpers import crafting_text, load_text, picture
+from grid_helpers import crafting_text, edit, load_text, picture
 
 from compodsl.planner import PlanError, demonstrate, expected_changes, min_counts, skill_rule, solve
 from compodsl.sequences import CountTest, Skill, TaskProgram, count_changes
@@ -73,10 +73,10 @@ def test_tasks_get_the_objects_they_need(model: GridModel, program: TaskProgram)
 
 def test_the_planner_follows_the_rules_in_the_spec(tmp_path: Path) -> None:
     # Chopping now needs the hammer: the expert must fetch the hammer instead.
-    text = crafting_text().replace("rule axe_chops_tree { enter = tree holding = axe",
-                                   "rule axe_chops_tree { enter = tree holding = hammer").replace(
-        "rule hammer_builds_house { enter = sticks holding = hammer", "rule hammer_builds_house { enter = sticks "
-        "holding = axe")
+    text = edit(crafting_text(), "rule axe_chops_tree { enter = tree holding = axe",
+                "rule axe_chops_tree { enter = tree holding = hammer")
+    text = edit(text, "rule hammer_builds_house { enter = sticks holding = hammer",
+                "rule hammer_builds_house { enter = sticks holding = axe")
     model = compile_world(load_text(tmp_path, text))
     program = TaskProgram.from_spec(load_text(tmp_path, text))
     d = solve(model, (program.skills["chop_tree"],), seed=1)

@@ -16,7 +16,7 @@ from compodsl_grid import GridModel, GridState, compile_world
 from compodsl_grid.dynamics import step_batch, step_one
 from compodsl_grid.state import recount
 from compodsl_grid.world import DOWN, DROP, LEFT, PICKUP, RIGHT, UP, GridError
-from grid_helpers import crafting_text, kinds_at, load_text, picture
+from grid_helpers import add_rule, crafting_text, edit, kinds_at, load_text, picture
 
 import compodsl
 
@@ -179,12 +179,10 @@ def test_a_rule_fires_on_entering_not_on_standing(model: GridModel, step: Steppe
 
 # ---- rules are data: a spec edit changes the world ----------------------------------------
 def test_a_new_object_and_rule_are_a_spec_edit(tmp_path: Path) -> None:
-    text = crafting_text().replace(
-        "scene crafting { world agent rock hammer tree bread wheat sticks axe house }",
-        "element iron = grid_object(color = rgb(0.3, 0.3, 0.3), pixel = 0, blocking = true)\n"
-        "rule hammer_mines_iron { enter = iron holding = hammer becomes = rock }\n"
-        "scene crafting { world agent rock hammer tree bread wheat sticks axe house iron }",
-    ).replace("agent_eats_bread]", "agent_eats_bread, hammer_mines_iron]")
+    text = add_rule(crafting_text(), "hammer_mines_iron",
+                    "element iron = grid_object(color = rgb(0.3, 0.3, 0.3), pixel = 0, blocking = true)\n"
+                    "rule hammer_mines_iron { enter = iron holding = hammer becomes = rock }")
+    text = edit(text, "axe house }", "axe house iron }")
     model = compile_world(load_text(tmp_path, text))
     assert model.kinds[-1] == "iron" and model.blocking[model.kind("iron")]
     s = GridState.empty(model, 1)
@@ -199,7 +197,7 @@ def test_a_new_object_and_rule_are_a_spec_edit(tmp_path: Path) -> None:
 
 
 def test_a_rule_left_out_of_the_world_does_not_fire(tmp_path: Path) -> None:
-    text = crafting_text().replace("axe_chops_tree, ", "")
+    text = edit(crafting_text(), "    axe_chops_tree,\n", "")
     model = compile_world(load_text(tmp_path, text))
     s = GridState.empty(model, 1)
     s.cells[0, 0, 1] = model.kind("tree")
@@ -210,7 +208,7 @@ def test_a_rule_left_out_of_the_world_does_not_fire(tmp_path: Path) -> None:
 
 
 def test_a_rule_naming_an_object_outside_the_scene_is_an_error_at_its_line(tmp_path: Path) -> None:
-    text = crafting_text().replace("rule agent_eats_bread { enter = bread", "rule agent_eats_bread { enter = agent")
+    text = edit(crafting_text(), "rule agent_eats_bread { enter = bread", "rule agent_eats_bread { enter = agent")
     with pytest.raises(GridError) as e:
         compile_world(load_text(tmp_path, text))
     d = e.value.diagnostics[0]
@@ -219,14 +217,12 @@ def test_a_rule_naming_an_object_outside_the_scene_is_an_error_at_its_line(tmp_p
 
 
 def test_two_rules_for_the_same_cell_and_tool_are_refused(tmp_path: Path) -> None:
-    text = crafting_text().replace("rule agent_eats_bread", "rule axe_burns_tree { enter = tree holding = axe "
-                                   "removes = true }\nrule agent_eats_bread").replace(
-        "agent_eats_bread]", "agent_eats_bread, axe_burns_tree]")
+    text = add_rule(crafting_text(), "axe_burns_tree", "rule axe_burns_tree { enter = tree holding = axe removes = true }")
     with pytest.raises(GridError, match="both fire on entering `tree`"):
         compile_world(load_text(tmp_path, text))
 
 
 def test_a_rule_that_both_transforms_and_removes_is_a_check_error(tmp_path: Path) -> None:
-    text = crafting_text().replace("hammer removes = true }", "hammer removes = true becomes = house }")
+    text = edit(crafting_text(), "hammer removes = true }", "hammer removes = true becomes = house }")
     with pytest.raises(compodsl.CompoError, match="either `becomes` another object or `removes` it"):
         load_text(tmp_path, text)

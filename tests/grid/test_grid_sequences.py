@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from compodsl_grid import GridModel
-from grid_helpers import crafting_text, load_text
+from grid_helpers import crafting_text, edit, load_text
 
 import compodsl
 from compodsl.sequences import (
@@ -97,8 +97,8 @@ def test_drawing_more_skills_than_the_pool_without_replacement_is_an_error(tmp_p
 
 
 def test_a_count_test_needs_a_change(tmp_path: Path) -> None:
-    text = crafting_text().replace("skill eat_bread { success count(bread) decreases }",
-                                   "skill eat_bread { success count(bread) }")
+    text = edit(crafting_text(), "skill eat_bread { success count(bread) decreases }",
+                "skill eat_bread { success count(bread) }")
     with pytest.raises(SequenceError) as e:
         TaskProgram.from_spec(load_text(tmp_path, text))
     assert e.value.diagnostics[0].code == "E625" and "decreases" in (e.value.diagnostics[0].hint or "")
