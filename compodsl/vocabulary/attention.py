@@ -26,8 +26,8 @@ class InstanceMasks(Params):
 @register("featurizer", "color_histogram")
 class ColorHistogram(Params):
     """A fixed featurizer: the crop's joint RGB histogram with `bins` bins per
-    channel, unit-normalised (stands in for the thesis' ImageNet features,
-    which cannot be downloaded here)."""
+    channel, unit-normalised (§4.4.1: stands in for the thesis' ImageNet
+    features, which cannot be downloaded here)."""
 
     bins: int = Field(default=4, ge=2, le=16)
 
@@ -35,7 +35,8 @@ class ColorHistogram(Params):
 @register("featurizer", "embedding_features", positional=("embedding",))
 class EmbeddingFeatures(Params):
     """Features from an embedding declared in a spec (e.g. Grasp2Vec's
-    `phi_o`), applied to each crop resized to `crop` x `crop` pixels."""
+    `phi_o`, §5.3), applied to each crop resized to `crop` x `crop` pixels
+    and unit-normalised (§4.3.2: f(o_i)/‖f(o_i)‖)."""
 
     embedding: Decl("embedding")
     crop: int = Field(default=64, ge=8, le=512)

@@ -93,7 +93,8 @@ class TasksSettings(Params):
 
 @register("settings", "train:settings")
 class TrainSettings(Params):
-    """A training run of one `universe` (default: the file's only one).
+    """A training run of one `universe` (default: the file's only one);
+    §3.3.3 trains every training world jointly.
 
     `expert` (one, or a list: per world the first that handles its task),
     `method`, `optimizer`, `batch` samples per world, `demos` expert episodes
@@ -128,7 +129,7 @@ class TrainSettings(Params):
 
 @register("settings", "evaluate:settings")
 class EvaluateSettings(Params):
-    """An evaluation: `metric`(s) on `worlds`, against `baselines`, over
+    """An evaluation (Tables 3.1–6.2): `metric`(s) on `worlds`, against `baselines`, over
     `positions` seeded test positions x `episodes`, for each seed; `runs` =
     the train blocks whose results are evaluated (default: all);
     `tasks` the family references are drawn from; `cases` are written as

@@ -84,7 +84,7 @@ class KukaIiwa(Params):
 # ---- static scenery -------------------------------------------------------------
 @register("element", "floor")
 class Floor(Params):
-    """A flat ground plane, `size` = (x, y) extent in metres."""
+    """A flat ground plane, `size` = (x, y) extent in metres (every scene of §3.4)."""
 
     size: PositiveVec2 = (4.0, 4.0)
     color: Color = (0.9, 0.9, 0.9, 1.0)
@@ -94,7 +94,7 @@ class Floor(Params):
 @register("element", "table")
 class Table(Params):
     """A table: a top of `size` (x, y) metres whose surface is `height`
-    metres above the floor, on four legs."""
+    metres above the floor, on four legs (App. A.2: the bin's table)."""
 
     size: PositiveVec2 = (1.0, 1.0)
     height: Positive = 0.6
@@ -117,7 +117,7 @@ class Tray(Params):
 @register("element", "light")
 class Light(Params):
     """A directional light at `position` pointing along `direction`;
-    `diffuse` is its intensity in [0, 1]."""
+    `diffuse` is its intensity in [0, 1] (what the cameras of §3.4.3 see by)."""
 
     position: Vec3 = (0.0, 0.0, 4.0)
     direction: Vec3 = (0.0, 0.0, -1.0)
@@ -292,8 +292,9 @@ class Dustpan(Params):
 @register("element", "urdf_object")
 class UrdfObject(Params):
     """One object loaded from a URDF file in pybullet_data (e.g.
-    `objects/mug.urdf`); `scale` multiplies its size, `color` overrides its
-    visual colour, `fixed` welds it to the world."""
+    `objects/mug.urdf`, §4.5; App. A.2's scanned objects); `scale` multiplies
+    its size, `color` overrides its visual colour, `fixed` welds it to the
+    world."""
 
     file: DataFile
     scale: Positive = 1.0

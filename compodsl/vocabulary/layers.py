@@ -71,12 +71,12 @@ class Relu(Params):
 
 @register("layer", "tanh")
 class Tanh(Params):
-    """Hyperbolic tangent."""
+    """Hyperbolic tangent (the GPS fork's alternative to ReLU, §3.4.2)."""
 
 
 @register("layer", "elu")
 class Elu(Params):
-    """Exponential linear unit."""
+    """Exponential linear unit (an activation choice for §6.5's networks)."""
 
 
 @register("layer", "dropout", positional=("p",))
@@ -119,7 +119,8 @@ class MeanPool(Params):
 
 @register("layer", "max_pool", positional=("kernel",))
 class MaxPool(Params):
-    """Max pooling over `kernel` windows with stride equal to the kernel."""
+    """Max pooling over `kernel` windows with stride equal to the kernel
+    (Fig 5.3b: MaxPool(3))."""
 
     kernel: Kernel = (2, 2)
 
@@ -169,7 +170,8 @@ class ObjectPointer(Params):
 # ---- heads ---------------------------------------------------------------------------
 @register("layer", "action")
 class Action(Params):
-    """Linear head sized to the world's action space (the robot's actuators)."""
+    """Linear head sized to the world's action space: the robot's actuators
+    (§3.4.3: joint torques)."""
 
 
 @register("layer", "categorical", positional=("n",))
@@ -182,7 +184,8 @@ class Categorical(Params):
 
 @register("layer", "gaussian")
 class Gaussian(Params):
-    """A diagonal Gaussian over the world's action space (PPO's policy head):
+    """A diagonal Gaussian over the world's action space (PPO's policy head,
+    §3.4.4):
     the mean is linear; the log standard deviation is a learned vector that
     starts at log(`init_std`)."""
 

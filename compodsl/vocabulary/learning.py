@@ -129,7 +129,8 @@ class Composed(Params):
 
 @register("init", "scratch")
 class Scratch(Params):
-    """Start from freshly initialised weights."""
+    """Start from freshly initialised weights (Fig 3.7: "random
+    initialization")."""
 
 
 @register("method", "ppo")
@@ -210,7 +211,8 @@ class Adam(Params):
 
 @register("optimizer", "sgd")
 class Sgd(Params):
-    """Stochastic gradient descent with momentum."""
+    """Stochastic gradient descent with momentum (an alternative to the
+    thesis' Adam, §4.4.2)."""
 
     lr: Positive = 1e-2
     momentum: float = Field(default=0.0, ge=0, lt=1)

@@ -35,7 +35,8 @@ class FingertipPosition(Params):
 
 @register("observation", "fingertip_velocity")
 class FingertipVelocity(Params):
-    """World velocity of the robot's fingertip site, m/s; 3 numbers."""
+    """World velocity of the robot's fingertip site, m/s; 3 numbers (§3.4.3:
+    the task module's fingertip state)."""
 
 
 @register("observation", "gripper_state")
@@ -56,7 +57,8 @@ class TargetPosition(Params):
 @register("observation", "object_position", positional=("object",))
 class ObjectPosition(Params):
     """World (x, y, z) of `object`, or of the current task's manipulated
-    object (the block, the drawer handle) when none is named; 3 numbers."""
+    object (the block, the drawer handle) when none is named; 3 numbers
+    (§3.4.4: inputs are coordinates, not images)."""
 
     object: Thing | None = None
 
@@ -118,7 +120,8 @@ class GoalImage(Params):
 # ---- cost terms ------------------------------------------------------------------
 @register("cost", "distance", positional=("a", "b"))
 class Distance(Params):
-    """Euclidean distance between two observed points, metres."""
+    """Euclidean distance between two observed points, metres (§3.4.3:
+    fingertip to target)."""
 
     a: Role("observation")
     b: Role("observation")

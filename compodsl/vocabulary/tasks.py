@@ -67,11 +67,12 @@ class Insert(TaskParams):
 
 @register("task", "pour", positional=("into",))
 class Pour(TaskParams):
-    """Bring a held container above `into` (a mug) at `height` metres and tilt
-    it by `tilt` degrees (§4.5.2). Success: the spout ends within `tolerance`
-    metres of the mug's axis while tilted."""
+    """Bring the `held` container (spawned in the gripper) above `into` (a
+    mug) at `height` metres and tilt it by `tilt` degrees (§4.5.2). Success:
+    the spout ends within `tolerance` metres of the mug's axis while tilted."""
 
     into: Thing
+    held: Thing | None = None
     height: Positive = 0.15
     tilt: float = Field(default=100.0, gt=0, le=180)
     tolerance: Positive = 0.04

@@ -20,7 +20,7 @@ def _positive_sizes(v: tuple[float, float]) -> tuple[float, float]:
 
 @register("value", "rgba", positional=("r", "g", "b", "a"))
 class Rgba(Params):
-    """A colour with alpha, components in [0, 1]."""
+    """A colour with alpha, components in [0, 1] (§3.4.3's block colours)."""
 
     r: Probability
     g: Probability
@@ -30,7 +30,7 @@ class Rgba(Params):
 
 @register("value", "rgb", positional=("r", "g", "b"))
 class Rgb(Params):
-    """An opaque colour, components in [0, 1]."""
+    """An opaque colour, components in [0, 1] (§6.4.1's sprite colours)."""
 
     r: Probability
     g: Probability
@@ -51,7 +51,7 @@ class Uniform(Params):
 
 @register("value", "fixed", positional=("x", "y", "z"))
 class Fixed(Params):
-    """Place an element at a fixed position (metres)."""
+    """Place an element at a fixed position (metres), e.g. the bin of App. A.2."""
 
     x: float = 0.0
     y: float = 0.0
@@ -104,7 +104,7 @@ class Cosine(Params):
 
 @register("value", "norm", positional=("of",))
 class Norm(Params):
-    """The L2 norm of an embedding, a scalar."""
+    """The L2 norm of an embedding, a scalar (§5.3: the λ‖a‖² regulariser)."""
 
     of: Expr
 
