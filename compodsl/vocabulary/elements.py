@@ -15,9 +15,9 @@ from typing import Annotated, Literal
 from pydantic import AfterValidator, BeforeValidator, Field, ValidationInfo, field_validator
 
 from compodsl.registry import Params, register
-from compodsl.vocabulary.types import Color, DataFile, Decl, IntRange, Positive, Role, Vec2, Vec3, int_range
+from compodsl.vocabulary.types import Calls, Color, DataFile, Decl, IntRange, Positive, Vec2, Vec3, int_range
 
-Placement = Role("value") | Vec3 | None
+Placement = Calls("uniform", "fixed", "drop") | Vec3 | None
 
 
 def _links(v: list[float]) -> list[float]:

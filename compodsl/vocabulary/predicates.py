@@ -14,7 +14,7 @@ from __future__ import annotations
 from pydantic import Field
 
 from compodsl.registry import Params, register
-from compodsl.vocabulary.types import Role, Thing
+from compodsl.vocabulary.types import Calls, Thing
 
 
 @register("predicate", "in_region", positional=("object", "region"))
@@ -23,7 +23,7 @@ class InRegion(Params):
     inside a container element such as a box (§6.4.2)."""
 
     object: Thing
-    region: Role("value") | Thing
+    region: Calls("region", "corners") | Thing
 
 
 @register("predicate", "stacked_on", positional=("top", "bottom"))

@@ -15,7 +15,7 @@ from typing import Literal
 from pydantic import Field
 
 from compodsl.registry import Params, register
-from compodsl.vocabulary.types import Decl, Positive, Role, Thing
+from compodsl.vocabulary.types import Calls, Decl, Positive, Thing
 
 
 class TaskParams(Params):
@@ -105,7 +105,7 @@ class PickPlace(TaskParams):
     `corners(...)` or a container element) (§6.4.2)."""
 
     object: Thing
-    to: Role("value") | Thing
+    to: Calls("region", "corners") | Thing
 
 
 @register("task", "imitate", positional=("tasks",))

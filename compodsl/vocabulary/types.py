@@ -106,6 +106,22 @@ def Role(*roles: str) -> Any:
     return Annotated[CallValue, _role(*roles)]
 
 
+def _calls(*fns: str) -> Any:
+    wanted = " or ".join(f"`{f}(...)`" for f in fns)
+
+    def check(v: Any) -> CallValue:
+        if isinstance(v, CallValue) and v.fn in fns:
+            return v
+        raise ValueError(f"expected {wanted}, found {describe(v)}")
+
+    return BeforeValidator(check)
+
+
+def Calls(*fns: str) -> Any:
+    """A call of one of these kinds (e.g. the placements `uniform`, `fixed`, `drop`)."""
+    return Annotated[CallValue, _calls(*fns)]
+
+
 def _path(v: Any) -> PathRef | DeclRef:
     if isinstance(v, (PathRef, DeclRef)):
         return v
