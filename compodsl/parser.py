@@ -474,9 +474,8 @@ def parse_source(text: str, file: str = "<string>") -> ast.SourceFile:
     try:
         try:
             header, decls = parser.parse(text)
-        except UnexpectedInput:  # now find every syntax error, not just the first
-            _GUARDS.guard = Guard()
-            _, diagnostics = parse_recovering(parser, text, file)
+        except UnexpectedInput as failure:  # go on from there to find every syntax error
+            _, diagnostics = parse_recovering(parser, text, file, failure)
             raise SyntaxCompoError(diagnostics or [Diagnostic("E001", "syntax error", Span.point(file, 1, 1))]) \
                 from None
     except SyntaxLimit as e:

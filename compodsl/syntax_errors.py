@@ -27,7 +27,7 @@ from functools import lru_cache
 from typing import Any
 
 from lark import Lark, Token
-from lark.exceptions import UnexpectedCharacters, UnexpectedToken
+from lark.exceptions import UnexpectedCharacters, UnexpectedInput, UnexpectedToken
 from lark.lexer import PatternStr
 from lark.parsers.lalr_analysis import Shift
 
@@ -150,8 +150,7 @@ MISTAKES: tuple[Mistake, ...] = (
     Mistake("E013", "{found} is Python, not compodsl: specs declare things, they define no functions",
             "declare an architecture with `arch name(inputs) { layer -> layer }`, "
             "a value with `let name = ...`, or a skill with `skill name { success ... }`",
-            ("def f(x):", "def", "class C:", "function f()", "fn f()", "return 1", "from x import y",
-             "let a = 1\ndef f(x):")),
+            ()),  # recognised by its words (`_PYTHON_WORDS`) at the start of a line, in any state
     Mistake("E014", "module `{name}` has no input list after its name",
             "list its inputs in parentheses: `module name[dov](z, obs.intrinsic) -> output { ... }`",
             ("module x[robot] -> z { dense 8 }", "module x -> z { dense 8 }", "module x[a.b] -> z = n",
@@ -303,13 +302,21 @@ class _Tokens:
                 return e.token  # type: ignore[no-any-return]
             except UnexpectedCharacters as e:
                 self._inner = None
-                skip, stands_for = self.rec.bad_character(e)
-                state = self.thread.state
-                pos = state.line_ctr.char_pos
-                if e.pos_in_stream is None or pos == e.pos_in_stream:
-                    state.line_ctr.feed(state.text.text[pos:pos + skip])
-                if stands_for is not None:
-                    return stands_for
+                if self.skip_bad_characters(e):
+                    return self.pending.pop(0)
+
+    def skip_bad_characters(self, e: UnexpectedCharacters) -> bool:
+        """Report and step over bad characters; True when they stand for a
+        token (an unclosed string), which is then pending."""
+        skip, stands_for = self.rec.bad_character(e)
+        state = self.thread.state
+        pos = state.line_ctr.char_pos
+        if e.pos_in_stream is None or pos == e.pos_in_stream:
+            state.line_ctr.feed(state.text.text[pos:pos + skip])
+        if stands_for is None:
+            return False
+        self.pending.insert(0, stands_for)
+        return True
 
 
 class Recovery:
@@ -324,12 +331,28 @@ class Recovery:
         self._last_error_key: tuple[Any, ...] | None = None
 
     # -- the loop --
-    def run(self) -> Any:
-        """The parse result (None when the parse could not be completed)."""
-        ip = self.parser.parse_interactive(self.text)
+    def run(self, failure: UnexpectedInput | None = None) -> Any:
+        """The parse result (None when the parse could not be completed).
+
+        Given the `failure` of a plain parse of the same text, recovery goes
+        on from where that parse stopped instead of starting again."""
+        ip = getattr(failure, "interactive_parser", None)
+        if ip is None:
+            failure, ip = None, self.parser.parse_interactive(self.text)
         ps = ip.parser_state
         tokens = _Tokens(ip, self)
         last: Token | None = None
+        if isinstance(failure, UnexpectedCharacters):
+            tokens.skip_bad_characters(failure)
+        elif isinstance(failure, UnexpectedToken):
+            if failure.token.type == "$END":
+                self.report(self.at_end(failure, ps))
+                return None
+            last = failure.token
+            try:  # refused by the lexer (before reductions) or by the parser: let the parser refuse it
+                ps.feed_token(failure.token)
+            except UnexpectedToken as e:
+                self.unexpected(e, ps, tokens)
         for tok in tokens:
             last = tok
             try:
@@ -416,11 +439,10 @@ class Recovery:
         if not quiet:
             self.report(self.describe(e, ps, tokens))
             self._last_error_line = tok.line or 0
-        self.resynchronise(tok, ps, tokens)
-        # Errors right after resuming at the very token that failed are
-        # likely echoes of this one; after a fresh statement they are real.
-        echo = tokens.pending[:1] == [tok] and not tokens.at_line_start(tok)
-        self._shifted_since_error = 0 if echo else 99
+        fresh = self.resynchronise(tok, ps, tokens)
+        # Errors right after resuming mid-statement are likely echoes of this
+        # one; after a fresh statement they are real.
+        self._shifted_since_error = 99 if fresh else 0
 
     def unclosed_block(self, tok: Token, ps: Any, tokens: _Tokens) -> bool:
         """An error on a later line that starts, at column 1, with a top-level
@@ -523,12 +545,17 @@ class Recovery:
         return values[i] if i is not None else None
 
     # -- resynchronisation --
-    def resynchronise(self, tok: Token, ps: Any, tokens: _Tokens) -> None:
-        """Drop the broken statement and skip to where parsing can go on.
+    def resynchronise(self, tok: Token, ps: Any, tokens: _Tokens) -> bool:
+        """Drop the broken statement and skip to where parsing can go on;
+        True when parsing resumes at the start of a fresh statement.
 
         Every call consumes the error token or changes the parser state, so
         recovery always makes progress.
         """
+        fresh = self._resynchronise(tok, ps, tokens)
+        return fresh and not (tokens.pending[:1] == [tok] and not tokens.at_line_start(tok))
+
+    def _resynchronise(self, tok: Token, ps: Any, tokens: _Tokens) -> bool:
         from compodsl.parser import reset_guard, shifts
 
         states, values = ps.state_stack, ps.value_stack
@@ -540,9 +567,10 @@ class Recovery:
             del values[:]
             ps.feed_token(Token("COMPODSL", "compodsl", 0, 1, 1, 1, 1, 0))
             ps.feed_token(Token("INT", "1", 0, 1, 1, 1, 1, 0))
-            if reuse and str(tok) != "compodsl":
+            if reuse and str(tok) in TOP_LEVEL_WORDS:
                 tokens.push_back(tok)
-            return
+                return True
+            return False
         brace = self.brace_index(values)
         keep = brace + 1 if brace is not None else self._top(ps)
         parens = sum(1 for v in values[keep:] if isinstance(v, Token) and v.type in ("LPAR", "LSQB"))
@@ -555,7 +583,7 @@ class Recovery:
         while True:
             t = pending.pop(0) if pending else next(tokens, None)
             if t is None or t.type == "$END":
-                return
+                return True
             line_start = tokens.at_line_start(t)
             if t.type in ("LPAR", "LSQB"):
                 parens += 1
@@ -575,10 +603,10 @@ class Recovery:
                         del states[frame + 1:]
                         del values[frame:]
                         reset_guard(values)
-                    return
+                    return True
             elif braces == 0 and line_start and (
                     str(t) in TOP_LEVEL_WORDS and (not in_block or t.column == 1)
-                    or not in_block and t.column == 1 and t.type not in _CLOSERS):
+                    or not in_block and t.column == 1 and t.type not in _CLOSERS and t is not tok):
                 if in_block:
                     self.report_unclosed(values[keep - 1], t.line or 0, str(t))
                     frame = self._top(ps, below=keep - 1)
@@ -586,18 +614,18 @@ class Recovery:
                     del values[frame:]
                     reset_guard(values)
                 tokens.push_back(t)
-                return
+                return True
             elif in_block and braces == 0 and (parens == 0 or line_start):
                 kind = self.retype(t, ps).type
                 if kind != "NAME" and line_start and shifts(ps, kind):
                     tokens.push_back(t)
-                    return
+                    return True
                 if kind == "NAME" and shifts(ps, "NAME"):
                     nxt = next(tokens, None)
                     follow = [nxt] if nxt is not None else []
                     if line_start or (nxt is not None and nxt.type == "EQUAL"):
                         tokens.push_back(t, *follow)
-                        return
+                        return True
                     pending.extend(follow)
 
     @staticmethod
@@ -683,11 +711,13 @@ def _unquoted_name(text: str) -> str:
     return body if body and not body[0].isdigit() else "name"
 
 
-def parse_recovering(parser: Lark, text: str, file: str) -> tuple[Any, list[Diagnostic]]:
-    """Parse `text`; the result (None if incomplete) and every syntax diagnostic, in order."""
+def parse_recovering(parser: Lark, text: str, file: str,
+                     failure: UnexpectedInput | None = None) -> tuple[Any, list[Diagnostic]]:
+    """Parse `text` (or go on after the `failure` of a plain parse of it); the
+    result (None if incomplete) and every syntax diagnostic, in order."""
     rec = Recovery(parser, text, file)
     try:
-        result = rec.run()
+        result = rec.run(failure)
     except SyntaxLimit as e:  # a guard stops the scan; keep what was found before it
         result = None
         rec.report(Diagnostic(e.code, e.message, Span.point(file, e.token.line or 1, e.token.column or 1,

@@ -59,7 +59,9 @@ def lines_of(d: Diagnostic, main: Path) -> list[str]:
 
 @pytest.mark.parametrize("main", case_mains(), ids=case_name)
 def test_golden_diagnostics(main: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    got = [line for d in diagnostics_of(main, monkeypatch) for line in lines_of(d, main)]
+    diagnostics = diagnostics_of(main, monkeypatch)
+    assert len(set(diagnostics)) == len(diagnostics), "a diagnostic is reported twice"
+    got = [line for d in diagnostics for line in lines_of(d, main)]
     path = expected_path(main)
     if UPDATE:
         path.write_text("".join(g + "\n" for g in got), encoding="utf-8")
