@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import re
 import shutil
-from functools import lru_cache
+from functools import cache, lru_cache
 from pathlib import Path
 
 import pytest
@@ -40,17 +40,17 @@ def fuzz(examples: int) -> settings:
                                            HealthCheck.function_scoped_fixture])
 
 
-@lru_cache(maxsize=None)
+@cache
 def spec_text(i: int) -> str:
     return SPECS[i].read_text(encoding="utf-8")
 
 
-@lru_cache(maxsize=None)
+@cache
 def lexemes(i: int) -> tuple[str, ...]:
     return tuple(LEXEME.findall(spec_text(i)))
 
 
-@lru_cache(maxsize=None)
+@cache
 def libraries(i: int) -> dict[str, ir.Spec]:
     """The loaded imports of the original spec, so variants resolve against them."""
     loader = Loader()
