@@ -1,0 +1,81 @@
+"""The ModuleBank shares by identity; grouped execution equals the per-world
+loop in outputs and gradients; a world's policy exports with torch.export."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from conftest import program, random_obs
+
+from compodsl.lower.grouped import GroupedPolicy
+
+
+def test_the_task_module_is_the_same_object_in_every_world() -> None:
+    p = program("specs/modular/reach_colors.compo")
+    a, b = p.policy("arm3/black"), p.policy("arm4/black")
+    assert a.part("task") is b.part("task") is p.bank.member("task", "black")
+    pa = dict(a.named_parameters())
+    pb = dict(b.named_parameters())
+    for name, param in pa.items():
+        if name.startswith("parts.task."):
+            assert param is pb[name]
+    assert a.part("robot") is not b.part("robot")
+    assert len(p.bank.members) == 7  # 3 robots + 4 tasks, not 12 worlds' copies
+
+
+def test_seeds_are_per_member() -> None:
+    p, q = program("specs/modular/reach_positions.compo", seed=0), program("specs/modular/reach_positions.compo", seed=1)
+    same = program("specs/modular/reach_positions.compo", seed=0)
+    w0 = next(iter(p.bank.member("task", "red").parameters()))
+    assert torch.equal(w0, next(iter(same.bank.member("task", "red").parameters())))
+    assert not torch.equal(w0, next(iter(q.bank.member("task", "red").parameters())))
+
+
+def _loop_vs_grouped(path: str, strategy: str, n: int) -> None:
+    p = program(path)
+    bank = p.bank.eval()  # dropout off: masks are random in either execution
+    worlds = p.train_worlds()
+    gen = torch.Generator().manual_seed(1)
+    batch = {w.name: random_obs(p, w.name, n, gen) for w in worlds}
+
+    def loss(out: dict[str, torch.Tensor]) -> torch.Tensor:
+        return sum(((out[w] - targets[w]) ** 2).mean() for w in out)  # type: ignore[return-value]
+
+    loop = {w.name: p.policy(w)(batch[w.name]) for w in worlds}
+    targets = {w: torch.randn(y.shape, generator=gen) for w, y in loop.items()}
+    loss(loop).backward()
+    grads_loop = {k: v.grad.clone() for k, v in bank.named_parameters() if v.grad is not None}
+    bank.zero_grad(set_to_none=True)
+    grouped = GroupedPolicy(p, worlds, bank, strategy=strategy)  # type: ignore[arg-type]
+    out = grouped(batch)
+    loss(out).backward()
+    for w in worlds:
+        assert torch.allclose(out[w.name], loop[w.name], atol=1e-6, rtol=0), w.name
+    grads = {k: v.grad for k, v in bank.named_parameters() if v.grad is not None}
+    assert grads.keys() == grads_loop.keys()
+    for k in grads:
+        assert torch.allclose(grads[k], grads_loop[k], atol=1e-6, rtol=1e-5), k
+
+
+@pytest.mark.parametrize("strategy", ["gather", "stack"])
+def test_grouped_equals_loop_state(strategy: str) -> None:
+    _loop_vs_grouped("specs/modular/reach_positions.compo", strategy, 5)
+
+
+@pytest.mark.parametrize("strategy", ["gather", "stack"])
+def test_grouped_equals_loop_image(strategy: str) -> None:
+    _loop_vs_grouped("specs/modular/reach_colors.compo", strategy, 2)
+
+
+def test_grouped_equals_loop_with_embedding_arithmetic() -> None:
+    _loop_vs_grouped("specs/cpv/crafting.compo", "gather", 3)
+
+
+def test_torch_export_of_one_world() -> None:
+    p = program("specs/modular/reach_colors.compo")
+    pol = p.policy("arm4/black").eval()
+    obs = random_obs(p, "arm4/black", 2, torch.Generator().manual_seed(0))
+    exported = torch.export.export(pol, (obs,))
+    out = exported.module()(obs)
+    assert torch.allclose(out, pol(obs), atol=1e-6)
+    assert out.shape == (2, 4)

@@ -1,0 +1,61 @@
+"""Every layer kind has a shape rule and a torch implementation, and the torch
+modules produce exactly the shapes the compiler inferred, for every shipped spec."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+from conftest import ROOT, program, random_obs
+
+from compodsl import registry
+from compodsl.lower.layers import IMPLS
+from compodsl.lower.policy import gather_input
+from compodsl.passes.layer_shapes import RULES
+
+SHIPPED = sorted(str(p.relative_to(ROOT)) for p in (ROOT / "specs").rglob("*.compo") if "lib" not in p.parts)
+
+
+def test_every_layer_kind_has_a_shape_rule_and_an_implementation() -> None:
+    kinds = {k.name for k in registry.kinds("layer")}
+    assert kinds - set(RULES) == set()
+    assert kinds - set(IMPLS) == set()
+
+
+@pytest.mark.parametrize("path", SHIPPED)
+def test_members_produce_the_inferred_shapes(path: str) -> None:
+    p = program(path)
+    bank = p.bank.eval()
+    gen = torch.Generator().manual_seed(0)
+    world = p.worlds[0]
+    pol = p.policy(world)
+    if not pol.order:
+        pytest.skip("no policy modules")
+    obs = random_obs(p, world.name, 2, gen)
+    shapes = p.compilation.need_shapes()
+    outputs: dict[str, torch.Tensor] = {}
+    for fam in pol.order:
+        part = pol.part(fam)
+        member = shapes.families[fam].member(part.value)
+        ins = [gather_input(pl, obs, outputs, shapes, bank.embeddings) for pl in pol.plans[fam]]
+        env = {n: x.permute(0, 3, 1, 2) if sp else x for n, x, sp in zip(part.input_names, ins, part.spatial_in,
+                                                                           strict=True)}
+        x = env[part.input_names[0]]
+        for i, layer in enumerate(part.layers):
+            x = layer(x, env)
+            want = member.layers[i + 1] if i + 1 < len(member.layers) else member.out
+            got = tuple(x.shape[1:])
+            if x.dim() == 4:  # NCHW inside a module, HxWxC at compile time
+                got = (got[1], got[2], got[0])
+            assert got == want, f"{part.name} layer {i} ({type(layer).__name__})"
+        outputs[fam] = part(ins)
+        assert tuple(outputs[fam].shape[1:]) == member.out, part.name
+
+
+def test_every_submodule_records_its_spec_span() -> None:
+    p = program("specs/modular/reach_colors.compo")
+    for name, m in p.bank.members.items():
+        assert m.span is not None and m.span.file.endswith("reach_colors.compo"), name
+        for layer in m.layers:
+            assert layer.span is not None and Path(layer.span.file).name == "modules.compo"
