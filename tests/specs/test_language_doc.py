@@ -42,3 +42,12 @@ def test_kinds_table_lists_exactly_the_registered_kinds() -> None:
 
 def test_generated_table_round_trips() -> None:
     assert listed_kinds(kinds_table()) == {(k.name, k.role) for k in registry.kinds()}
+
+
+def test_the_universe_example_splits_as_the_text_says() -> None:
+    from compodsl.worlds import WorldSpace, universes
+
+    (example,) = [e for e in EXAMPLES if "universe reach_listed" in e]
+    spec = compodsl.parse(example, "docs/language.md#universes")
+    held = {u.name: [w.name for w in WorldSpace(spec, u).iter_split("holdout")] for u in universes(spec)}
+    assert held == {"reach": ["arm4/black"], "reach_rule": ["arm4/black"], "reach_listed": ["arm4/black"]}
