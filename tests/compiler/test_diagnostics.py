@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import pytest
-from conftest import check_golden
+from compiler_helpers import check_golden
 
 from compodsl.errors import CompoError, SourceMap
 from compodsl.passes import run

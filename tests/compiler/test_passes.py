@@ -7,7 +7,7 @@ import itertools
 import time
 
 import pytest
-from conftest import SHIPPED, SPECS
+from compiler_helpers import SHIPPED, SPECS
 
 import compodsl
 from compodsl import passes

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from conftest import program, random_obs
+from lower_helpers import program, random_obs
 
 from compodsl.lower.grouped import GroupedPolicy
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import program, random_obs
+from lower_helpers import program, random_obs
 
 from compodsl.checkpoint import CheckpointError, load, read_manifest, recombine, save
 

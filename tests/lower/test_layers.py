@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import ROOT, program, random_obs
+from lower_helpers import ROOT, program, random_obs
 
 from compodsl import registry
 from compodsl.lower.layers import IMPLS

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 
 import torch
-from conftest import program
+from lower_helpers import program
 
 from compodsl.lower.layers import AttentionSlots
 from compodsl.lower.losses import attention_entropy, constraint_losses, npairs, pair, read_batch, triplet
