@@ -16,7 +16,7 @@ from typing import Literal
 from pydantic import Field, ValidationInfo, field_validator
 
 from compodsl.registry import Params, register
-from compodsl.vocabulary.types import Decl, Path, Positive, PositiveInt, Probability, Role
+from compodsl.vocabulary.types import Calls, Decl, Path, Positive, PositiveInt, Probability, Role
 
 
 @register("settings", "scene:settings")
@@ -53,13 +53,14 @@ class AttentionSettings(Params):
     over the `proposals`, each described by `features` (an embedding declared
     in a spec, or a fixed featurizer); `init` starts W from an example;
     `entropy` regularises the soft attention; `test = "argmax"` attends to
-    one proposal at test time (§4.3.2)."""
+    one proposal at test time (§4.3.2); `position` is what a slot reports,
+    the attended `box` g(o_i) = (x0, y0, x1, y1) or its `center` (x, y)."""
 
     slots: int = Field(default=1, ge=1, le=16)
     proposals: Role("proposals")
     features: Decl("embedding") | Role("featurizer")
-    init: Role("init") | list[Role("init")] | None = None
-    entropy: Role("loss") | None = None
+    init: Calls("example") | list[Calls("example")] | None = None
+    entropy: Calls("attention_entropy") | None = None
     test: Literal["argmax", "soft"] = "argmax"
     position: Literal["box", "center"] = "box"
 

@@ -14,7 +14,7 @@ from typing import ClassVar, Literal
 from pydantic import Field
 
 from compodsl.registry import Params, register
-from compodsl.vocabulary.types import Decl, Expr, Positive, PositiveInt, Probability, Role
+from compodsl.vocabulary.types import Calls, Decl, Expr, Positive, PositiveInt, Probability
 
 
 class ExpertParams(Params):
@@ -139,7 +139,7 @@ class Ppo(Params):
     `wrong(...)` module swap, or from scratch; `shaping = false` drops the
     cost's `shaping(...)` terms."""
 
-    init: Role("init", "baseline")
+    init: Calls("composed", "scratch", "wrong", "random")
     shaping: bool = False
     steps_per_update: PositiveInt = 2048
     epochs: PositiveInt = 10
