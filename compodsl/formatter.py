@@ -323,8 +323,30 @@ def _start(n: Any) -> Pos:
     return (n.span.line, n.span.column)
 
 
+_END_OVERRIDE: dict[int, Pos] = {}
+
+
 def _end(n: Any) -> Pos:
-    return (n.span.end_line, n.span.end_column)
+    return _END_OVERRIDE.get(id(n)) or (n.span.end_line, n.span.end_column)
+
+
+def _closing_braces(src: ast.SourceFile, text: str) -> dict[int, Pos]:
+    """Ends of modules and embeddings with `{ pipeline }` bodies: the parser's
+    span stops at the last layer, the declaration at the `}` after it."""
+    lines = text.splitlines()
+    out: dict[int, Pos] = {}
+    for d in src.decls:
+        if isinstance(d, (ast.Module, ast.Embedding)) and isinstance(d.body, ast.Pipeline):
+            line, col = d.span.end_line, d.span.end_column - 1  # 0-based column
+            while line <= len(lines):
+                rest = lines[line - 1][col:]
+                stripped = rest.lstrip()
+                if stripped and not stripped.startswith("#"):
+                    if stripped.startswith("}"):
+                        out[id(d)] = (line, col + len(rest) - len(stripped) + 2)
+                    break
+                line, col = line + 1, 0
+    return out
 
 
 def _in_order(items: Sequence[Any]) -> tuple[Any, ...]:
@@ -363,9 +385,8 @@ def boxes(n: Any) -> list[_Box]:
         return [_Box((id(body), "layers"), body.layers, *whole)] if isinstance(body, ast.Pipeline) else []
     if isinstance(n, ast.Module):
         out = []
-        mark = _start(n)
+        mark = _start(n.body)  # comments up to the body stay with the inputs
         if n.inputs:
-            mark = _end(n.inputs[-1])
             out.append(_Box((id(n), "inputs"), n.inputs, _start(n), mark))
         if isinstance(n.body, ast.Pipeline):
             out.append(_Box((id(n.body), "layers"), n.body.layers, mark, _end(n)))
@@ -432,7 +453,7 @@ def _attach_in(notes: Notes, c: ast.Comment, box: _Box) -> None:
             _attach_inside(notes, c, item)
             return
         if _start(item) > p:
-            if not c.own_line and prev is not None and prev.span.end_line == c.line:
+            if not c.own_line and prev is not None and _end(prev)[0] == c.line:
                 notes.trailing.setdefault(id(prev), []).append(c)
             elif not c.own_line and prev is None:
                 notes.opening.setdefault(box.key, []).append(c)
@@ -440,7 +461,7 @@ def _attach_in(notes: Notes, c: ast.Comment, box: _Box) -> None:
                 notes.leading.setdefault(id(item), []).append(c)
             return
         prev = item
-    if not c.own_line and prev is not None and prev.span.end_line == c.line:
+    if not c.own_line and prev is not None and _end(prev)[0] == c.line:
         notes.trailing.setdefault(id(prev), []).append(c)
     else:
         notes.dangling.setdefault(box.key, []).append(c)
@@ -513,9 +534,12 @@ class Printer:
             trail = n.trailing.get(id(item), ())
             for j, c in enumerate(trail):
                 parts += [Suffix("  " + c.text) if j == 0 else [HARD, Suffix(c.text)], BREAK]
-            prev_end = max([item.span.end_line, *(c.line for c in trail)])
+            prev_end = max([_end(item)[0], *(c.line for c in trail)])
         for c in n.dangling.get(key, ()):
+            if blank and prev_end is not None and c.line - prev_end >= 2:
+                parts.append(HARD)
             parts += [HARD if parts else "", Suffix(c.text), BREAK]
+            prev_end = c.line
         return opening, parts
 
     def bracketed(self, key: Key, items: Sequence[Any], docs: Sequence[Doc], open_: str, close: str,
@@ -523,7 +547,7 @@ class Printer:
         if not items and not self.notes.any_inside(key):
             return open_ + close
         opening, body = self.seq(key, items, docs, ",", IfBreak(",") if trailing_comma and items else "", LINE)
-        return Group([open_, opening, Nest(INDENT, [SOFT, body]), SOFT, close])
+        return Group([open_, Nest(INDENT, [opening, SOFT, body]), SOFT, close])
 
     def block(self, node: Any, key: Key, items: Sequence[Any], compact: bool) -> Doc:
         """`{ ... }` of statements: one per line, or all on one line when allowed and it fits."""
@@ -535,8 +559,8 @@ class Printer:
                 for r in rows]
         opening, body = self.seq(key, rows, docs, "", "", line, blank=not self.from_ir and not compact)
         if compact:
-            return Group(["{", opening, Nest(INDENT, [LINE, body]), LINE, "}"])
-        return ["{", opening, Nest(INDENT, [HARD, body]), HARD, "}"]
+            return Group(["{", Nest(INDENT, [opening, LINE, body]), LINE, "}"])
+        return ["{", Nest(INDENT, [opening, HARD, body]), HARD, "}"]
 
     def member_runs(self, items: Sequence[Any]) -> list[Any]:
         """Bare names written on one line stay on one line (filled to the width);
@@ -621,18 +645,27 @@ class Printer:
         if isinstance(s, (ast.Holdout, ast.TrainWorlds)):
             word = "holdout " if isinstance(s, ast.Holdout) else "train "
             key = (id(s), "patterns")
+            self.hoist_last_trailing(s, s.patterns)
             opening, body = self.seq(key, s.patterns, [p.text for p in s.patterns], ",", "", LINE)
-            return Group([word, opening, Nest(INDENT, body)])
+            return Group([word, Nest(INDENT, [opening, HARD if opening else "", body])])
         if isinstance(s, ast.Budget):
             return ["budget ", s.name, " ", self.block(s, (id(s), "items"), s.settings, self.compact(s, s.settings))]
         if isinstance(s, ast.Case):
             return ["case ", s.name, " = ", self.expr(s.value)]
         if isinstance(s, ast.Success):
             key = (id(s), "preds")
+            self.hoist_last_trailing(s, s.predicates)
             docs = [self.predicate(p) for p in s.predicates]
             opening, body = self.seq(key, s.predicates, docs, "", "", [LINE, "and "])
-            return Group(["success ", opening, Nest(INDENT, body)])
+            return Group(["success ", Nest(INDENT, [opening, HARD if opening else "", body])])
         raise TypeError(f"not a block statement: {type(s).__name__}")
+
+    def hoist_last_trailing(self, stmt: Any, items: Sequence[Any]) -> None:
+        """A comment after the last item of an unbracketed list ends the
+        statement's line, so it belongs to the statement."""
+        if items and self.notes.trailing.get(id(items[-1])):
+            moved = self.notes.trailing.pop(id(items[-1]))
+            self.notes.trailing[id(stmt)] = moved + self.notes.trailing.get(id(stmt), [])
 
     def predicate(self, p: ast.Predicate) -> Doc:
         return [self.expr(p.expr), f" {p.change}" if p.change else ""]
@@ -648,7 +681,8 @@ class Printer:
         docs = [self.layer(x) for x in p.layers]
         arrow: Doc = [LINE, "-> "]
         opening, _ = self.seq(key, (), (), "", "", "")
-        if self.from_ir or (owner.span.line == owner.span.end_line):
+        noted = n.any_inside(key) or any(n.leading.get(id(x)) or n.trailing.get(id(x)) for x in p.layers)
+        if self.from_ir or (owner.span.line == _end(owner)[0] and not noted):
             return Group(["{", Nest(INDENT, [LINE, Fill(_join(docs, arrow))]), LINE, "}"])
         # The author's line breaks before `->` are kept; each line is filled.
         lines: list[list[int]] = []
@@ -669,7 +703,7 @@ class Printer:
                 body += [Suffix("  " + c.text) if j == 0 else [HARD, Suffix(c.text)], BREAK]
         for c in n.dangling.get(key, ()):
             body += [HARD, Suffix(c.text), BREAK]
-        return ["{", opening, Nest(INDENT, [HARD, body]), HARD, "}"]
+        return ["{", Nest(INDENT, [opening, HARD, body]), HARD, "}"]
 
     def body(self, owner: Any, b: ast.Pipeline | ast.ArchUse) -> Doc:
         if isinstance(b, ast.ArchUse):
@@ -751,8 +785,14 @@ class Printer:
 def format_source(src: ast.SourceFile, text: str | None = None) -> str:
     """Canonical text of a parsed file, with every comment kept. `text` (the
     source the AST came from) places comments written above the header."""
-    notes = attach(src, header_line(text) if text is not None else 1)
-    return render(Printer(notes, from_ir=False).source(src)).rstrip("\n") + "\n"
+    _END_OVERRIDE.clear()
+    if text is not None:
+        _END_OVERRIDE.update(_closing_braces(src, text))
+    try:
+        notes = attach(src, header_line(text) if text is not None else 1)
+        return render(Printer(notes, from_ir=False).source(src)).rstrip("\n") + "\n"
+    finally:
+        _END_OVERRIDE.clear()
 
 
 def format_text(text: str, file: str = "<string>") -> str:
