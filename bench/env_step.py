@@ -11,7 +11,8 @@ substeps (control_dt / timestep physics steps per control step):
 
 World: `reach_positions` (state observations: joint angles and velocities,
 fingertip position and velocity, four block positions; cost = distance + 0.1
-torque squared). ratio = candidate rate / raw rate (> 1: candidate faster).
+torque squared). ratio = candidate rate / raw rate (> 1: candidate faster), the median over
+alternating short rounds of candidate and baseline.
 Goals: (a) >= 0.6, (b) >= 0.8.
 
     python bench/env_step.py [--steps N] [--repeats R]
@@ -50,13 +51,22 @@ def raw_stepper(env: CompoEnv, backend: str):  # type: ignore[no-untyped-def]
     return lambda: p.stepSimulation(physicsClientId=c)
 
 
-def best_rate(fn, steps: int, repeats: int) -> float:  # type: ignore[no-untyped-def]
-    best = 0.0
-    for _ in range(repeats):
+def paired_rates(candidate, baseline, steps: int, rounds: int) -> tuple[float, float, float]:  # type: ignore[no-untyped-def]
+    """Alternate short timed chunks of candidate and baseline so that load from
+    other processes hits both alike; return (candidate rate, baseline rate,
+    median of the per-round ratios), rates as the best chunk of each."""
+    ratios, best_c, best_b = [], 0.0, 0.0
+    chunk = max(1, steps // rounds)
+    for _ in range(rounds):
         t = time.perf_counter()
-        fn(steps)
-        best = max(best, steps / (time.perf_counter() - t))
-    return best
+        baseline(chunk)
+        rb = chunk / (time.perf_counter() - t)
+        t = time.perf_counter()
+        candidate(chunk)
+        rc = chunk / (time.perf_counter() - t)
+        ratios.append(rc / rb)
+        best_c, best_b = max(best_c, rc), max(best_b, rb)
+    return best_c, best_b, float(np.median(ratios))
 
 
 def bench_backend(spec: compodsl.ir.Spec, backend: str, steps: int, repeats: int) -> dict[str, float]:
@@ -77,15 +87,13 @@ def bench_backend(spec: compodsl.ir.Spec, backend: str, steps: int, repeats: int
         for _ in range(n):
             raw()
 
-    # interleave candidate and baseline so machine load hits both alike
-    single_env = single_raw = 0.0
-    for _ in range(repeats):
-        single_raw = max(single_raw, best_rate(raw_loop, steps, 1))
-        single_env = max(single_env, best_rate(env_loop, steps, 1))
+    env_loop(200)  # warm up
+    single_env, single_raw, single_ratio = paired_rates(env_loop, raw_loop, steps, repeats)
 
     envs = [make_env(spec, worlds[i % len(worlds)], backend) for i in range(16)]
     multi = MultiWorldEnv(envs)
     multi.reset(seed=0)
+    groups = len(multi.groups)
     actions = [np.full(e.action_space.shape, 0.5, dtype=np.float32) for e in envs]
     raws = [raw_stepper(e, backend) for e in envs]
 
@@ -99,23 +107,21 @@ def bench_backend(spec: compodsl.ir.Spec, backend: str, steps: int, repeats: int
             for r in raws:
                 r()
 
-    vec_env = vec_raw = 0.0
-    k = max(1, steps // 16)
-    for _ in range(repeats):
-        vec_raw = max(vec_raw, best_rate(raw16_loop, k, 1))
-        vec_env = max(vec_env, best_rate(multi_loop, k, 1))
+    multi_loop(20)
+    vec_env, vec_raw, vec_ratio = paired_rates(multi_loop, raw16_loop, max(1, steps // 16), repeats)
     multi.close()
     env.close()
     return {"single_env_steps_per_s": single_env, "single_raw_steps_per_s": single_raw,
-            "single_ratio": single_env / single_raw,
+            "single_ratio": single_ratio,
             "vec16_env_steps_per_s": 16 * vec_env, "vec16_raw_steps_per_s": 16 * vec_raw,
-            "vec16_ratio": vec_env / vec_raw, "substeps": float(env.scene.settings.substeps)}
+            "vec16_ratio": vec_ratio, "substeps": float(env.scene.settings.substeps),
+            "vec16_groups": float(groups)}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=20000)
-    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--steps", type=int, default=40000, help="control steps per measurement (single env)")
+    ap.add_argument("--repeats", type=int, default=20, help="alternating timed rounds; the median ratio is reported")
     ap.add_argument("--backends", default="mujoco,pybullet")
     args = ap.parse_args()
     warnings.simplefilter("ignore")

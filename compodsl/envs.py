@@ -289,7 +289,13 @@ def _arg(call: ir.Call, i: int, name: str) -> Any:
 @cost("distance")
 def _distance(c: CostCompiler, call: ir.Call) -> Scalar:
     a, b = (c.source(x) for x in (_arg(call, 0, "a"), _arg(call, 1, "b")))
-    return lambda: math.dist(a(), b())
+    sqrt = math.sqrt
+
+    def distance() -> float:
+        v = a() - b()
+        return sqrt(float(v @ v))
+
+    return distance
 
 
 @cost("torque_squared")
@@ -396,8 +402,6 @@ class CompoEnv(gym.Env[dict[str, Array], Array]):
         self._dtypes = {k: s.dtype for k, s in self.sources.items()}
         self.t = 0
         self._horizon = scene.settings.horizon
-        self._intrinsic_terms = [n for n, side, _ in self.costs if side == "intrinsic"]
-        self._extrinsic_terms = [n for n, side, _ in self.costs if side == "extrinsic"]
         self._render_camera = _figure_camera(scene)
 
     # -- gymnasium API
@@ -417,7 +421,7 @@ class CompoEnv(gym.Env[dict[str, Array], Array]):
         ctrl = self.ctx.ctrl
         np.minimum(np.maximum(action, self._low, out=ctrl), self._high, out=ctrl)
         info: dict[str, Any] = {}
-        if not math.isfinite(ctrl.sum()):
+        if not math.isfinite(float(ctrl @ ctrl)):
             ctrl[~np.isfinite(ctrl)] = 0.0
             info["action_fault"] = "the action had NaN or Inf entries; they were replaced by 0"
         self.sim.step(ctrl)
@@ -426,9 +430,14 @@ class CompoEnv(gym.Env[dict[str, Array], Array]):
         fault = self.sim.faulted()
         self._observe()
         obs = self._obs(sanitize=fault is not None)
-        terms = {name: fn() for name, _, fn in self.costs}
-        intrinsic = sum(terms[n] for n in self._intrinsic_terms)
-        extrinsic = sum(terms[n] for n in self._extrinsic_terms)
+        terms = {}
+        intrinsic = extrinsic = 0.0
+        for name, side, fn in self.costs:
+            v = terms[name] = fn()
+            if side == "intrinsic":
+                intrinsic += v
+            else:
+                extrinsic += v
         total = intrinsic + extrinsic
         truncated = self.t >= self._horizon
         if fault is not None or not math.isfinite(total):
@@ -494,119 +503,170 @@ def make_env(spec: ir.Spec | str | Path, world: World | str, backend: str | Back
     return CompoEnv(scene, sim, b.name, render_mode=render_mode, shaping=shaping)
 
 
+# Observation kinds a backend's batch stepper may gather for a whole group at once.
+BATCH_KINDS = ("joint_positions", "joint_velocities", "fingertip_position", "fingertip_velocity")
+
+
+class _Group:
+    """Worlds with the same observation shapes and action size, stepped as one
+    batch. Buffers are per source (observed fields and the sources costs read)."""
+
+    def __init__(self, envs: list[CompoEnv], index: list[int]) -> None:
+        self.envs, self.index = envs, np.array(index)
+        e0 = envs[0]
+        k = len(envs)
+        self.keys = list(e0.sources)  # same order in every env of the group (same spec, same kinds)
+        self.buffers = {key: np.zeros((k, *src.shape), dtype=src.dtype) for key, src in e0.sources.items()}
+        self.field_keys = dict(e0.fields)  # field name -> source key
+        self.ctrl = np.zeros((k, len(e0._low)))
+        self.low = np.array([e._low for e in envs])
+        self.high = np.array([e._high for e in envs])
+        self.batch: Any = None
+        make_batch = getattr(e0.sim, "batch", None)
+        if make_batch is not None:
+            self.batch = make_batch([e.sim for e in envs])
+        kinds = {key: key.partition(":")[0] for key in self.keys}
+        self.gathered = [key for key in self.keys if self.batch is not None and kinds[key] in BATCH_KINDS]
+        static = {key for key, src in e0.sources.items() if src.static}
+        self.static = sorted(static)
+        self.per_world = [[(self.buffers[key], j, e.sources[key].read) for key in self.keys
+                           if key not in static and key not in self.gathered]
+                          for j, e in enumerate(envs)]
+        self.cost_plan = _plan_costs(e0)
+
+    def after_reset(self, j: int) -> None:
+        values = self.envs[j]._values
+        for key in self.keys:
+            self.buffers[key][j] = values[key]
+
+    def step(self, actions: Sequence[Array]) -> tuple[Array, dict[int, str]]:
+        ctrl = self.ctrl
+        for j, i in enumerate(self.index):
+            ctrl[j] = actions[i]
+        np.minimum(np.maximum(ctrl, self.low, out=ctrl), self.high, out=ctrl)
+        faults: dict[int, str] = {}
+        if self.batch is not None:
+            self.batch.step(ctrl)
+            for key in self.gathered:
+                self.batch.gather(key, self.buffers[key])
+            for reads in self.per_world:
+                for buf, row, read in reads:
+                    buf[row] = read()
+            faults = self.batch.faults()
+        else:
+            for j, e in enumerate(self.envs):
+                e.ctx.ctrl[:] = ctrl[j]
+                e.sim.step(e.ctx.ctrl)
+                for buf, row, read in self.per_world[j]:
+                    buf[row] = read()
+                f = e.sim.faulted()
+                if f is not None:
+                    faults[j] = f
+        return self.costs(), faults
+
+    def costs(self) -> Array:
+        buf = self.buffers
+        total = np.zeros(len(self.envs))
+        if self.cost_plan is None:  # general cost expressions: each world's own closures
+            for j, e in enumerate(self.envs):
+                e.ctx.ctrl[:] = self.ctrl[j]
+                for key in self.keys:
+                    e._values[key] = buf[key][j]
+                total[j] = sum(fn() for _, _, fn in e.costs)
+            return total
+        for w, a, b in self.cost_plan:
+            if a:
+                d = buf[a] - buf[b]
+                total += w * np.sqrt(np.einsum("ij,ij->i", d, d))
+            else:
+                total += w * np.einsum("ij,ij->i", self.ctrl, self.ctrl)
+        return total
+
+
+def _plan_costs(env: CompoEnv) -> list[tuple[float, str, str]] | None:
+    """(weight, source a, source b) per cost term when every term is
+    `w * distance(a, b)` or `w * torque_squared()`: then costs are batch operations."""
+    plan: list[tuple[float, str, str]] = []
+    for t in env.scene.costs:
+        w, call = _weighted_call(t.expr)
+        if call is None:
+            return None
+        if call.fn == "torque_squared":
+            plan.append((w, "", ""))
+            continue
+        if call.fn != "distance":
+            return None
+        keys = []
+        for arg in (_arg(call, 0, "a"), _arg(call, 1, "b")):
+            if not isinstance(arg, ir.Call):
+                return None
+            key = source_of(env.ctx, arg, t.owner).key
+            if key not in env.sources or env.sources[key].shape != (3,):
+                return None
+            keys.append(key)
+        plan.append((w, keys[0], keys[1]))
+    return plan
+
+
 class MultiWorldEnv:
     """Many worlds stepped together, for data collection.
 
-    Observations are written into one preallocated batch array per field
-    group of equal shape; costs are computed once per step for all worlds
-    with vectorised numpy, where a cost term is one of the batched kinds
-    (distance of two point sources, torque squared); other terms fall back to
-    each env's own closure. `step(actions)` takes one action per world."""
+    Worlds with equal observation shapes and action sizes form a group with
+    one preallocated batch array per field. Per step, a group's controls are
+    clipped in one operation, its robot state is gathered by the backend's
+    batch stepper (`Sim.batch`) straight into the batch arrays, and costs of
+    the form `w * distance(a, b)` / `w * torque_squared()` are computed once
+    for the whole group. `step` returns one observation dict per world whose
+    arrays are views into the batch arrays, valid until the next step (copy
+    them to keep them); `groups` gives the batch arrays themselves."""
 
     def __init__(self, envs: Sequence[CompoEnv]) -> None:
         self.envs = list(envs)
         self.n = len(self.envs)
         self.t = np.zeros(self.n, dtype=np.int64)
         self.horizon = np.array([e.scene.settings.horizon for e in self.envs])
-        # field name -> batch buffer, for fields every env has with the same shape
-        self.batched: dict[str, Array] = {}
-        for name, key in self.envs[0].fields:
-            shapes = {e.sources[dict(e.fields)[name]].shape if name in dict(e.fields) else None for e in self.envs}
-            if len(shapes) == 1 and None not in shapes:
-                src = self.envs[0].sources[key]
-                self.batched[name] = np.zeros((self.n, *src.shape), dtype=src.dtype)
-        self._plans = [[(buf, i, e.sources[dict(e.fields)[name]].read) for name, buf in self.batched.items()
-                        if not e.sources[dict(e.fields)[name]].static] for i, e in enumerate(self.envs)]
-        self._steps = [e.sim.step for e in self.envs]
-        self._faulted = [e.sim.faulted for e in self.envs]
-        self._ctrls = [e.ctx.ctrl for e in self.envs]
-        self._lows = [e._low for e in self.envs]
-        self._highs = [e._high for e in self.envs]
-        self._batched_costs = self._plan_costs()
-
-    def _plan_costs(self) -> list[tuple[str, str, float, str, str]] | None:
-        """(term, side, weight, a, b) per term if every term is `w * distance(a, b)`
-        or `w * torque_squared()` over batched fields; else None (per-env closures)."""
-        plan: list[tuple[str, str, float, str, str]] = []
-        key_to_field = {k: n for n, k in self.envs[0].fields}
-        for t in self.envs[0].scene.costs:
-            w, call = _weighted_call(t.expr)
-            if call is None:
-                return None
-            if call.fn == "torque_squared":
-                plan.append((t.name, t.side, w, "", ""))
-                continue
-            if call.fn != "distance":
-                return None
-            keys = []
-            for arg in (_arg(call, 0, "a"), _arg(call, 1, "b")):
-                s = source_of(self.envs[0].ctx, arg, t.owner)
-                if key_to_field.get(s.key) not in self.batched:
-                    return None
-                keys.append(key_to_field[s.key])
-            plan.append((t.name, t.side, w, keys[0], keys[1]))
-        return plan
+        by_signature: dict[tuple[Any, ...], list[int]] = {}
+        for i, e in enumerate(self.envs):
+            sig = (tuple((n, e.sources[k].shape, np.dtype(e.sources[k].dtype).str) for n, k in e.fields),
+                   e.action_space.shape, e.backend)
+            by_signature.setdefault(sig, []).append(i)
+        self.groups = [_Group([self.envs[i] for i in idx], idx) for idx in by_signature.values()]
+        self._where = {int(i): (g, j) for g in self.groups for j, i in enumerate(g.index)}
+        self.obs = [{name: g.buffers[key][j] for name, key in g.field_keys.items()} for g, j in
+                    (self._where[i] for i in range(self.n))]
 
     def reset(self, seed: int | None = None) -> list[dict[str, Array]]:
-        out = []
-        for i, e in enumerate(self.envs):
-            obs, _ = e.reset(seed=None if seed is None else seed + i)
-            for name, buf in self.batched.items():
-                buf[i] = obs[name]
-            out.append(obs)
-        self.t[:] = 0
-        self.ctrl = np.zeros((self.n, max(len(c) for c in self._ctrls)))
-        return out
+        """Reset every world (world i with seed + i)."""
+        for i in range(self.n):
+            self.reset_world(i, None if seed is None else seed + i)
+        return self.obs
 
     def reset_world(self, i: int, seed: int | None = None) -> dict[str, Array]:
-        obs, _ = self.envs[i].reset(seed=seed)
-        for name, buf in self.batched.items():
-            buf[i] = obs[name]
+        self.envs[i].reset(seed=seed)
+        g, j = self._where[i]
+        g.after_reset(j)
         self.t[i] = 0
-        return obs
+        return self.obs[i]
 
-    def step(self, actions: Sequence[Array]) -> tuple[dict[str, Array], Array, Array, Array, dict[str, Any]]:
-        """Step every world once; returns (batched observations, rewards,
-        terminated, truncated, info). `info["faults"]` maps world index -> fault."""
+    def step(self, actions: Sequence[Array]) -> tuple[list[dict[str, Array]], Array, Array, Array, dict[str, Any]]:
+        """Step every world once with its action; returns (observations, rewards,
+        terminated, truncated, info) with `info["faults"]` mapping world -> fault."""
+        cost = np.zeros(self.n)
         faults: dict[int, str] = {}
-        minimum, maximum = np.minimum, np.maximum
-        for i, step in enumerate(self._steps):
-            ctrl = self._ctrls[i]
-            minimum(maximum(actions[i], self._lows[i], out=ctrl), self._highs[i], out=ctrl)
-            step(ctrl)
-            for buf, j, read in self._plans[i]:
-                buf[j] = read()
-            f = self._faulted[i]()
-            if f is not None:
-                faults[i] = f
+        for g in self.groups:
+            c, f = g.step(actions)
+            cost[g.index] = c
+            faults.update({int(g.index[j]): why for j, why in f.items()})
         self.t += 1
-        obs = self.batched
-        if self._batched_costs is not None:
-            total = np.zeros(self.n)
-            for _, _, w, a, b in self._batched_costs:
-                if a:
-                    d = obs[a] - obs[b]
-                    total += w * np.sqrt(np.einsum("ij,ij->i", d, d))
-                else:
-                    total += w * np.einsum("ij,ij->i", self._ctrl_batch(), self._ctrl_batch())
-        else:
-            total = np.zeros(self.n)
-            for i, e in enumerate(self.envs):
-                e._observe()
-                total[i] = sum(fn() for _, _, fn in e.costs)
         truncated = self.t >= self.horizon
-        for i, f in faults.items():
-            warnings.warn(f"world {self.envs[i].scene.world}: {f}; episode truncated", RuntimeWarning, stacklevel=2)
+        for i, why in faults.items():
+            warnings.warn(f"world {self.envs[i].scene.world}: {why}; episode truncated", RuntimeWarning, stacklevel=2)
             truncated[i] = True
-        bad = ~np.isfinite(total)
+        bad = ~np.isfinite(cost)
         if bad.any():
-            total[bad] = 0.0
+            cost[bad] = 0.0
             truncated |= bad
-        return obs, -total, np.zeros(self.n, dtype=bool), truncated, {"faults": faults}
-
-    def _ctrl_batch(self) -> Array:
-        return np.array(self._ctrls) if len({len(c) for c in self._ctrls}) == 1 else np.array(
-            [np.pad(c, (0, self.ctrl.shape[1] - len(c))) for c in self._ctrls])
+        return self.obs, -cost, np.zeros(self.n, dtype=bool), truncated, {"faults": faults}
 
     def close(self) -> None:
         for e in self.envs:

@@ -216,6 +216,7 @@ class MujocoSim:
         self._qpos_view, self._qvel_view, self._ctrl_view = self.data.qpos, self.data.qvel, self.data.ctrl
         self._site_xpos, self._sensordata = self.data.site_xpos, self.data.sensordata
         self._xpos = self.data.xpos
+        self._qpos_sl, self._qvel_sl = _as_slice(self.qpos_adr), _as_slice(self.dof_adr)
         mujoco.mj_forward(m, self.data)
 
     # -- control
@@ -264,10 +265,10 @@ class MujocoSim:
 
     # -- state
     def qpos(self) -> np.ndarray:
-        return self._qpos_view[self.qpos_adr]
+        return self._qpos_view[self._qpos_sl]
 
     def qvel(self) -> np.ndarray:
-        return self._qvel_view[self.dof_adr]
+        return self._qvel_view[self._qvel_sl]
 
     def set_joint_positions(self, q: Sequence[float]) -> None:
         self.data.qpos[self.qpos_adr] = q
@@ -285,6 +286,16 @@ class MujocoSim:
         jacp = np.zeros((3, self.model.nv))
         mujoco.mj_jacSite(self.model, self.data, jacp, None, self.site_ids[site])
         return jacp[:, self.dof_adr]
+
+    def mass_matrix(self) -> np.ndarray:
+        """n x n joint-space inertia of the robot's joints (for experts; current after every step)."""
+        full = np.zeros((self.model.nv, self.model.nv))
+        mujoco.mj_fullM(self.model, self.data, full)
+        return full[np.ix_(self.dof_adr, self.dof_adr)]
+
+    def bias_torques(self) -> np.ndarray:
+        """Gravity and Coriolis/centrifugal torques on the robot's joints (for experts)."""
+        return self.data.qfrc_bias[self.dof_adr].copy()
 
     def element_position(self, element: str) -> np.ndarray:
         return self._xpos[self.body_ids[element]].copy()
@@ -328,7 +339,81 @@ class MujocoSim:
         geom = (seg[:, :, 1] == mujoco.mjtObj.mjOBJ_GEOM) & (ids >= 0)
         return np.where(geom, self.seg_lut[np.clip(ids, 0, len(self.seg_lut) - 1)], 0).astype(np.int32)
 
+    @staticmethod
+    def batch(sims: Sequence[MujocoSim]) -> MujocoBatch:
+        return MujocoBatch(sims)
+
     def close(self) -> None:
         for r in self._renderers.values():
             r.close()
         self._renderers.clear()
+
+
+class MujocoBatch:
+    """Several MujocoSims with the same robot layout stepped together: one call
+    per world for the physics, then each robot-state field gathered for all
+    worlds into the caller's batch array, and one fault check for all."""
+
+    def __init__(self, sims: Sequence[MujocoSim]) -> None:
+        self.sims = list(sims)
+        self.models = [s.model for s in sims]
+        self.datas = [s.data for s in sims]
+        self.ctrls = [s._ctrl_view for s in sims]
+        self.n = sims[0].substeps - 1
+        self.qpos = [(s._qpos_view, _as_slice(s.qpos_adr)) for s in sims]
+        self.qvel = [(s._qvel_view, _as_slice(s.dof_adr)) for s in sims]
+        tips = [s.scene.robot.fingertip if s.scene.robot is not None else None for s in sims]
+        self.tip_pos = [(s._site_xpos, s.site_ids[t]) for s, t in zip(sims, tips, strict=True) if t is not None]
+        self.tip_vel = [(s._sensordata, slice(s.site_vel_adr[t], s.site_vel_adr[t] + 3))
+                        for s, t in zip(sims, tips, strict=True) if t is not None]
+        self._qvel_batch = np.zeros((len(sims), len(sims[0].dof_adr)))
+
+    def step(self, ctrl: np.ndarray) -> None:
+        step1, step2, step, n = mujoco.mj_step1, mujoco.mj_step2, mujoco.mj_step, self.n
+        for m, d, c, row in zip(self.models, self.datas, self.ctrls, ctrl, strict=True):
+            c[:] = row
+            step2(m, d)
+            if n:
+                step(m, d, n)
+            step1(m, d)
+
+    def gather(self, kind: str, out: np.ndarray) -> None:
+        """Write a robot-state source (`compodsl.envs.BATCH_KINDS`) of every world into `out`."""
+        if kind == "joint_positions":
+            for j, (v, sl) in enumerate(self.qpos):
+                out[j] = v[sl]
+        elif kind == "joint_velocities":
+            for j, (v, sl) in enumerate(self.qvel):
+                out[j] = v[sl]
+        elif kind == "fingertip_position":
+            for j, (v, k) in enumerate(self.tip_pos):
+                out[j] = v[k]
+        elif kind == "fingertip_velocity":
+            for j, (v, sl) in enumerate(self.tip_vel):
+                out[j] = v[sl]
+        else:
+            raise KeyError(kind)
+
+    def faults(self) -> dict[int, str]:
+        out: dict[int, str] = {}
+        qv = self._qvel_batch
+        for j, (v, sl) in enumerate(self.qvel):
+            qv[j] = v[sl]
+        if not float(np.einsum("ij,ij->", qv, qv)) < 1e8:  # NaN or divergence somewhere: find where
+            for j, s in enumerate(self.sims):
+                f = s.faulted()
+                if f is not None:
+                    out[j] = f
+            return out
+        for j, s in enumerate(self.sims):
+            if s._bad_qacc.number != s._bad_qacc_seen:
+                s._bad_qacc_seen = s._bad_qacc.number
+                out[j] = "mujoco found a bad acceleration (NaN or Inf) and reset the state"
+        return out
+
+
+def _as_slice(idx: np.ndarray) -> slice | np.ndarray:
+    """A contiguous index array as a slice (a view, no copy), else the array itself."""
+    if len(idx) and np.array_equal(idx, np.arange(idx[0], idx[0] + len(idx))):
+        return slice(int(idx[0]), int(idx[0]) + len(idx))
+    return idx

@@ -23,6 +23,7 @@ Every place where Bullet's defaults differ from the core's conventions
 
 from __future__ import annotations
 
+import math
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
@@ -218,7 +219,7 @@ class PybulletSim:
         if self.robot_uid < 0:
             return None
         q, qd = self._robot_state()
-        if float(qd @ qd) < 1e8 and np.isfinite(float(q @ q)):
+        if float(qd @ qd) < 1e8 and math.isfinite(float(q @ q)):
             return None
         if not (np.isfinite(q).all() and np.isfinite(qd).all()):
             return "the state has NaN or Inf"
@@ -236,7 +237,8 @@ class PybulletSim:
         hit = self.joint_cache
         if hit is None:
             states = p.getJointStates(self.robot_uid, self.robot_joints, physicsClientId=self.client)
-            hit = self.joint_cache = (np.array([s[0] for s in states]), np.array([s[1] for s in states]))
+            qq = np.array([st[:2] for st in states]).T
+            hit = self.joint_cache = (qq[0], qq[1])
         return hit
 
     def qpos(self) -> np.ndarray:
@@ -284,6 +286,26 @@ class PybulletSim:
         cols = [movable.index(j) for j in self.robot_joints]
         return jac[:, cols]
 
+    def _movable_state(self) -> tuple[list[int], list[float], list[float]]:
+        uid, c = self.robot_uid, self.client
+        movable = [j for j in range(p.getNumJoints(uid, physicsClientId=c))
+                   if p.getJointInfo(uid, j, physicsClientId=c)[2] != p.JOINT_FIXED]
+        states = p.getJointStates(uid, movable, physicsClientId=c)
+        return movable, [s[0] for s in states], [s[1] for s in states]
+
+    def mass_matrix(self) -> np.ndarray:
+        """n x n joint-space inertia of the robot's joints (for experts)."""
+        movable, q, _ = self._movable_state()
+        m = np.array(p.calculateMassMatrix(self.robot_uid, q, physicsClientId=self.client))
+        cols = [movable.index(j) for j in self.robot_joints]
+        return m[np.ix_(cols, cols)]
+
+    def bias_torques(self) -> np.ndarray:
+        """Gravity and Coriolis/centrifugal torques on the robot's joints (for experts)."""
+        movable, q, qd = self._movable_state()
+        tau = np.array(p.calculateInverseDynamics(self.robot_uid, q, qd, [0.0] * len(q), physicsClientId=self.client))
+        return tau[[movable.index(j) for j in self.robot_joints]]
+
     def element_position(self, element: str) -> np.ndarray:
         return self._link(self.root_link[element])[0].copy()
 
@@ -322,6 +344,10 @@ class PybulletSim:
             out[raw == v] = self.seg_lut.get((uid, link), 0)
         return out
 
+    @staticmethod
+    def batch(sims: Sequence[PybulletSim]) -> PybulletBatch:
+        return PybulletBatch(sims)
+
     def close(self) -> None:
         if self.client >= 0:
             try:
@@ -332,3 +358,60 @@ class PybulletSim:
 
     def __del__(self) -> None:
         self.close()
+
+
+class PybulletBatch:
+    """Several PybulletSims with the same robot layout stepped together. Each world
+    costs the fewest binding calls PyBullet allows (set torques, step, one joint
+    state read, one fingertip link read); the robot state lands in batch arrays
+    that every requested field is copied from in one operation."""
+
+    def __init__(self, sims: Sequence[PybulletSim]) -> None:
+        self.sims = list(sims)
+        k, nj = len(sims), len(sims[0].robot_joints)
+        self.q, self.qd = np.zeros((k, nj)), np.zeros((k, nj))
+        self.tip_pos, self.tip_vel = np.zeros((k, 3)), np.zeros((k, 3))
+        self.plan = []
+        for s in sims:
+            tip = s.scene.robot.fingertip if s.scene.robot is not None else None
+            uid, link = s.links[tip] if tip is not None else (-1, -1)
+            self.plan.append((s.client, s.robot_uid, s.act_joints, s.robot_joints, uid, link, s.servo))
+
+    def step(self, ctrl: np.ndarray) -> None:
+        setm, stepsim, states, link_state = (p.setJointMotorControlArray, p.stepSimulation, p.getJointStates,
+                                             p.getLinkState)
+        torque = p.TORQUE_CONTROL
+        for j, (c, uid, acts, joints, tuid, tlink, servo) in enumerate(self.plan):
+            s = self.sims[j]
+            if servo:
+                s.step(ctrl[j])
+            else:
+                setm(uid, acts, torque, forces=ctrl[j].tolist(), physicsClientId=c)
+                stepsim(physicsClientId=c)
+                s.tip_cache.clear()
+                s.joint_cache = None
+            st = states(uid, joints, physicsClientId=c)
+            for n, x in enumerate(st):
+                self.q[j, n] = x[0]
+                self.qd[j, n] = x[1]
+            if tlink >= 0:
+                ls = link_state(tuid, tlink, computeLinkVelocity=1, computeForwardKinematics=1, physicsClientId=c)
+                self.tip_pos[j] = ls[4]
+                self.tip_vel[j] = ls[6]
+
+    def gather(self, kind: str, out: np.ndarray) -> None:
+        """Copy a robot-state source (`compodsl.envs.BATCH_KINDS`) of every world into `out`."""
+        src = {"joint_positions": self.q, "joint_velocities": self.qd, "fingertip_position": self.tip_pos,
+               "fingertip_velocity": self.tip_vel}[kind]
+        out[:] = src
+
+    def faults(self) -> dict[int, str]:
+        if float(np.einsum("ij,ij->", self.qd, self.qd)) < 1e8 and math.isfinite(float(self.q.sum())):
+            return {}
+        out = {}
+        for j, s in enumerate(self.sims):
+            s.joint_cache = None
+            f = s.faulted()
+            if f is not None:
+                out[j] = f
+        return out

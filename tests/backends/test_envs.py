@@ -92,20 +92,25 @@ def test_nan_action_is_replaced_and_reported(backend: str) -> None:
 
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_multi_world_stepping_equals_single_envs(backend: str) -> None:
+    """Worlds of different robots (3 and 4 joints) in one MultiWorldEnv: each
+    world's observations and reward equal those of its own single env."""
     spec = load("specs/modular/reach_positions.compo")
-    worlds = ["arm3/red", "arm3/green", "arm3/black"]
+    worlds = ["arm3/red", "arm4/green", "arm3/black", "arm3s/yellow", "arm4/red"]
     multi = make_multi_env(spec, worlds, backend)
+    assert len(multi.groups) == 2  # 3-joint and 4-joint robots
     singles = [make_multi_env(spec, [w], backend).envs[0] for w in worlds]
     multi.reset(seed=3)
     for i, e in enumerate(singles):
         e.reset(seed=3 + i)
     rng = np.random.default_rng(0)
     for _ in range(5):
-        acts = [rng.uniform(-2, 2, 3).astype(np.float32) for _ in worlds]
-        obs, rew, _, _, _ = multi.step(acts)
+        acts = [rng.uniform(-3, 3, e.action_space.shape).astype(np.float32) for e in singles]
+        obs, rew, _, truncated, _ = multi.step(acts)
         for i, e in enumerate(singles):
-            o, r, *_ = e.step(acts[i])
+            o, r, _, tr, _ = e.step(acts[i])
+            assert set(obs[i]) == set(o)
             for k in o:
-                np.testing.assert_allclose(obs[k][i], o[k], rtol=1e-6, atol=1e-6)
+                np.testing.assert_allclose(obs[i][k], o[k], rtol=1e-6, atol=1e-6, err_msg=k)
             assert rew[i] == pytest.approx(r, rel=1e-5, abs=1e-6)
+            assert truncated[i] == tr
     multi.close()
