@@ -458,7 +458,7 @@ class Recovery:
         if opener.line >= tok.line or first not in TOP_LEVEL_WORDS:
             return False
         self.report_unclosed(opener, tok.line, first)
-        self._last_error_line, self._shifted_since_error = tok.line, 0
+        self._shifted_since_error = 99  # that line is read again from its start: its errors are real
         frame = self._top(ps, below=brace)
         del ps.state_stack[frame + 1:]
         del values[frame:]
