@@ -38,8 +38,16 @@ MAX_JSON_DEPTH = 200
 
 # ---- out -------------------------------------------------------------------------
 def spec_to_json(spec: ir.Spec, indent: int | None = 2) -> str:
-    """The IR as JSON: every field but spans, the file name and imported specs."""
-    return spec.model_dump_json(indent=indent)
+    """The IR as JSON: every field but spans, the file name and imported specs.
+    Non-ASCII text stays readable unless it holds lone surrogates (which a
+    string escape like `\\ud800` can make), then everything is escaped."""
+    data = spec.model_dump(mode="json")
+    text = json.dumps(data, indent=indent, ensure_ascii=False)
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        text = json.dumps(data, indent=indent)
+    return text
 
 
 def json_schema() -> dict[str, Any]:
