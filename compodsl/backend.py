@@ -24,6 +24,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from compodsl import ir
 from compodsl.errors import BackendError, Diagnostic, did_you_mean
 from compodsl.scene import Camera, InitialState, Scene
 
@@ -177,3 +178,27 @@ def build(scene: Scene, backend: str | Backend | None = None) -> Sim:
     if diags:
         raise BackendError(diags)
     return b.build(scene)
+
+
+def check_worlds(spec: ir.Spec, backend: str | Backend | None = None, universe: str | None = None) -> list[Diagnostic]:
+    """Every diagnostic the backend raises for any world of a universe, each once
+    (an unsupported element shared by many worlds is one error at its line)."""
+    from compodsl.errors import CompoError
+    from compodsl.scene import find_universe, lower
+    from compodsl.worlds import WorldSpace
+
+    b = get_backend(backend) if backend is None or isinstance(backend, str) else backend
+    space = WorldSpace(spec, find_universe(spec, universe))
+    out: list[Diagnostic] = []
+    seen: set[tuple[str, str, object]] = set()
+    for w in space:
+        try:
+            diags = check_scene(lower(spec, w, space.universe.name), b)
+        except CompoError as e:
+            diags = e.diagnostics
+        for d in diags:
+            key = (d.code, d.message.replace(f"`{w.name}`", "`<world>`"), d.span)
+            if key not in seen:
+                seen.add(key)
+                out.append(d)
+    return out

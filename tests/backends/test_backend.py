@@ -201,4 +201,29 @@ def test_check_scene_reports_every_unsupported_observation(reach_colors: compods
     assert all(d.span is not None for d in diags)
 
 
-_ = load
+
+
+
+def test_check_worlds_reports_an_unsupported_element_once(tmp_path: Path) -> None:
+    f = tmp_path / "kuka.compo"
+    f.write_text(SPEC_WITH_KUKA.replace("dov task { t = reach(target = ground) }",
+                                        "dov task { t = reach(target = ground) u = reach(target = ground) }"))
+    spec = compodsl.load(f)
+    diags = backends.check_worlds(spec, "mujoco")
+    assert [d.code for d in diags] == ["E420"] and diags[0].span.line == 4  # type: ignore[union-attr]
+    assert backends.check_worlds(load(REACH_COLORS), "pybullet") == []
+
+
+def test_mujoco_models_use_fast_render_settings() -> None:
+    m = env_for(REACH_COLORS, "arm3/red", "mujoco").sim.model
+    assert m.vis.quality.shadowsize == 0 and m.vis.quality.offsamples == 0
+    assert (m.vis.global_.offwidth, m.vis.global_.offheight) == (640, 480)
+    assert m.opt.timestep == 0.01 and tuple(m.opt.gravity) == (0.0, 0.0, 0.0)
+
+
+def test_program_make_env_delegates_here(reach_colors: compodsl.ir.Spec) -> None:
+    program = compodsl.compile(reach_colors) if hasattr(compodsl, "compile") else None
+    if program is None:
+        pytest.skip("compodsl.compile is not available")
+    env = program.make_env("arm4/black", "pybullet")
+    assert env.scene.world == "arm4/black" and env.backend == "pybullet"

@@ -104,3 +104,62 @@ def test_fingertip_jacobians_agree(spec_file: str, world: str) -> None:
     mj.sim.set_joint_positions(q)
     pb.sim.set_joint_positions(q)
     np.testing.assert_allclose(mj.sim.site_jacobian(tip), pb.sim.site_jacobian(tip), atol=1e-6)
+
+
+@pytest.mark.parametrize("backend", ("mujoco", "pybullet"))
+def test_the_arm_pushes_free_blocks_and_passes_over_fixed_ones(backend: str) -> None:
+    from compodsl.scene import InitialState
+
+    env = env_for("specs/modular/manipulation.compo", "arm3/block", backend)
+    env.reset(seed=0)
+    env.sim.reset(InitialState({"white_block": (0.3 * math.cos(0.4), 0.3 * math.sin(0.4), 0.05),
+                                "red_goal": (0.0, 0.8, 0.0)}))
+    p0 = env.sim.element_position("white_block")
+    for _ in range(20):
+        env.step(np.array([2.0, 0.0, 0.0], dtype=np.float32))
+    assert np.linalg.norm(env.sim.element_position("white_block")[:2] - p0[:2]) > 0.1
+    reach = env_for(REACH_COLORS, "arm3/red", backend)
+    _, info = reach.reset(seed=0)
+    for _ in range(30):
+        reach.step(np.array([2.0, -2.0, 2.0], dtype=np.float32))
+    for name, pos in info["positions"].items():
+        np.testing.assert_allclose(reach.sim.element_position(name), pos, atol=1e-12)
+    if backend == "mujoco":
+        assert reach.sim.data.ncon == 0  # no contact with fixed blocks or the floor
+
+
+SERVO_SPEC = """compodsl 1
+
+robot servo_arm = planar_arm(links = [0.4, 0.4], control = "position", torque_limit = 5.0, joint_range = 170)
+element ground = floor(size = [4, 4])
+element goal = target(size = 0.1, place = [0.5, 0.5, 0])
+scene s { ground goal gravity = 0 timestep = 0.01 }
+observation state { intrinsic qpos = joint_positions() intrinsic qvel = joint_velocities() }
+dov robot { servo_arm }
+dov task { goal = reach(target = goal) }
+universe u = robot * task { scene = s observe = state horizon = 50 control_dt = 0.05 }
+"""
+
+
+def test_position_servos_track_their_targets_alike(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import compodsl
+    from compodsl.envs import make_env
+
+    f = tmp_path / "servo.compo"
+    f.write_text(SERVO_SPEC)
+    spec = compodsl.load(f)
+    mj, pb = (make_env(spec, "servo_arm/goal", b) for b in ("mujoco", "pybullet"))
+    assert mj.action_space == pb.action_space
+    assert float(mj.action_space.high[0]) == pytest.approx(math.radians(170))
+    target = np.array([0.6, -0.4], dtype=np.float32)
+    for env in (mj, pb):
+        env.reset(seed=0)
+        for _ in range(50):
+            obs, *_ = env.step(target)
+        np.testing.assert_allclose(obs["qpos"], target, atol=0.02)
+    mj.reset(seed=0)
+    pb.reset(seed=0)
+    for _ in range(5):
+        o1, *_ = mj.step(target)
+        o2, *_ = pb.step(target)
+    np.testing.assert_allclose(o1["qpos"], o2["qpos"], atol=1e-3)
