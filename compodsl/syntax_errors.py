@@ -151,7 +151,7 @@ MISTAKES: tuple[Mistake, ...] = (
             "declare an architecture with `arch name(inputs) { layer -> layer }`, "
             "a value with `let name = ...`, or a skill with `skill name { success ... }`",
             ()),  # recognised by its words (`_PYTHON_WORDS`) at the start of a line, in any state
-    Mistake("E014", "module `{name}` has no input list after its name",
+    Mistake("E014", "module `{name}` has no input list after its name, found {found}",
             "list its inputs in parentheses: `module name[dov](z, obs.intrinsic) -> output { ... }`",
             ("module x[robot] -> z { dense 8 }", "module x -> z { dense 8 }", "module x[a.b] -> z = n",
              "module x[robot] { dense 8 }", "module x { dense 8 }", "module x[robot] = n")),
@@ -167,7 +167,7 @@ MISTAKES: tuple[Mistake, ...] = (
             (*_blocks("a == 1"), *_blocks("b = 2 a == 1"), "let a == 1", "element e == block()",
              "let a = f(b == 1)", "element e = block(size == 1)",
              "observation o { intrinsic q == 1 }")),
-    Mistake("E024", "module `{name}` does not name its output",
+    Mistake("E024", "module `{name}` does not name its output: expected `->` after its inputs, found {found}",
             "write `-> output` after the inputs: `module name[dov](inputs) -> output { ... }`",
             ("module m(x) { dense 8 }", "module m[d](x) { dense 8 }", "module m(x) = a",
              "module m[d](x, y) = a.b", "module m[d](x) z { dense 8 }")),
