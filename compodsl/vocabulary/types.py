@@ -244,9 +244,12 @@ def _thing(v: Any) -> DeclRef | PathRef:
     elements (the world's value), or a skill parameter."""
     if isinstance(v, DeclRef) and (v.decl_kind in ("element", "dov") or v.role == "element"):
         return v
-    if isinstance(v, PathRef):
-        return v
+    if isinstance(v, PathRef) and v.text.isidentifier() and v.text not in _DATA_ROOTS:
+        return v  # a skill parameter, bound when the skill is applied
     raise ValueError(f"expected the name of an element (or a skill parameter), found {describe(v)}")
+
+
+_DATA_ROOTS = ("obs", "ref", "demo", "episode")
 
 
 Thing = Annotated[Any, BeforeValidator(_thing)]

@@ -52,6 +52,8 @@ def diagnostics(text: str) -> list[compodsl.Diagnostic]:
      "parameter `marker_size` of `hole`: expected a marker at least as wide as the opening (0.2), found 0.1"),
     ('element a = block(place = rgba(1, 0, 0, 1))', 19,
      "parameter `place` of `block` does not accept `rgba(...)`, a value"),
+    ('dov t { a = reach(target = obs.image) }', 19,
+     "parameter `target` of `reach`: expected the name of an element (or a skill parameter), found `obs.image`"),
     ('element a = cube(size = -0.05)', 18, "parameter `size` of `cube`: expected a positive number"),
     ('element a = block(color = rgba(1.5, 0, 0, 1))', 32, "parameter `r` of `rgba`: expected a number in [0, 1], found 1.5"),
     ('element a = object_set(files = "x/{id}.urdf", ids = [3, 3])', 47, "expected distinct object ids, found [3, 3]"),
