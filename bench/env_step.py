@@ -89,6 +89,22 @@ def bench_backend(spec: compodsl.ir.Spec, backend: str, steps: int, repeats: int
 
     env_loop(200)  # warm up
     single_env, single_raw, single_ratio = paired_rates(env_loop, raw_loop, steps, repeats)
+    floor_ratio = float("nan")
+    if backend == "pybullet":
+        # The fewest PyBullet calls any env needs per step: set torques, step, read the joints.
+        import pybullet as p
+
+        sim = env.sim
+        c, uid, acts, joints = sim.client, sim.robot_uid, sim.act_joints, sim.robot_joints  # type: ignore[attr-defined]
+        forces = [0.5] * len(acts)
+
+        def floor_loop(n: int) -> None:
+            for _ in range(n):
+                p.setJointMotorControlArray(uid, acts, p.TORQUE_CONTROL, forces=forces, physicsClientId=c)
+                p.stepSimulation(physicsClientId=c)
+                p.getJointStates(uid, joints, physicsClientId=c)
+
+        _, _, floor_ratio = paired_rates(floor_loop, raw_loop, steps, repeats)
 
     envs = [make_env(spec, worlds[i % len(worlds)], backend) for i in range(16)]
     multi = MultiWorldEnv(envs)
@@ -115,7 +131,7 @@ def bench_backend(spec: compodsl.ir.Spec, backend: str, steps: int, repeats: int
             "single_ratio": single_ratio,
             "vec16_env_steps_per_s": 16 * vec_env, "vec16_raw_steps_per_s": 16 * vec_raw,
             "vec16_ratio": vec_ratio, "substeps": float(env.scene.settings.substeps),
-            "vec16_groups": float(groups)}
+            "vec16_groups": float(groups), "api_floor_ratio": floor_ratio}
 
 
 def main() -> None:
@@ -133,14 +149,16 @@ def main() -> None:
         print(f"{b:9s} single env {r['single_env_steps_per_s']:10.0f} steps/s vs raw {r['single_raw_steps_per_s']:10.0f}"
               f"  ratio {r['single_ratio']:.2f} (goal 0.6) | 16 worlds {r['vec16_env_steps_per_s']:10.0f} vs raw "
               f"{r['vec16_raw_steps_per_s']:10.0f}  ratio {r['vec16_ratio']:.2f} (goal 0.8)"
-              f"  [{int(r['substeps'])} substeps]")
+              f"  [{int(r['substeps'])} substeps]"
+              + (f" | API floor (torques + step + joint read) {r['api_floor_ratio']:.2f}"
+                 if r["api_floor_ratio"] == r["api_floor_ratio"] else ""))
     ratio = min(min(r["single_ratio"] / 0.6, r["vec16_ratio"] / 0.8) for r in results.values())
     print(json.dumps({
         "bench": "env_step", "ratio": round(min(r["vec16_ratio"] for r in results.values()), 3),
         "baseline": "raw engine stepping (mj_step(m, d, substeps) / stepSimulation) of the same models",
         "candidate": "CompoEnv.step (single) and MultiWorldEnv.step (16 worlds) with observations and costs",
         "worst_fraction_of_goal": round(ratio, 3),
-        **{f"{b}_{k}": round(v, 3) for b, r in results.items() for k, v in r.items()},
+        **{f"{b}_{k}": round(v, 3) for b, r in results.items() for k, v in r.items() if v == v},
     }))
 
 

@@ -256,8 +256,10 @@ class MujocoSim:
         if n != self._bad_qacc_seen:
             self._bad_qacc_seen = n
             return "mujoco found a bad acceleration (NaN or Inf) and reset the state"
-        qvel, qpos = self._qvel_view, self._qpos_view
-        if not float(qvel @ qvel) < 1e8 or not math.isfinite(float(qpos @ qpos)):
+        # NaN in positions shows up as a bad acceleration above; divergence in the velocities
+        qvel = self._qvel_view
+        if not float(qvel @ qvel) < 1e8:
+            qpos = self._qpos_view
             if not (np.isfinite(qpos).all() and np.isfinite(qvel).all()):
                 return "the state has NaN or Inf"
             return "joint velocities above 1e4: the simulation diverged"
@@ -360,47 +362,42 @@ class MujocoBatch:
         self.datas = [s.data for s in sims]
         self.ctrls = [s._ctrl_view for s in sims]
         self.n = sims[0].substeps - 1
-        self.qpos = [(s._qpos_view, _as_slice(s.qpos_adr)) for s in sims]
-        self.qvel = [(s._qvel_view, _as_slice(s.dof_adr)) for s in sims]
-        tips = [s.scene.robot.fingertip if s.scene.robot is not None else None for s in sims]
-        self.tip_pos = [(s._site_xpos, s.site_ids[t]) for s, t in zip(sims, tips, strict=True) if t is not None]
-        self.tip_vel = [(s._sensordata, slice(s.site_vel_adr[t], s.site_vel_adr[t] + 3))
-                        for s, t in zip(sims, tips, strict=True) if t is not None]
-        self._qvel_batch = np.zeros((len(sims), len(sims[0].dof_adr)))
+        k, nj = len(sims), len(sims[0].dof_adr)
+        self.q, self.qd, self.tp, self.tv = np.zeros((k, nj)), np.zeros((k, nj)), np.zeros((k, 3)), np.zeros((k, 3))
+        self.plan = []
+        for s in sims:
+            tip = s.scene.robot.fingertip if s.scene.robot is not None else None
+            if tip is None:
+                raise ValueError("a MujocoBatch steps robots with a fingertip")
+            a = s.site_vel_adr[tip]
+            self.plan.append((s.model, s.data, s._ctrl_view, (s._qpos_view, s._qpos_sl), (s._qvel_view, s._qvel_sl),
+                              (s._site_xpos, s.site_ids[tip]), (s._sensordata, slice(a, a + 3))))
 
     def step(self, ctrl: np.ndarray) -> None:
+        """Step every world, copying its robot state into the batch arrays in the same pass."""
         step1, step2, step, n = mujoco.mj_step1, mujoco.mj_step2, mujoco.mj_step, self.n
-        for m, d, c, row in zip(self.models, self.datas, self.ctrls, ctrl, strict=True):
-            c[:] = row
+        q, qd, tp, tv = self.q, self.qd, self.tp, self.tv
+        for j, (m, d, c, (qv, qs), (vv, vs), (xp, k), (sd, ss)) in enumerate(self.plan):
+            c[:] = ctrl[j]
             step2(m, d)
             if n:
                 step(m, d, n)
             step1(m, d)
+            q[j] = qv[qs]
+            qd[j] = vv[vs]
+            tp[j] = xp[k]
+            tv[j] = sd[ss]
 
     def gather(self, kind: str, out: np.ndarray) -> None:
-        """Write a robot-state source (`compodsl.envs.BATCH_KINDS`) of every world into `out`."""
-        if kind == "joint_positions":
-            for j, (v, sl) in enumerate(self.qpos):
-                out[j] = v[sl]
-        elif kind == "joint_velocities":
-            for j, (v, sl) in enumerate(self.qvel):
-                out[j] = v[sl]
-        elif kind == "fingertip_position":
-            for j, (v, k) in enumerate(self.tip_pos):
-                out[j] = v[k]
-        elif kind == "fingertip_velocity":
-            for j, (v, sl) in enumerate(self.tip_vel):
-                out[j] = v[sl]
-        else:
-            raise KeyError(kind)
+        """Copy a robot-state source (`compodsl.envs.BATCH_KINDS`) of every world into `out`."""
+        out[:] = {"joint_positions": self.q, "joint_velocities": self.qd, "fingertip_position": self.tp,
+                  "fingertip_velocity": self.tv}[kind]
 
     def faults(self) -> dict[int, str]:
         out: dict[int, str] = {}
-        qv = self._qvel_batch
-        for j, (v, sl) in enumerate(self.qvel):
-            qv[j] = v[sl]
-        if not float(np.einsum("ij,ij->", qv, qv)) < 1e8:  # NaN or divergence somewhere: find where
-            for j, s in enumerate(self.sims):
+        qd = self.qd
+        if not float(np.einsum("ij,ij->", qd, qd)) < 1e8 or not math.isfinite(float(self.q.sum())):
+            for j, s in enumerate(self.sims):  # NaN or divergence somewhere: find where
                 f = s.faulted()
                 if f is not None:
                     out[j] = f

@@ -23,6 +23,7 @@ Every place where Bullet's defaults differ from the core's conventions
 
 from __future__ import annotations
 
+import json
 import math
 import tempfile
 from collections.abc import Sequence
@@ -76,13 +77,29 @@ class PybulletBackend:
         return PybulletSim(scene, self.urdfs(scene), Path(self._tmp.name))
 
     def export(self, scene: Scene, out: Path) -> list[Path]:
+        """One URDF per element, plus `<world>__scene.json` saying where each goes
+        (base pose with xyzw quaternion, fixed base, the URDF load flags) and the
+        physics settings, so the world can be rebuilt with PyBullet alone."""
         out.mkdir(parents=True, exist_ok=True)
-        files = []
+        stem = scene.world.replace("/", "_")
+        files, bodies = [], []
+        state = scene.default_state()
         for name, u in self.urdfs(scene).items():
-            path = out / f"{scene.world.replace('/', '_')}__{name}.urdf"
+            el = scene.element(name)
+            assert el.body is not None
+            path = out / f"{stem}__{name}.urdf"
             path.write_text(u.text)
             files.append(path)
-        return files
+            quat = el.body.quat if el.body.joint is None or el.body.joint.type == "free" else (1.0, 0.0, 0.0, 0.0)
+            bodies.append({"element": name, "urdf": path.name, "basePosition": list(state.positions.get(name, el.body.pos)),
+                           "baseOrientation": list(wxyz_to_xyzw(quat)), "useFixedBase": u.fixed_base,
+                           "flags": "URDF_USE_INERTIA_FROM_FILE"})
+        s = scene.settings
+        manifest = {"world": scene.world, "gravity": [0.0, 0.0, s.gravity], "fixedTimeStep": s.timestep * s.substeps,
+                    "numSubSteps": s.substeps, "bodies": bodies}
+        path = out / f"{stem}__scene.json"
+        path.write_text(json.dumps(manifest, indent=2) + "\n")
+        return [*files, path]
 
 
 class PybulletSim:
@@ -378,9 +395,12 @@ class PybulletBatch:
             self.plan.append((s.client, s.robot_uid, s.act_joints, s.robot_joints, uid, link, s.servo))
 
     def step(self, ctrl: np.ndarray) -> None:
+        """Step every world, collecting the engine's raw state tuples; they become
+        the batch arrays in one conversion per field for all worlds."""
         setm, stepsim, states, link_state = (p.setJointMotorControlArray, p.stepSimulation, p.getJointStates,
                                              p.getLinkState)
         torque = p.TORQUE_CONTROL
+        joint_rows, tips = [], []
         for j, (c, uid, acts, joints, tuid, tlink, servo) in enumerate(self.plan):
             s = self.sims[j]
             if servo:
@@ -388,16 +408,17 @@ class PybulletBatch:
             else:
                 setm(uid, acts, torque, forces=ctrl[j].tolist(), physicsClientId=c)
                 stepsim(physicsClientId=c)
-                s.tip_cache.clear()
-                s.joint_cache = None
-            st = states(uid, joints, physicsClientId=c)
-            for n, x in enumerate(st):
-                self.q[j, n] = x[0]
-                self.qd[j, n] = x[1]
+            s.tip_cache.clear()
+            s.joint_cache = None
+            joint_rows.append(states(uid, joints, physicsClientId=c))
             if tlink >= 0:
                 ls = link_state(tuid, tlink, computeLinkVelocity=1, computeForwardKinematics=1, physicsClientId=c)
-                self.tip_pos[j] = ls[4]
-                self.tip_vel[j] = ls[6]
+                tips.append(ls[4] + ls[6])
+        qq = np.array([[x[:2] for x in row] for row in joint_rows])  # (worlds, joints, 2)
+        self.q, self.qd = qq[:, :, 0], qq[:, :, 1]
+        if tips:
+            t = np.array(tips)
+            self.tip_pos, self.tip_vel = t[:, :3], t[:, 3:]
 
     def gather(self, kind: str, out: np.ndarray) -> None:
         """Copy a robot-state source (`compodsl.envs.BATCH_KINDS`) of every world into `out`."""

@@ -124,6 +124,7 @@ def test_exported_urdf_loads_with_pybullet_alone(tmp_path: Path) -> None:
               "--world", "arm4/push", "-o", str(tmp_path))
     assert out.returncode == 0, out.stderr
     files = sorted(tmp_path.glob("*.urdf"))
+    assert len(list(tmp_path.glob("*__scene.json"))) == 2
     # arm3/peg: floor, hole, arm with the peg welded on; arm4/push: floor, block, goal, arm
     assert len(files) == 7
     assert "arm3/peg/tip_peg/tip" in (tmp_path / "arm3_peg__arm3.urdf").read_text()
@@ -134,6 +135,19 @@ def test_exported_urdf_loads_with_pybullet_alone(tmp_path: Path) -> None:
             "print('ok', p.getNumBodies())")
     r = subprocess.run([sys.executable, "-c", code, *map(str, files)], capture_output=True, text=True)
     assert r.returncode == 0 and f"ok {len(files)}" in r.stdout, r.stderr
+    # the scene manifest rebuilds the world with PyBullet alone
+    import json
+
+    manifest = json.loads((tmp_path / "arm3_peg__scene.json").read_text())
+    assert manifest["numSubSteps"] == 5 and len(manifest["bodies"]) == 3
+    code = ("import json, os, pybullet as p, sys\n"
+            "m = json.load(open(sys.argv[1])); d = os.path.dirname(sys.argv[1]); p.connect(p.DIRECT)\n"
+            "ids = [p.loadURDF(os.path.join(d, b['urdf']), b['basePosition'], b['baseOrientation'],\n"
+            "       useFixedBase=b['useFixedBase'], flags=p.URDF_USE_INERTIA_FROM_FILE) for b in m['bodies']]\n"
+            "p.setGravity(*m['gravity']); p.stepSimulation(); print('ok', len(ids))")
+    r = subprocess.run([sys.executable, "-c", code, str(tmp_path / "arm3_peg__scene.json")], capture_output=True,
+                       text=True)
+    assert r.returncode == 0 and "ok 3" in r.stdout, r.stderr
 
 
 def test_golden_mjcf(reach_colors: compodsl.ir.Spec, tmp_path: Path) -> None:
@@ -227,3 +241,36 @@ def test_program_make_env_delegates_here(reach_colors: compodsl.ir.Spec) -> None
         pytest.skip("compodsl.compile is not available")
     env = program.make_env("arm4/black", "pybullet")
     assert env.scene.world == "arm4/black" and env.backend == "pybullet"
+
+
+INSTANCE_SPEC = """compodsl 1
+
+import "arms.compo" as arms
+import "colors.compo" as colors
+element ground = floor(size = [4, 4])
+element a = block(size = 0.2, color = colors.red, place = [0.5, 0.5, 0])
+element b = block(size = 0.2, color = colors.blue, place = [-0.6, -0.3, 0])
+camera top = camera(width = 80, height = 64, position = [0, 0, 3.5], look_at = [0, 0, 0])
+scene s {{ ground a b top gravity = 0 timestep = 0.01 }}
+observation seen {{ extrinsic boxes = instance_boxes(top, max = 4) extrinsic seg = segmentation(top) }}
+dov robot {{ arms.arm3 }}
+dov task {{ a = reach(target = a) }}
+universe u = robot * task {{ scene = s observe = [seen] }}
+"""
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_instance_boxes_and_segmentation_observations(backend: str, tmp_path: Path) -> None:
+    f = tmp_path / "boxes.compo"
+    f.write_text(INSTANCE_SPEC.format())
+    env = make_env(compodsl.load(f, lib=[ROOT / "specs" / "lib"]), "arm3/a", backend)
+    obs, _ = env.reset(seed=0)
+    boxes = obs["boxes"]
+    assert boxes.shape == (4, 4) and (boxes[2:] == 0).all()  # two objects (not the floor, not the arm), padded
+    cam = env.scene.cameras[0]
+    for box, name in zip(boxes[:2], ["a", "b"], strict=True):
+        col, row = cam.project(tuple(env.sim.element_position(name)))
+        assert box[0] <= col / cam.width <= box[2] and box[1] <= row / cam.height <= box[3]
+        assert 0.05 < box[2] - box[0] < 0.2
+    names = [e.name for e in env.scene.elements]
+    assert set(np.unique(obs["seg"])) >= {names.index("a") + 1, names.index("b") + 1, names.index("ground") + 1}
