@@ -2,18 +2,16 @@
 
 Importing this package registers all kinds (see `compodsl.registry`). One
 module per area; block schemas (which settings a `universe`, `train`...
-block takes) live in `blocks`. The crafting world's kinds live in `grid`
-(its own module, registered the same way when present).
+block takes) live in `blocks`, the crafting world's kinds in `grid`, and
+`table` renders the table of all kinds that `docs/language.md` shows.
 """
-
-from importlib import import_module
-from importlib.util import find_spec
 
 from compodsl.vocabulary import (  # noqa: F401
     attention,
     blocks,
     elements,
     evaluation,
+    grid,
     layers,
     learning,
     losses,
@@ -22,6 +20,3 @@ from compodsl.vocabulary import (  # noqa: F401
     tasks,
     values,
 )
-
-if find_spec("compodsl.vocabulary.grid") is not None:
-    import_module("compodsl.vocabulary.grid")
