@@ -1,0 +1,323 @@
+"""Plan-vector models on the crafting world (thesis §6.3, §6.5): batches,
+training from the spec's constraints, and Table 6.1's rollouts.
+
+Takes a compiled `Program` of a crafting spec (`specs/cpv/crafting*.compo`),
+the grid world it declares and a `PairedDataset`. The networks are the
+program's `ModuleBank` (the policy module and the embeddings, lowered by
+`compodsl.lower`); nothing here knows whether a variant is CPV, TE, TECNet
+or Naive: a batch is a dict of tensors keyed by the paths the spec writes
+(`obs.image`, `episode.first.image`, `episode.t.image`, `episode.last.image`,
+`ref.first.image`, `ref.last.image`, `demo.action`), the policy reads the
+paths its module declares, and the loss is the sum of the train block's
+constraints (`constraint_losses`) with the policy's logits as `action`.
+
+Composition (Table 6.1's "a + b"): with several references, every
+sub-expression of a policy input that reads only `ref.*` (for CPV,
+`g(ref.first.image, ref.last.image)`) is evaluated per reference and summed
+(`combine = "sum"`); with `combine = "mean"` the references' frames are
+averaged first (the Naive model, which has no plan vector).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from compodsl_grid import GridModel, GridState, render
+from compodsl_grid.dynamics import step_batch
+from compodsl_grid.state import reset_state
+from numpy.typing import NDArray
+from torch import Tensor, nn
+
+from compodsl import ir
+from compodsl.datasets import PairedDataset
+from compodsl.errors import CompoError, Diagnostic
+from compodsl.evaluate import settings_model
+from compodsl.lower.arith import evaluate
+from compodsl.lower.losses import ConstraintLoss, constraint_losses
+from compodsl.planner import demonstrate, min_counts
+from compodsl.sequences import CompositionSetting, EvalSetting, SequenceSetting, Task
+from compodsl.vocabulary.blocks import TrainSettings
+
+Batch = dict[str, Tensor]
+REF = "ref"
+
+
+class CpvError(CompoError):
+    stage = "plan vectors"
+
+
+def frames(model: GridModel, states: GridState) -> Tensor:
+    """Images of a batch of states as float (B, H, W, 3) in [0, 1]."""
+    return torch.from_numpy(render(model, states)).float().div_(255.0)
+
+
+# ---- the policy, read by path ---------------------------------------------------------
+class PlanPolicy(nn.Module):
+    """The spec's policy for its one crafting world, fed a batch keyed by path.
+
+    (`WorldPolicy.forward` reads observation fields by name only, so
+    `episode.first.image` and `obs.image` would be the same tensor; this runs
+    the same bank members but reads each input by its full path.)"""
+
+    def __init__(self, program: Any, world: str | None = None) -> None:
+        super().__init__()
+        policy = program.policy(world or program.worlds[0])
+        self.policy = policy
+        self.table = policy.table
+        self.program = program
+
+    def forward(self, batch: Batch, combine: str = "sum") -> Tensor:
+        outputs: dict[str, Tensor] = {}
+        p = self.policy
+        for n in p.order:
+            fs = self.table.families[n]
+            ins = []
+            for plan, path in zip(p.plans[n], fs.input_paths, strict=True):
+                if plan.kind == "module":
+                    ins.append(outputs[plan.name])
+                elif plan.kind == "expr":
+                    assert plan.expr is not None
+                    ins.append(_evaluate(plan.expr, batch, p.embeddings, combine))
+                else:
+                    ins.append(_read(batch, path, combine))
+            outputs[n] = p.parts[n](ins)
+        return outputs[p.root]
+
+
+def _refs_only(v: ir.Value) -> bool:
+    """Does the expression read references and nothing else?"""
+    refs: list[str] = []
+
+    def walk(x: Any) -> None:
+        if isinstance(x, ir.Ref):
+            refs.append(x.target)
+        elif isinstance(x, ir.Call):
+            for a in x.args:
+                walk(a)
+        elif isinstance(x, ir.BinOp):
+            walk(x.left)
+            walk(x.right)
+        elif isinstance(x, ir.Neg):
+            walk(x.operand)
+
+    walk(v)
+    return bool(refs) and all(r == REF for r in refs)
+
+
+def _read(batch: Batch, path: str, combine: str) -> Tensor:
+    x = batch[path]
+    if path.startswith(REF + ".") and x.dim() == 5:  # (B, R, H, W, C): several references
+        if combine != "mean":
+            raise CpvError(Diagnostic("E641", f"`{path}` goes into the policy directly, so references cannot be "
+                                      "summed as plan vectors", None, 'compose with `combine = "mean"`'))
+        return x.mean(dim=1)
+    return x
+
+
+def _slot_reader(batch: Batch, i: int) -> Callable[[ir.Ref], Tensor]:
+    """Read reference number i of a composed batch."""
+    return lambda r: batch[r.text][:, i]
+
+
+def _evaluate(v: ir.Value, batch: Batch, embeddings: nn.ModuleDict, combine: str) -> Tensor:
+    n_refs = next((t.shape[1] for k, t in batch.items() if k.startswith(REF + ".") and t.dim() == 5), 0)
+    if n_refs and _refs_only(v) and combine == "sum":
+        return sum((evaluate(v, _slot_reader(batch, i), embeddings) for i in range(n_refs)), start=torch.zeros(()))
+    if isinstance(v, ir.BinOp) and n_refs:
+        a, b = _evaluate(v.left, batch, embeddings, combine), _evaluate(v.right, batch, embeddings, combine)
+        return {"+": a + b, "-": a - b, "*": a * b, "/": a / b}[v.op]
+    if isinstance(v, ir.Neg) and n_refs:
+        return -_evaluate(v.operand, batch, embeddings, combine)
+    return evaluate(v, lambda r: _read(batch, r.text, combine), embeddings)
+
+
+# ---- training batches -----------------------------------------------------------------
+def training_batch(model: GridModel, data: PairedDataset, pairs: NDArray[np.int64], rng: np.random.Generator
+                   ) -> Batch:
+    """One sample per pair: a random step t of its demonstration."""
+    starts, ends = data.offsets[pairs], data.offsets[pairs + 1] - 1  # state indices of o_0 and o_T
+    t = starts + (rng.random(len(pairs)) * (ends - starts)).astype(np.int64)  # a state with an action
+    return {
+        "obs.image": frames(model, data.states.take(t)),
+        "episode.t.image": frames(model, data.states.take(t)),
+        "episode.first.image": frames(model, data.states.take(starts)),
+        "episode.last.image": frames(model, data.states.take(ends)),
+        "ref.first.image": frames(model, data.ref_first.take(pairs)),
+        "ref.last.image": frames(model, data.ref_last.take(pairs)),
+        "demo.action": torch.from_numpy(data.actions[t].astype(np.int64)),
+    }
+
+
+@dataclass
+class TrainResult:
+    steps: int
+    seconds: float
+    losses: list[dict[str, float]] = field(default_factory=list)  # per step: each constraint and the total
+
+
+def train_settings(spec: ir.Spec, budget: str | None = None) -> TrainSettings:
+    """The spec's train block at a budget (the budget's settings override the block's)."""
+    blocks = spec.of_kind(ir.Train)
+    if not blocks:
+        raise CpvError(Diagnostic("E642", "the spec has no `train` block", spec.span, "add `train { ... }`"))
+    block = blocks[0]
+    settings = {s.name: s for s in block.settings}
+    if budget is not None:
+        chosen = next((b for b in block.budgets if b.name == budget), None)
+        if chosen is None:
+            raise CpvError(Diagnostic("E643", f"the train block has no budget `{budget}`", block.span,
+                                      "its budgets: " + ", ".join(b.name for b in block.budgets)))
+        settings.update({s.name: s for s in chosen.settings})
+    ts = settings_model("train", tuple(settings.values()), spec)
+    assert isinstance(ts, TrainSettings)
+    return ts
+
+
+def train(policy: PlanPolicy, model: GridModel, data: PairedDataset, settings: TrainSettings, seed: int = 0,
+          steps: int | None = None, log: Callable[[int, dict[str, float]], None] | None = None) -> TrainResult:
+    """Minimise the sum of the train block's constraints over the dataset's
+    training split: `epochs` passes of one random step per pair (or `steps`
+    batches), Adam with the block's learning rate."""
+    torch.manual_seed(seed)
+    torch.set_num_threads(1)  # small convolutions: threads cost more than they give on shared cores
+    rng = np.random.Generator(np.random.PCG64(seed))
+    wanted = {d.target for d in settings.constraints}
+    losses = [c for c in constraint_losses(policy.program) if c.name in {w.rsplit(".", 1)[-1] for w in wanted}]
+    if not losses:
+        raise CpvError(Diagnostic("E644", "the train block lists no constraints to train", None,
+                                  "add `constraints = [imitation, ...]`"))
+    lr = float(settings.optimizer.kwargs.get("lr", 1e-3)) if settings.optimizer else 1e-3
+    opt = torch.optim.Adam(policy.parameters(), lr=lr)
+    train_idx, _ = data.split(settings.validation)
+    per_epoch = max(1, len(train_idx) // settings.batch)
+    total = steps if steps is not None else settings.epochs * per_epoch
+    result = TrainResult(total, 0.0)
+    t0 = time.perf_counter()
+    policy.train()
+    for step in range(total):
+        pairs = rng.choice(train_idx, size=min(settings.batch, len(train_idx)), replace=False)
+        batch = training_batch(model, data, pairs, rng)
+        opt.zero_grad()
+        loss, parts = objective(policy, losses, batch)
+        loss.backward()
+        opt.step()
+        result.losses.append(parts)
+        if log is not None:
+            log(step, parts)
+    result.seconds = time.perf_counter() - t0
+    return result
+
+
+def objective(policy: PlanPolicy, losses: Sequence[ConstraintLoss], batch: Batch) -> tuple[Tensor, dict[str, float]]:
+    """The summed constraint losses on one batch (the policy's logits are `action`)."""
+    batch = dict(batch)
+    batch["action"] = policy(batch)
+    embeddings = policy.policy.embeddings
+    terms = {c.name: c(lambda r: batch[r.text], embeddings) for c in losses}
+    total = sum(terms.values(), start=torch.zeros(()))
+    return total, {**{k: float(v.detach()) for k, v in terms.items()}, "total": float(total.detach())}
+
+
+# ---- evaluation: Table 6.1 rollouts ---------------------------------------------------------
+# An actor maps a batch of live episodes (their inputs, states and episode numbers) to actions.
+Actor = Callable[[Batch, GridState, NDArray[np.int64]], NDArray[np.int64]]
+
+
+@dataclass
+class Episodes:
+    """The episodes of one evaluation setting, ready to roll out in parallel."""
+
+    tasks: list[tuple[Task, ...]]  # per episode, one task per reference
+    ref_first: list[GridState]  # per reference slot: a batch over episodes
+    ref_last: list[GridState]
+    start: GridState  # the rollout worlds
+    target: NDArray[np.int64]  # [E, K + 1]: the count changes to reproduce
+
+
+def episodes(model: GridModel, setting: EvalSetting, n: int, seed: int, noise: float = 0.1,
+             steps_per_skill: int = 80) -> Episodes:
+    """References by the noisy expert (successful ones only), each in its own
+    random world, and one fresh world per episode that has what all of an
+    episode's tasks need."""
+    rng = np.random.Generator(np.random.PCG64(seed))
+    families = setting.parts if isinstance(setting, CompositionSetting) else (setting.family,)
+    tasks: list[tuple[Task, ...]] = []
+    worlds: list[GridState] = []
+    firsts: list[list[GridState]] = [[] for _ in families]
+    lasts: list[list[GridState]] = [[] for _ in families]
+    target = np.zeros((n, model.n_kinds + 1), np.int64)
+    for e in range(n):
+        drawn = []
+        for slot, fam in enumerate(families):
+            while True:
+                task = fam.draw(rng)
+                ref = demonstrate(model, task, reset_state(model, [rng], min_counts(model, task)), rng, noise,
+                                  steps_per_skill)
+                if ref.success:
+                    break
+            drawn.append(task)
+            firsts[slot].append(ref.states.take([0]))
+            lasts[slot].append(ref.states.take([len(ref)]))
+            target[e] += ref.states.counts[-1].astype(np.int64) - ref.states.counts[0]
+        need = np.sum([min_counts(model, t) for t in drawn], axis=0)
+        worlds.append(reset_state(model, [rng], need))
+        tasks.append(tuple(drawn))
+    target[:, 0] = 0
+    return Episodes(tasks, [GridState.concat(f) for f in firsts], [GridState.concat(s) for s in lasts],
+                    GridState.concat(worlds), target)
+
+
+def rollout(model: GridModel, eps: Episodes, act: Actor, horizon: int) -> NDArray[np.bool_]:
+    """Run every episode for up to `horizon` steps; an episode succeeds the
+    first time its count changes equal its target (the references' multiset)."""
+    s = eps.start.copy()
+    start_counts = s.counts.astype(np.int64)
+    first = frames(model, eps.start)
+    refs = {"ref.first.image": torch.stack([frames(model, f) for f in eps.ref_first], dim=1),
+            "ref.last.image": torch.stack([frames(model, f) for f in eps.ref_last], dim=1)}
+    if refs["ref.first.image"].shape[1] == 1:
+        refs = {k: v[:, 0] for k, v in refs.items()}
+    done = np.zeros(len(s), bool)
+    for _ in range(horizon):
+        live = np.flatnonzero(~done)
+        if not len(live):
+            break
+        sub = s.take(live)
+        batch = {"obs.image": frames(model, sub), "episode.first.image": first[live],
+                 **{k: v[live] for k, v in refs.items()}}
+        step_batch(model, sub, act(batch, sub, live))
+        s.put(live, sub)
+        changes = s.counts[live].astype(np.int64) - start_counts[live]
+        done[live] = (changes[:, 1:] == eps.target[live, 1:]).all(axis=1)
+    return done
+
+
+def policy_actor(policy: PlanPolicy, combine: str = "sum") -> Actor:
+    """The policy's most likely action (argmax at test, App. B.1)."""
+    def act(batch: Batch, states: GridState, live: NDArray[np.int64]) -> NDArray[np.int64]:
+        with torch.no_grad():
+            return policy(batch, combine).argmax(dim=-1).numpy().astype(np.int64)
+    return act
+
+
+def success_rate(model: GridModel, setting: EvalSetting, act: Actor, episodes_n: int | None = None,
+                 seed: int = 0) -> float:
+    """Percentage of successful episodes of one Table 6.1 setting."""
+    n = episodes_n or setting.episodes
+    eps = episodes(model, setting, n, seed)
+    return 100.0 * float(rollout(model, eps, act, setting.horizon).mean())
+
+
+def settings_of(program: Any) -> tuple[EvalSetting, ...]:
+    from compodsl.sequences import TaskProgram
+
+    return TaskProgram.from_spec(program.spec).settings
+
+
+__all__ = ["CompositionSetting", "PlanPolicy", "SequenceSetting", "episodes", "frames", "objective",
+           "policy_actor", "rollout", "success_rate", "train", "train_settings", "training_batch"]

@@ -1,0 +1,193 @@
+"""Plan-vector models from the crafting specs: batches by path, composition,
+the spec's losses, training, and the Table 6.1 rollouts."""
+
+from __future__ import annotations
+
+import glob
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from compodsl_grid import GridModel, GridState, compile_world
+from grid_helpers import ROOT
+
+from compodsl import cpv
+from compodsl.datasets import PairedDataset, build_paired
+from compodsl.errors import CompoError
+from compodsl.lower.losses import constraint_losses
+from compodsl.planner import Expert
+from compodsl.program import Program, compile
+from compodsl.sequences import CompositionSetting, SequenceSetting, TaskProgram, progress
+
+SPECS = sorted(glob.glob(str(ROOT / "specs" / "cpv" / "crafting*.compo")))
+
+
+@pytest.fixture(scope="module")
+def full() -> Program:
+    torch.set_num_threads(1)
+    return compile(ROOT / "specs" / "cpv" / "crafting.compo")
+
+
+@pytest.fixture(scope="module")
+def world(full: Program) -> GridModel:
+    return compile_world(full.spec)
+
+
+@pytest.fixture(scope="module")
+def tasks(full: Program) -> TaskProgram:
+    return TaskProgram.from_spec(full.spec)
+
+
+@pytest.fixture(scope="module")
+def data(world: GridModel, tasks: TaskProgram) -> PairedDataset:
+    assert tasks.expert is not None
+    return build_paired(world, tasks.expert.family, pairs=24, seed=0, progress=False)
+
+
+def test_a_batch_holds_each_path_the_spec_reads(world: GridModel, data: PairedDataset) -> None:
+    pairs = np.array([0, 3, 5])
+    b = cpv.training_batch(world, data, pairs, np.random.default_rng(0))
+    assert b["obs.image"].shape == (3, 33, 30, 3) and b["demo.action"].shape == (3,)
+    for j, i in enumerate(pairs):
+        states, actions = data.demo(int(i))
+        assert torch.equal(b["episode.first.image"][j], cpv.frames(world, states.take([0]))[0])
+        assert torch.equal(b["episode.last.image"][j], cpv.frames(world, states.take([len(states) - 1]))[0])
+        assert torch.equal(b["ref.first.image"][j], cpv.frames(world, data.ref_first.take([int(i)]))[0])
+        # the observed step has the demonstrated action
+        t = next(k for k in range(len(actions)) if torch.equal(b["obs.image"][j], cpv.frames(world, states.take([k]))[0]))
+        assert b["demo.action"][j] == actions[t]
+
+
+def test_every_variant_builds_its_policy_from_the_spec(world: GridModel, data: PairedDataset) -> None:
+    b = cpv.training_batch(world, data, np.arange(4), np.random.default_rng(1))
+    sizes = {}
+    for path in SPECS:
+        policy = cpv.PlanPolicy(compile(path))
+        assert policy(b).shape == (4, 6)
+        sizes[Path(path).stem] = sum(p.numel() for p in policy.parameters())
+    # the CPV variants differ only in their losses: one architecture
+    assert len({sizes[n] for n in ("crafting", "crafting_plain", "crafting_hom", "crafting_pair")}) == 1
+    assert sizes["crafting_naive"] < sizes["crafting"]  # no plan-vector network
+
+
+def test_the_policy_reads_the_episode_start_and_the_current_frame_apart(full: Program, world: GridModel,
+                                                                         data: PairedDataset) -> None:
+    policy = cpv.PlanPolicy(full)
+    b = cpv.training_batch(world, data, np.arange(4), np.random.default_rng(2))
+    moved = dict(b, **{"episode.first.image": b["episode.last.image"]})
+    assert not torch.allclose(policy(b), policy(moved))
+
+
+def test_composition_sums_the_references_plan_vectors(full: Program, world: GridModel, data: PairedDataset) -> None:
+    policy = cpv.PlanPolicy(full)
+    g = policy.policy.embeddings["g"]
+    b = cpv.training_batch(world, data, np.arange(3), np.random.default_rng(3))
+    other = cpv.training_batch(world, data, np.arange(3, 6), np.random.default_rng(4))
+    composed = dict(b)
+    for k in ("ref.first.image", "ref.last.image"):
+        composed[k] = torch.stack([b[k], other[k]], dim=1)
+    plan = (g([b["ref.first.image"], b["ref.last.image"]]) + g([other["ref.first.image"], other["ref.last.image"]])
+            - g([b["episode.first.image"], b["obs.image"]]))
+    head = policy.policy.parts["policy"]
+    with torch.no_grad():
+        assert torch.allclose(policy(composed), head([b["obs.image"], plan]), atol=1e-5)
+
+
+def test_a_model_without_a_plan_vector_composes_by_averaging_frames(world: GridModel, data: PairedDataset) -> None:
+    naive = cpv.PlanPolicy(compile(ROOT / "specs" / "cpv" / "crafting_naive.compo"))
+    b = cpv.training_batch(world, data, np.arange(2), np.random.default_rng(5))
+    composed = dict(b, **{k: torch.stack([b[k], b[k]], dim=1) for k in ("ref.first.image", "ref.last.image")})
+    with torch.no_grad():
+        assert torch.allclose(naive(composed, combine="mean"), naive(b), atol=1e-6)
+    with pytest.raises(CompoError, match="cannot be summed"):
+        naive(composed, combine="sum")
+
+
+def test_the_objective_is_the_sum_of_the_spec_constraints(full: Program, world: GridModel,
+                                                          data: PairedDataset) -> None:
+    policy = cpv.PlanPolicy(full)
+    losses = constraint_losses(full)
+    assert [c.name for c in losses] == ["imitation", "homomorphism", "pair"]
+    b = cpv.training_batch(world, data, np.arange(8), np.random.default_rng(6))
+    total, parts = cpv.objective(policy, losses, b)
+    with torch.no_grad():
+        ce = F.cross_entropy(policy(b), b["demo.action"])
+    assert parts["imitation"] == pytest.approx(float(ce), rel=1e-5)
+    assert parts["total"] == pytest.approx(parts["imitation"] + parts["homomorphism"] + parts["pair"], rel=1e-5)
+
+
+def test_training_on_the_spec_losses_lowers_them(full: Program, world: GridModel, data: PairedDataset) -> None:
+    policy = cpv.PlanPolicy(compile(full.spec, seed=1))
+    settings = cpv.train_settings(full.spec, "quick").model_copy(update={"batch": 8, "validation": 0.0})
+    result = cpv.train(policy, world, data, settings, seed=0, steps=40)
+    first = np.mean([x["total"] for x in result.losses[:5]])
+    last = np.mean([x["total"] for x in result.losses[-5:]])
+    assert last < 0.8 * first
+
+
+def test_budgets_override_the_train_block(full: Program) -> None:
+    quick, whole = cpv.train_settings(full.spec, "quick"), cpv.train_settings(full.spec, "full")
+    assert (quick.demos, quick.epochs) == (200, 1) and (whole.demos, whole.epochs) == (40000, 20)
+    assert [c.target for c in quick.constraints] == ["imitation", "homomorphism", "pair"]
+    with pytest.raises(CompoError, match="no budget `huge`"):
+        cpv.train_settings(full.spec, "huge")
+
+
+class ExpertActor:
+    """The planner, told each episode's tasks: what a perfect policy would do."""
+
+    def __init__(self, world: GridModel, eps: cpv.Episodes) -> None:
+        self.world = world
+        self.tasks = [sum(t, ()) for t in eps.tasks]
+        self.experts = [Expert(world, t) for t in self.tasks]
+        self.done = [0] * len(self.tasks)
+        self.start = [eps.start.counts[e].copy() for e in range(len(self.tasks))]
+
+    def __call__(self, batch: cpv.Batch, states: GridState, live: np.ndarray) -> np.ndarray:
+        out = []
+        for j, e in enumerate(live):
+            self.done[e], self.start[e] = progress(self.tasks[e], self.world.kinds, self.done[e], self.start[e],
+                                                   states.counts[j])
+            one = states.take([j])
+            a = self.experts[e].act(one, min(self.done[e], len(self.tasks[e]) - 1))
+            a = 4 if a is None else a
+            self.experts[e].executed(a)
+            out.append(a)
+        return np.array(out, np.int64)
+
+
+@pytest.mark.parametrize("case", ["four_skills", "one_plus_one", "two_two"])
+def test_rollouts_succeed_exactly_when_the_references_changes_are_reproduced(case: str, world: GridModel,
+                                                                             tasks: TaskProgram) -> None:
+    setting = {s.name: s for s in tasks.settings}[case]
+    eps = cpv.episodes(world, setting, 12, seed=7)
+    if isinstance(setting, CompositionSetting):
+        assert all(len(t) == 2 for t in eps.tasks)
+    else:
+        assert isinstance(setting, SequenceSetting) and all(len(t[0]) == 4 for t in eps.tasks)
+    expert = cpv.rollout(world, eps, ExpertActor(world, eps), setting.horizon)
+    idle = cpv.rollout(world, eps, lambda b, s, live: np.full(len(live), 4, np.int64), setting.horizon)
+    assert expert.mean() >= 0.9  # the planner, told the tasks, reproduces them
+    assert not idle.any()  # standing still reproduces nothing
+
+
+def test_a_quick_budget_run_trains_and_evaluates_every_setting(full: Program, world: GridModel,
+                                                                tasks: TaskProgram, tmp_path: Path) -> None:
+    from compodsl.datasets import load_or_build
+
+    settings = cpv.train_settings(full.spec, "quick")
+    assert tasks.expert is not None
+    data = load_or_build(full.spec, world, tasks.expert.family, settings.demos, seed=0, root=tmp_path,
+                         noise=tasks.expert.noise, progress=False)
+    policy = cpv.PlanPolicy(full)
+    result = cpv.train(policy, world, data, settings)
+    assert result.steps == (len(data) - round(0.1 * len(data))) // settings.batch
+    assert {s.name for s in tasks.settings} == {"four_skills", "eight_skills", "sixteen_skills", "one_plus_one",
+                                                "two_two", "four_four"}
+    # one "n skills" and one "a + b" setting (the longer horizons only cost time)
+    rates = {s.name: cpv.success_rate(world, s, cpv.policy_actor(policy, getattr(s, "combine", "sum")),
+                                      episodes_n=4, seed=1) for s in tasks.settings
+             if s.name in ("four_skills", "one_plus_one")}
+    assert len(rates) == 2 and all(0.0 <= r <= 100.0 for r in rates.values())
