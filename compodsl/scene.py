@@ -412,6 +412,7 @@ def lower(spec: ir.Spec, world: World | str, universe: str | None = None) -> Sce
                 spans[emitted] = span
     settings = Settings(gravity=float(ss.gravity), timestep=float(ss.timestep),  # type: ignore[attr-defined]
                         control_dt=float(us.control_dt), horizon=int(us.horizon))  # type: ignore[attr-defined]
+    _check_substeps(settings, scene_decl, u)
     return Scene(
         world=w.name, universe=u.name, elements=tuple(elements), settings=settings, task=task,
         observations=tuple(_observations(spec, us.observe)),  # type: ignore[attr-defined]
@@ -439,6 +440,24 @@ def _size_lid(el: SceneElement, elements: list[SceneElement]) -> SceneElement:
     if p.closed:  # type: ignore[attr-defined]
         return dataclasses.replace(el, body=body, offset=(0.0, 0.0, bz + wall + t))
     return dataclasses.replace(el, body=body, rests_on=None, placement=Placement((0.3, 0.0, t), (0.3, 0.0, t)))
+
+
+def _check_substeps(s: Settings, scene: ir.Scene, u: ir.Universe) -> None:
+    """A control step must be a whole number of physics steps, and agree with
+    the scene's `substeps` where the spec states it."""
+    ratio = s.control_dt / s.timestep
+    where = next((st.span for st in u.settings if st.name == "control_dt"), u.span)
+    if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+        raise CompoError(Diagnostic(
+            "E408", f"control_dt = {s.control_dt} is not a whole number of physics steps of {s.timestep} s "
+            f"(scene `{scene.name}`)", where,
+            f"use control_dt = {max(1, round(ratio)) * s.timestep:g}, or a timestep that divides {s.control_dt}"))
+    stated = next((st for st in scene.settings if st.name == "substeps"), None)
+    if stated is not None and isinstance(stated.value, ir.Number) and int(stated.value.value) != s.substeps:
+        raise CompoError(Diagnostic(
+            "E409", f"scene `{scene.name}` says substeps = {stated.value.value}, but control_dt / timestep = "
+            f"{s.control_dt} / {s.timestep} = {s.substeps}", stated.span,
+            f"write substeps = {s.substeps}, or drop it (it follows from control_dt and timestep)"))
 
 
 def _setting_call(u: ir.Universe, name: str) -> ir.Call | None:

@@ -274,3 +274,24 @@ def test_instance_boxes_and_segmentation_observations(backend: str, tmp_path: Pa
         assert 0.05 < box[2] - box[0] < 0.2
     names = [e.name for e in env.scene.elements]
     assert set(np.unique(obs["seg"])) >= {names.index("a") + 1, names.index("b") + 1, names.index("ground") + 1}
+
+
+@pytest.mark.parametrize("settings,code", [("timestep = 0.03", "E408"), ("timestep = 0.01 substeps = 2", "E409")])
+def test_control_step_must_be_whole_physics_steps(settings: str, code: str, tmp_path: Path) -> None:
+    f = tmp_path / "dt.compo"
+    f.write_text(SPEC_WITH_KUKA.replace("robot kuka = kuka_iiwa()\n", "").replace("ground kuka", "ground")
+                 .replace("gravity = 0 timestep = 0.01", f"gravity = 0 {settings}"))
+    with pytest.raises(compodsl.CompoError) as e:
+        lower(compodsl.load(f), "t")
+    assert e.value.first.code == code and e.value.first.span is not None and e.value.first.hint
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_check_env_with_its_render_check(backend: str) -> None:
+    import warnings
+
+    from gymnasium.utils.env_checker import check_env
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        check_env(env_for(REACH_COLORS, "arm3s/black", backend), skip_render_check=False)
