@@ -511,9 +511,8 @@ class FileResolver:
                     self.expanding.pop()
             if kind == "kind":
                 return CallValue(v.target, role, (), {}, v.span)
-            if kind == "dov" and len(v.attrs) == 1 and v.target in self.symbols:
-                dov = self.symbols[v.target].node
-                values = [i.name.parts[-1] if isinstance(i, ast.Member) else i.name for i in dov.items]
+            if kind == "dov" and len(v.attrs) == 1:
+                values = self._dov_values(v.target)
                 if v.attrs[0] not in values:
                     self.sink.error("E113", f"dov `{v.target}` has no value `{v.attrs[0]}`", v.span,
                                     did_you_mean(v.attrs[0], values) or "its values: " + ", ".join(values))
@@ -532,6 +531,17 @@ class FileResolver:
             folded = fold_number(v)
             return folded if folded is not None else PathRef("<expression>", v.span)
         raise TypeError(type(v))
+
+    def _dov_values(self, target: str) -> list[str]:
+        """Value names of a dov, local or imported (`lib.task`)."""
+        if target in self.symbols:
+            dov = self.symbols[target].node
+            return [i.name.parts[-1] if isinstance(i, ast.Member) else i.name for i in dov.items]
+        head, member = target.split(".", 1)
+        assert self.library is not None
+        d = self.library[head].lookup(member)
+        assert isinstance(d, ir.Dov)
+        return [x.name for x in d.values]
 
     def _let_value(self, ref: ir.Ref) -> Any:
         if ref.target in self.symbols:
