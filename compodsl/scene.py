@@ -27,7 +27,8 @@ import numpy as np
 
 from compodsl import ir, registry
 from compodsl.errors import CompoError, Diagnostic
-from compodsl.evaluate import nested_params, owner_of, params, settings_model
+from compodsl.evaluate import nested_params, owner_of, settings_model
+from compodsl.evaluate import params as _params
 from compodsl.spans import Span
 from compodsl.vocabulary.types import CallValue, DeclRef
 from compodsl.worlds import World, WorldSpace, universes
@@ -348,6 +349,20 @@ def _draw(rng: np.random.Generator, p: Placement) -> Vec3:
 
 
 # ---- lowering from the IR -----------------------------------------------------------
+def params(call: ir.Call, spec: ir.Spec) -> registry.Params:
+    """`compodsl.evaluate.params`, with a validation failure as a diagnostic at the call."""
+    from pydantic import ValidationError
+
+    try:
+        return _params(call, spec)
+    except ValidationError as e:
+        first = e.errors()[0]
+        where = ".".join(str(x) for x in first.get("loc", ())) or call.fn
+        raise CompoError(Diagnostic("E404", f"cannot evaluate `{call.fn}(...)` for the scene: `{where}`: "
+                                    f"{first.get('msg', e)}", call.span,
+                                    "the front end accepted this call; its value could not be bound here")) from None
+
+
 def lower(spec: ir.Spec, world: World | str, universe: str | None = None) -> Scene:
     """The scene of one world of a universe (the spec's first universe by default)."""
     u = find_universe(spec, universe)
@@ -357,17 +372,18 @@ def lower(spec: ir.Spec, world: World | str, universe: str | None = None) -> Sce
     # The task comes first: a task may bring its own scene (§3.4.5).
     task: Task | None = None
     dov_elements: list[tuple[str, ir.Element, ir.Spec, Span | None]] = []
-    for dov, value_name in zip(space.dov_decls, w.values, strict=True):
+    for ref, dov, value_name in zip(u.dovs, space.dov_decls, w.values, strict=True):
         dv = next(v for v in dov.values if v.name == value_name)
         val = dv.value
-        if isinstance(val, ir.Ref) and isinstance(d := spec.lookup(val.target), ir.Element):
-            dov_elements.append((d.name, d, owner_of(spec, val.target), d.span or dv.span))
+        home = owner_of(spec, ref.target)  # a DoV declared in a library names things of that library
+        if isinstance(val, ir.Ref) and isinstance(d := home.lookup(val.target), ir.Element):
+            dov_elements.append((d.name, d, owner_of(home, val.target), d.span or dv.span))
         elif isinstance(val, ir.Call) and (k := registry.get(val.fn)) is not None:
             if k.role in ("robot", "element", "camera"):
                 el = ir.Element.make(role=k.role, name=dv.name, value=val, span=dv.span)
-                dov_elements.append((dv.name, el, spec, dv.span))
+                dov_elements.append((dv.name, el, home, dv.span))
             elif k.role == "task":
-                task = _task(val, spec, dv.span, space, w)
+                task = _task(val, home, dv.span, space, w)
     # A universe may fix the robot or the task instead of varying it in a DoV.
     fixed_robot = getattr(us, "robot", None)
     if isinstance(fixed_robot, DeclRef) and isinstance(d := spec.lookup(fixed_robot.target), ir.Element):
@@ -410,8 +426,13 @@ def lower(spec: ir.Spec, world: World | str, universe: str | None = None) -> Sce
         for emitted in _names(el):
             if span is not None:
                 spans[emitted] = span
+    control_dt = float(us.control_dt)  # type: ignore[attr-defined]
+    stated_dt = any(st.name == "control_dt" for st in u.settings)
+    stated_sub = next((st.value for st in scene_decl.settings if st.name == "substeps"), None)
+    if not stated_dt and isinstance(stated_sub, ir.Number):
+        control_dt = float(ss.timestep) * int(stated_sub.value)  # type: ignore[attr-defined]
     settings = Settings(gravity=float(ss.gravity), timestep=float(ss.timestep),  # type: ignore[attr-defined]
-                        control_dt=float(us.control_dt), horizon=int(us.horizon))  # type: ignore[attr-defined]
+                        control_dt=control_dt, horizon=int(us.horizon))  # type: ignore[attr-defined]
     _check_substeps(settings, scene_decl, u)
     return Scene(
         world=w.name, universe=u.name, elements=tuple(elements), settings=settings, task=task,
@@ -444,7 +465,8 @@ def _size_lid(el: SceneElement, elements: list[SceneElement]) -> SceneElement:
 
 def _check_substeps(s: Settings, scene: ir.Scene, u: ir.Universe) -> None:
     """A control step must be a whole number of physics steps, and agree with
-    the scene's `substeps` where the spec states it."""
+    the scene's `substeps` where the spec states both (a scene's `substeps`
+    alone sets control_dt = timestep * substeps)."""
     ratio = s.control_dt / s.timestep
     where = next((st.span for st in u.settings if st.name == "control_dt"), u.span)
     if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
