@@ -21,6 +21,7 @@ tokens the parser could take there.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterator
 from dataclasses import dataclass
 from functools import lru_cache
@@ -52,6 +53,13 @@ _TOKEN_WORDS = {
     "NAME": "a name", "NUMBER": "a number", "INT": "an integer", "STRING": "a string",
     "SIZE": "a size like 3x3", "$END": "end of file",
 }
+
+
+MAX_SYNTAX_ERRORS = 100
+
+
+class _TooManyErrors(Exception):
+    """Enough is reported: stop, so a garbage file costs no more than a good one."""
 
 
 class SyntaxLimit(Exception):
@@ -275,16 +283,30 @@ class _Tokens:
 
     def at_line_start(self, tok: Token) -> bool:
         """Is `tok` the first token on its line? (Statements usually start lines.)"""
-        pos = tok.start_pos
-        if pos is None:
-            return False
-        text = self.rec.text
-        return not text[text.rfind("\n", 0, pos) + 1:pos].strip()
+        return tok.start_pos is not None and tok.line is not None and \
+            self.rec.lines.first_char(tok.line) == tok.start_pos
 
     def __next__(self) -> Token:
         if self.pending:
             return self.rec.retype(self.pending.pop(0), self.ps)
         return self._lex()
+
+    def skim(self) -> Token | None:
+        """The next token for recovery to look at, None at the end. Read with
+        the lexer of all terminals: the parser state is of no use while
+        skipping, and the contextual lexer would raise on most tokens."""
+        if self.pending:
+            return self.pending.pop(0)
+        self._inner = None
+        root = self.thread.lexer.root_lexer
+        while True:
+            try:
+                return root.next_token(self.thread.state, self.ps)  # type: ignore[no-any-return]
+            except EOFError:
+                return None
+            except UnexpectedCharacters as e:
+                if self.skip_bad_characters(e):
+                    return self.pending.pop(0)
 
     def _lex(self) -> Token:
         while True:
@@ -319,11 +341,37 @@ class _Tokens:
         return True
 
 
+class _Lines:
+    """Where each line starts and where its first non-blank character is,
+    computed once, so recovery costs no more per error on long lines."""
+
+    def __init__(self, text: str) -> None:
+        self.starts = [0] + [m.end() for m in re.finditer("\n", text)]
+        self.text = text
+        self._first: dict[int, int] = {}
+
+    def start(self, line: int) -> int:
+        return self.starts[min(max(line, 1), len(self.starts)) - 1]
+
+    def first_char(self, line: int) -> int:
+        found = self._first.get(line)
+        if found is None:
+            found = self._first[line] = self._first_char(line)
+        return found
+
+    def _first_char(self, line: int) -> int:
+        start = self.start(line)
+        end = self.starts[line] - 1 if line < len(self.starts) else len(self.text)
+        chunk = self.text[start:end]
+        return start + len(chunk) - len(chunk.lstrip())
+
+
 class Recovery:
     """One file's error-recovering parse; collects its syntax diagnostics."""
 
     def __init__(self, parser: Lark, text: str, file: str) -> None:
         self.parser, self.text, self.file = parser, text, file
+        self.lines = _Lines(text)
         self.diagnostics: list[Diagnostic] = []
         self.keywords = keyword_types(parser)
         self._last_error_line = 0
@@ -380,6 +428,11 @@ class Recovery:
 
     def report(self, d: Diagnostic) -> None:
         self.diagnostics.append(d)
+        if len(self.diagnostics) >= MAX_SYNTAX_ERRORS:
+            self.diagnostics.append(Diagnostic(
+                "E055", f"more than {MAX_SYNTAX_ERRORS} syntax errors; the rest of the file is not checked",
+                d.span, "fix these first (is this a compodsl file?)"))
+            raise _TooManyErrors()
 
     # -- characters --
     def bad_character(self, e: UnexpectedCharacters) -> tuple[int, Token | None]:
@@ -394,7 +447,8 @@ class Recovery:
         line, column = max(1, e.line or 1), max(1, e.column or 1)
         self._last_error_line, self._shifted_since_error = line, 0
         ch = text[pos] if pos < len(text) else "?"
-        rest = text[pos:].split("\n", 1)[0]
+        end = text.find("\n", pos)
+        rest = text[pos:end if end >= 0 else len(text)]
         if ch == '"':
             self.report(Diagnostic("E022", "string is not closed on its line",
                                    Span(self.file, line, column, line, column + max(1, len(rest))),
@@ -453,7 +507,7 @@ class Recovery:
         if brace is None or tok.start_pos is None or tok.line is None:
             return False
         opener = values[brace]
-        start = self.text.rfind("\n", 0, tok.start_pos) + 1
+        start = self.lines.start(tok.line)
         first = _leading_word(self.text, start)
         if opener.line >= tok.line or first not in TOP_LEVEL_WORDS:
             return False
@@ -581,7 +635,7 @@ class Recovery:
         braces = 0
         pending: list[Token] = [tok] if reuse else []
         while True:
-            t = pending.pop(0) if pending else next(tokens, None)
+            t = pending.pop(0) if pending else tokens.skim()
             if t is None or t.type == "$END":
                 return True
             line_start = tokens.at_line_start(t)
@@ -621,7 +675,7 @@ class Recovery:
                     tokens.push_back(t)
                     return True
                 if kind == "NAME" and shifts(ps, "NAME"):
-                    nxt = next(tokens, None)
+                    nxt = tokens.skim()
                     follow = [nxt] if nxt is not None else []
                     if line_start or (nxt is not None and nxt.type == "EQUAL"):
                         tokens.push_back(t, *follow)
@@ -718,6 +772,8 @@ def parse_recovering(parser: Lark, text: str, file: str,
     rec = Recovery(parser, text, file)
     try:
         result = rec.run(failure)
+    except _TooManyErrors:
+        result = None
     except SyntaxLimit as e:  # a guard stops the scan; keep what was found before it
         result = None
         rec.report(Diagnostic(e.code, e.message, Span.point(file, e.token.line or 1, e.token.column or 1,

@@ -103,10 +103,10 @@ def test_every_entry_has_a_wrong_example_and_a_fix() -> None:
 
 
 def test_syntax_name_and_parameter_codes_are_all_run() -> None:
-    """The check-stage codes must have runnable examples (E050/E052/E054 need
-    huge inputs and are run in test_guards.py and the golden cases)."""
+    """The check-stage codes must have runnable examples (E050/E052/E054/E055
+    need huge inputs and are run in test_guards.py and the golden cases)."""
     by_code = {e.code: e.runner for e in examples() if e.role == "Wrong"}
-    check_stage = [c for c in by_code if c[1] in "012" and c not in ("E050", "E052", "E054")]
+    check_stage = [c for c in by_code if c[1] in "012" and c not in ("E050", "E052", "E054", "E055")]
     assert check_stage and all(by_code[c] in RUNNABLE for c in check_stage), \
         [c for c in check_stage if by_code[c] not in RUNNABLE]
 

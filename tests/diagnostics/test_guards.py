@@ -21,6 +21,7 @@ from compodsl.cli import app
 from compodsl.errors import CompoError, Diagnostic, SourceMap, SyntaxCompoError
 from compodsl.parser import MAX_EXPR_OPERATORS, MAX_FILE_BYTES, MAX_NESTING, parse_source
 from compodsl.spans import Span
+from compodsl.syntax_errors import MAX_SYNTAX_ERRORS
 
 CASES = Path(__file__).resolve().parent / "cases"
 HUGE = {
@@ -73,6 +74,15 @@ def test_file_size_guard() -> None:
     with pytest.raises(SyntaxCompoError) as e:
         parse_source(text, "big.compo")
     assert [d.code for d in e.value.diagnostics] == ["E050"]
+
+
+def test_a_garbage_file_stops_after_enough_errors_in_linear_time() -> None:
+    text = "compodsl 1\n" + "x: = ) 1\n" * 50_000 + "let a = " + "1 ) " * 50_000
+    start = time.perf_counter()
+    with pytest.raises(SyntaxCompoError) as e:
+        parse_source(text, "garbage.compo")
+    assert time.perf_counter() - start < 10
+    assert len(e.value.diagnostics) == MAX_SYNTAX_ERRORS + 1 and e.value.diagnostics[-1].code == "E055"
 
 
 def test_every_syntax_error_in_one_run_sorted() -> None:
