@@ -276,14 +276,28 @@ def test_instance_boxes_and_segmentation_observations(backend: str, tmp_path: Pa
     assert set(np.unique(obs["seg"])) >= {names.index("a") + 1, names.index("b") + 1, names.index("ground") + 1}
 
 
-@pytest.mark.parametrize("settings,code", [("timestep = 0.03", "E408"), ("timestep = 0.01 substeps = 2", "E409")])
-def test_control_step_must_be_whole_physics_steps(settings: str, code: str, tmp_path: Path) -> None:
+def _dt_spec(tmp_path: Path, scene_settings: str, universe_settings: str = "") -> compodsl.ir.Spec:
     f = tmp_path / "dt.compo"
     f.write_text(SPEC_WITH_KUKA.replace("robot kuka = kuka_iiwa()\n", "").replace("ground kuka", "ground")
-                 .replace("gravity = 0 timestep = 0.01", f"gravity = 0 {settings}"))
+                 .replace("gravity = 0 timestep = 0.01", f"gravity = 0 {scene_settings}")
+                 .replace("observe = state }", f"observe = state {universe_settings} }}"))
+    return compodsl.load(f)
+
+
+@pytest.mark.parametrize("scene_settings,universe_settings,code", [
+    ("timestep = 0.03", "", "E408"),
+    ("timestep = 0.01 substeps = 2", "control_dt = 0.05", "E409"),
+])
+def test_control_step_must_be_whole_physics_steps(scene_settings: str, universe_settings: str, code: str,
+                                                   tmp_path: Path) -> None:
     with pytest.raises(compodsl.CompoError) as e:
-        lower(compodsl.load(f), "t")
+        lower(_dt_spec(tmp_path, scene_settings, universe_settings), "t")
     assert e.value.first.code == code and e.value.first.span is not None and e.value.first.hint
+
+
+def test_scene_substeps_alone_set_the_control_step(tmp_path: Path) -> None:
+    s = lower(_dt_spec(tmp_path, "timestep = 0.004 substeps = 5"), "t").settings
+    assert s.substeps == 5 and s.control_dt == pytest.approx(0.02)
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
