@@ -149,7 +149,7 @@ class SourceMap:
 
     def add(self, file: str, text: str) -> None:
         # Lines as the lexer counts them: only "\n" ends a line (not \f, \v, U+2028).
-        self._lines[file] = text.split("\n")
+        self._lines[file] = text.removeprefix("\ufeff").split("\n")
 
     def line(self, span: Span) -> str | None:
         lines = self._lines.get(span.file)

@@ -468,6 +468,7 @@ def parse_source(text: str, file: str = "<string>") -> ast.SourceFile:
         raise SyntaxCompoError(Diagnostic(
             "E050", f"file is larger than {MAX_FILE_BYTES // 1_000_000} MB",
             Span.point(file, 1, 1), "split it into libraries and import them"))
+    text = text.removeprefix("\ufeff")  # a byte-order mark some editors write is not content
     parser = lark_parser()
     _BUILDER.file = file
     _GUARDS.guard = Guard()

@@ -133,6 +133,11 @@ def test_source_lines_are_counted_like_the_lexer() -> None:
     assert sources.line(Span("f.compo", 2, 11, 2, 12)) == "let a = 1 @"
 
 
+def test_a_byte_order_mark_is_not_an_error() -> None:
+    spec = compodsl.parse("\ufeffcompodsl 1\nlet a = 1\n", "bom.compo")
+    assert [d.name for d in spec.decls] == ["a"]
+
+
 def test_diagnostics_and_errors_pickle() -> None:
     with pytest.raises(SyntaxCompoError) as e:
         parse_source("compodsl 1\nlet a: 1\nlet b = 2;\n", "p.compo")
