@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 import sys
-from enum import Enum
+from enum import Enum, StrEnum
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -341,6 +341,65 @@ def render(
             typer.echo(d.render(sources), err=True)
         raise typer.Exit(1) from None
     typer.echo(str(out))
+
+
+class Budget(StrEnum):
+    quick = "quick"
+    full = "full"
+
+
+@app.command(name="run")
+def run_(
+    spec: Annotated[Path, typer.Argument(help="Spec file with `train` and `evaluate` blocks.")],
+    backend: BackendOption = "mujoco",
+    budget: Annotated[Budget, typer.Option("--budget", help="The train block's budget.")] = Budget.quick,
+    seed: Annotated[int, typer.Option("--seed", help="Run seed (data, initial weights, shuffling).")] = 0,
+    out: Annotated[Path | None, typer.Option("--out", help="Run folder (default runs/SPEC/BACKEND-BUDGET-seedN).")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --out from its last checkpoint.")] = False,
+    workers: Annotated[int, typer.Option("--workers", help="Processes for collection and evaluation "
+                                         "(0: one per CPU at the full budget, inline at quick).")] = 0,
+) -> None:
+    """Collect expert data, train the training worlds jointly, evaluate every world against the baselines, report."""
+    from compodsl.errors import CompoError
+    from compodsl.runtime.run import RunOptions, default_out
+    from compodsl.runtime.run import run as run_pipeline
+
+    if not spec.exists():
+        raise _usage(f"no such file: {spec}")
+    opts = RunOptions(spec, backend, budget.value, seed, out, resume, workers, progress=sys.stderr.isatty())
+    try:
+        rep = run_pipeline(opts)
+    except CompoError as e:
+        for d in e.diagnostics:
+            typer.echo(d.render(SourceMap()), err=True)
+        raise typer.Exit(1) from None
+    _run_summary(rep, out or default_out(opts))
+
+
+def _run_summary(rep: dict[str, object], out: Path) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    results = rep["results"]
+    assert isinstance(results, list)
+    methods = list(dict.fromkeys(r["method"] for r in results))
+    table = Table(title=f"{rep['spec']} on {rep['backend']} ({rep['budget']}): {results[0]['metric'] if results else ''}")
+    table.add_column("world")
+    table.add_column("split")
+    for m in methods:
+        table.add_column(m, justify="right")
+    worlds = list(dict.fromkeys(r["world"] for r in results))
+    for w in worlds:
+        rows = {r["method"]: r for r in results if r["world"] == w}
+        split = next(iter(rows.values()))["split"]
+        cells = [f"{rows[m]['value']:.3f}" if m in rows else "—" for m in methods]
+        table.add_row(w, split, *cells, style="bold" if split == "holdout" else None)
+    console = Console()
+    console.print(table)
+    wall = rep.get("wall_time_s", {})
+    assert isinstance(wall, dict)
+    console.print("wall time: " + ", ".join(f"{k} {v:.1f}s" for k, v in wall.items()))
+    console.print(f"report: {out / 'report.md'}")
 
 
 def run() -> None:

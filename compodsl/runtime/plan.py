@@ -1,0 +1,185 @@
+"""The run plan: a spec's `train` and `evaluate` blocks at one budget, typed.
+
+Takes a compiled `Program` and a budget name and returns a `RunPlan`: the
+train settings with the budget's overrides applied, the validated
+parameters of the expert(s), method, optimiser, metric and baselines.
+Everything later stages need from the spec is read here, once, so that a
+mistake (a missing budget, an expert for no task, a baseline of an unknown
+DoV) is a diagnostic at the spec line before any simulation starts.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from compodsl import ir, registry
+from compodsl.errors import CompoError, Diagnostic, did_you_mean
+from compodsl.evaluate import call_data, py_value, settings_model
+from compodsl.program import Program
+from compodsl.vocabulary.blocks import EvaluateSettings, TrainSettings
+from compodsl.vocabulary.types import CallValue, DeclRef
+from compodsl.worlds import World
+
+#: Used when the spec gives no `validation` fraction / `patience`: a run
+#: always holds out episodes to stop on, so a `full` budget cannot overfit
+#: silently.
+DEFAULT_VALIDATION = 0.1
+
+
+@dataclass(frozen=True)
+class ExpertChoice:
+    kind: str
+    params: Any  # the validated expert schema
+    handles: tuple[str, ...]
+
+    def as_job(self) -> tuple[str, dict[str, Any]]:
+        """Plain data for a worker process: kind and parameters."""
+        return self.kind, self.params.model_dump()
+
+
+@dataclass(frozen=True)
+class Baseline:
+    """A comparison method: `random` (untrained weights) or `wrong:<dov>=<value>`."""
+
+    label: str
+    kind: str
+    dov: str | None = None
+    value: str | None = None
+
+
+@dataclass(frozen=True)
+class RunPlan:
+    budget: str
+    train: TrainSettings
+    experts: tuple[ExpertChoice, ...]
+    dagger: int
+    noise: float
+    lr: float
+    weight_decay: float
+    betas: tuple[float, float]
+    validation: float
+    patience: int
+    evaluate: EvaluateSettings
+    metric: str
+    metric_last: int
+    baselines: tuple[Baseline, ...]
+
+    @property
+    def rounds(self) -> int:
+        """Collection/training rounds: the expert's, then one per DAgger relabelling."""
+        return self.dagger + 1
+
+    @property
+    def epochs_per_round(self) -> int:
+        """The budget's `epochs` split over the rounds (each warm-starts from the last)."""
+        return max(1, -(-self.train.epochs // self.rounds))
+
+    def expert_for(self, program: Program, world: World) -> ExpertChoice:
+        from compodsl.scene import lower
+
+        task = lower(program.spec, world, program.universe.name).task
+        kind = task.kind if task is not None else None
+        for e in self.experts:
+            if not e.handles or kind in e.handles:
+                return e
+        raise CompoError(Diagnostic("E612", f"no expert of the train block demonstrates `{kind}` (world "
+                                    f"`{world.name}`)", None, "add an expert that handles it, e.g. one of: " +
+                                    ", ".join(k.name for k in registry.kinds("expert")
+                                              if kind in getattr(k.schema, "handles", ()))))
+
+
+def _one(spec: ir.Spec, cls: type[Any], what: str) -> Any:
+    blocks = spec.of_kind(cls)
+    if not blocks:
+        raise CompoError(Diagnostic("E610", f"`{spec.file}` has no `{what}` block; `compodsl run` needs one", None,
+                                    f"add a `{what} {{ ... }}` block (see specs/modular/reach_positions.compo)"))
+    return blocks[0]
+
+
+def _with_budget(block: ir.Train | ir.Evaluate, budget: str, required: bool) -> tuple[ir.Setting, ...]:
+    settings = {s.name: s for s in block.settings}
+    names = [b.name for b in block.budgets]
+    chosen = next((b for b in block.budgets if b.name == budget), None)
+    if chosen is None:
+        if required and block.budgets:
+            raise CompoError(Diagnostic("E611", f"the `{block.kind}` block has no budget `{budget}`", block.span,
+                                        did_you_mean(budget, names) or "its budgets: " + ", ".join(names)))
+        return tuple(settings.values())
+    settings.update({s.name: s for s in chosen.settings})
+    return tuple(settings.values())
+
+
+def _call(value: Any, role: str) -> tuple[str, Any]:
+    if not isinstance(value, CallValue):
+        raise CompoError(Diagnostic("E613", f"expected a {role} call, found `{value}`", getattr(value, "span", None)))
+    kind = registry.get(value.fn)
+    assert kind is not None
+    return value.fn, kind.schema.model_validate(call_data(value, kind))
+
+
+def make_plan(program: Program, budget: str) -> RunPlan:
+    spec = program.spec
+    train_block = _one(spec, ir.Train, "train")
+    eval_block = _one(spec, ir.Evaluate, "evaluate")
+    t_settings = _with_budget(train_block, budget, required=True)
+    train = settings_model("train", t_settings, spec)
+    evaluate = settings_model("evaluate", _with_budget(eval_block, budget, required=False), spec)
+    assert isinstance(train, TrainSettings) and isinstance(evaluate, EvaluateSettings)
+    raw = {s.name: py_value(s.value, spec) for s in t_settings}
+
+    expert_values = raw.get("expert")
+    if expert_values is None:
+        raise CompoError(Diagnostic("E614", "the train block names no `expert`", train_block.span,
+                                    "add e.g. `expert = reach_osc(gain = 8.0)`"))
+    experts = []
+    for v in expert_values if isinstance(expert_values, list) else [expert_values]:
+        kind, p = _call(v, "expert")
+        experts.append(ExpertChoice(kind, p, tuple(getattr(type(p), "handles", ()))))
+
+    dagger, noise = 0, 0.0
+    if "method" in raw:
+        kind, m = _call(raw["method"], "method")
+        if kind != "supervised":
+            raise CompoError(Diagnostic("E615", f"method `{kind}` is not run by `compodsl run` yet", raw["method"].span,
+                                        "use `method = supervised(dagger = 2, noise = 0.1)`"))
+        dagger, noise = int(m.dagger), float(m.noise)
+    lr, wd, betas = 1e-3, 0.0, (0.9, 0.999)
+    if "optimizer" in raw:
+        kind, o = _call(raw["optimizer"], "optimizer")
+        if kind != "adam":
+            raise CompoError(Diagnostic("E616", f"optimizer `{kind}` is not supported by `compodsl run` yet",
+                                        raw["optimizer"].span, "use `optimizer = adam(lr = 0.001)`"))
+        lr, wd, betas = float(o.lr), float(o.weight_decay), tuple(o.betas)
+
+    e_raw = {s.name: py_value(s.value, spec) for s in eval_block.settings}
+    metric_value = e_raw.get("metric")
+    metric, last = "final_distance", 5
+    if metric_value is not None:
+        first = metric_value[0] if isinstance(metric_value, list) else metric_value
+        metric, mp = _call(first, "metric")
+        if metric != "final_distance":
+            raise CompoError(Diagnostic("E617", f"metric `{metric}` is not measured by `compodsl run` yet",
+                                        first.span, "use `metric = final_distance(last = 5)`"))
+        last = int(mp.last)
+    baselines = tuple(_baseline(v, program) for v in e_raw.get("baselines", []))
+    validation = float(train.validation) or DEFAULT_VALIDATION
+    per_round = max(1, -(-train.epochs // (dagger + 1)))
+    patience = int(train.patience) if train.patience else max(3, per_round // 5)
+    return RunPlan(budget, train, tuple(experts), dagger, noise, lr, wd, betas, validation, patience,
+                   evaluate, metric, last, baselines)
+
+
+def _baseline(v: Any, program: Program) -> Baseline:
+    name = v.fn if isinstance(v, CallValue) else str(v)
+    if name == "random":
+        return Baseline("random", "random")
+    if name == "wrong" and isinstance(v, CallValue) and v.args and isinstance(v.args[0], DeclRef):
+        dov, _, value = v.args[0].target.rpartition(".")
+        space = program.compilation.need_worlds().space
+        if dov not in space.dovs:
+            raise CompoError(Diagnostic("E618", f"`wrong({v.args[0].target})`: `{dov}` is not a DoV of the universe",
+                                        v.span, did_you_mean(dov, space.dovs)))
+        return Baseline(f"wrong:{dov}={value}", "wrong", dov, value)
+    raise CompoError(Diagnostic("E619", f"baseline `{name}` is not run by `compodsl run` yet",
+                                getattr(v, "span", None), "supported: random, wrong(<dov>.<value>)"))

@@ -1,0 +1,200 @@
+"""Training (runtime stage 3): supervised regression of all training worlds jointly.
+
+Takes the program's `ModuleBank`, the collected data of every training
+world (observations and expert action labels) and the plan's optimiser and
+budget; trains the bank in place through grouped execution
+(`Program.grouped`: each module runs once per step on the samples of every
+world that uses it, so shared modules get the gradient of all their
+worlds), and returns the loss history.
+
+Each step draws `batch` samples from every world (the thesis' batch of 25
+per world); the loss is the mean over worlds of each world's mean squared
+action error. Adam with the spec's learning rate and weight decay; the
+modules' own dropout and bottlenecks are the spec's regularisers. Whole
+episodes are held out for validation; the epoch with the lowest validation
+loss is kept, and a round stops after `patience` epochs without
+improvement.
+
+Resumable to the epoch: every epoch's shuffling and dropout are seeded from
+(seed, round, epoch), and the weights, Adam's moments and the
+early-stopping state are checkpointed after each epoch, so a run resumed
+from the checkpoint computes exactly what the uninterrupted run would have.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from torch import Tensor
+
+from compodsl import checkpoint as ckpt
+from compodsl.runtime import files
+from compodsl.runtime.collect import episode_seed
+
+
+@dataclass
+class WorldData:
+    """One world's samples as tensors, split by episode into train / validation rows."""
+
+    obs: dict[str, Tensor]
+    action: Tensor
+    train_rows: Tensor
+    val_rows: Tensor
+
+
+def split_episodes(episodes: np.ndarray, fraction: float, seed: int, world: str) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of whole episodes: a seeded `fraction` of the episodes (at least one when
+    there are two or more) for validation, the rest for training."""
+    ids = np.unique(episodes)
+    rng = np.random.default_rng(episode_seed(seed, "validation", world))
+    n_val = min(len(ids) - 1, max(1, round(fraction * len(ids)))) if len(ids) > 1 and fraction > 0 else 0
+    val_ids = set(rng.permutation(ids)[:n_val].tolist())
+    is_val = np.array([e in val_ids for e in episodes])
+    return np.flatnonzero(~is_val), np.flatnonzero(is_val)
+
+
+def world_data(arrays: dict[str, np.ndarray], fraction: float, seed: int, world: str) -> WorldData:
+    from compodsl.runtime.collect import obs_tensors
+
+    obs = obs_tensors({k.removeprefix("obs."): v for k, v in arrays.items() if k.startswith("obs.")}, batch=False)
+    tr, va = split_episodes(arrays["episode"], fraction, seed, world)
+    return WorldData(obs, torch.from_numpy(arrays["action"].astype(np.float32)), torch.from_numpy(tr),
+                     torch.from_numpy(va))
+
+
+@dataclass
+class History:
+    """Per epoch: round, epoch, train loss, validation loss, seconds."""
+
+    rows: list[dict[str, float]] = field(default_factory=list)
+    best: float = math.inf
+    best_epoch: int = -1
+    bad: int = 0
+    done: bool = False
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    seed: int
+    round: int
+    epochs: int
+    batch: int
+    lr: float
+    weight_decay: float
+    betas: tuple[float, float]
+    patience: int
+
+
+def _loss(policy: Any, data: dict[str, WorldData], rows: dict[str, Tensor]) -> Tensor:
+    batch = {w: {k: v[rows[w]] for k, v in d.obs.items()} for w, d in data.items()}
+    pred = policy(batch)
+    losses = [((pred[w] - data[w].action[rows[w]]) ** 2).mean() for w in data]
+    return torch.stack(losses).mean()
+
+
+def train_round(program: Any, bank: Any, data: dict[str, WorldData], cfg: TrainConfig, state_dir: Path,
+                on_epoch: Callable[[dict[str, float]], None] | None = None,
+                stop_after_epoch: int | None = None) -> History:
+    """Train one round (resuming from `state_dir` when it holds this round's
+    last epoch); leaves the best epoch's weights in `bank`."""
+    worlds = list(data)
+    policy = program.grouped(worlds, bank)
+    params = [p for p in bank.parameters() if p.requires_grad]
+    opt = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay, betas=cfg.betas)
+    history = History()
+    start = 0
+    if (state_dir / "last" / "state.json").exists():
+        start, history = _restore(bank, opt, params, state_dir)
+    steps = max(1, math.ceil(max(len(d.train_rows) for d in data.values()) / cfg.batch))
+    has_val = all(len(d.val_rows) > 0 for d in data.values())
+    for epoch in range(start, cfg.epochs):
+        if history.done:
+            break
+        t0 = time.perf_counter()
+        gen = torch.Generator().manual_seed(episode_seed(cfg.seed, "epoch", cfg.round, epoch))
+        torch.manual_seed(episode_seed(cfg.seed, "dropout", cfg.round, epoch))
+        orders = {w: d.train_rows[torch.randperm(len(d.train_rows), generator=gen)] for w, d in data.items()}
+        policy.train()
+        total = 0.0
+        for s in range(steps):
+            rows = {w: _cycle(orders[w], s * cfg.batch, cfg.batch) for w in worlds}
+            loss = _loss(policy, data, rows)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            total += float(loss.detach())
+        policy.eval()
+        with torch.no_grad():
+            val = float(_loss(policy, data, {w: d.val_rows for w, d in data.items()})) if has_val else total / steps
+        row = {"round": cfg.round, "epoch": epoch, "train_loss": total / steps, "val_loss": val,
+               "seconds": time.perf_counter() - t0}
+        history.rows.append(row)
+        if val < history.best - 1e-12:
+            history.best, history.best_epoch, history.bad = val, epoch, 0
+            _save_bank(bank, program, state_dir / "best")
+        else:
+            history.bad += 1
+            history.done = history.bad >= cfg.patience
+        _checkpoint(bank, program, opt, params, history, epoch + 1, state_dir)
+        if on_epoch:
+            on_epoch(row)
+        if stop_after_epoch is not None and epoch + 1 >= stop_after_epoch:
+            raise Interrupted(f"stopped after epoch {epoch + 1} of round {cfg.round}")
+    if (state_dir / "best").exists():
+        ckpt.load(bank, state_dir / "best")
+    return history
+
+
+class Interrupted(Exception):
+    """Raised where a test asks the run to stop, as a crash would."""
+
+
+def _cycle(order: Tensor, start: int, n: int) -> Tensor:
+    idx = torch.arange(start, start + n) % len(order)
+    return order[idx]
+
+
+def _save_bank(bank: Any, program: Any, path: Path) -> None:
+    files.write_folder(path, lambda tmp: ckpt.save(bank, program, tmp))
+
+
+def _checkpoint(bank: Any, program: Any, opt: torch.optim.Optimizer, params: list[Tensor], history: History,
+                next_epoch: int, state_dir: Path) -> None:
+    def fill(tmp: Path) -> None:
+        ckpt.save(bank, program, tmp)
+        state = opt.state_dict()
+        tensors: dict[str, Tensor] = {}
+        for i, s in state["state"].items():
+            for k, v in s.items():
+                tensors[f"{i}.{k}"] = torch.as_tensor(v).detach().clone().contiguous()
+        save_file(tensors, str(tmp / "optimizer.safetensors"))
+        meta = {"next_epoch": next_epoch, "param_groups": state["param_groups"], "history": history.rows,
+                "best": history.best if math.isfinite(history.best) else None, "best_epoch": history.best_epoch,
+                "bad": history.bad, "done": history.done}
+        (tmp / "state.json").write_text(json.dumps(meta))
+
+    files.write_folder(state_dir / "last", fill)
+
+
+def _restore(bank: Any, opt: torch.optim.Optimizer, params: list[Tensor], state_dir: Path) -> tuple[int, History]:
+    last = state_dir / "last"
+    ckpt.load(bank, last)
+    meta = json.loads((last / "state.json").read_text())
+    tensors = load_file(str(last / "optimizer.safetensors"))
+    state: dict[int, dict[str, Tensor]] = {}
+    for key, v in tensors.items():
+        i, _, name = key.partition(".")
+        state.setdefault(int(i), {})[name] = v
+    opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+    h = History(meta["history"], meta["best"] if meta["best"] is not None else math.inf, meta["best_epoch"],
+                meta["bad"], meta["done"])
+    return int(meta["next_epoch"]), h

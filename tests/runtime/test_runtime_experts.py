@@ -1,0 +1,71 @@
+"""The reach expert reaches every target of reach_positions on both backends.
+
+A target outside an arm's reach (blocks are placed in [-1, 1]^2, arm3s
+reaches 1.2 m) cannot be touched; there the expert must stop at the
+workspace edge, so the bound is the gap plus the same tolerance.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import compodsl
+from compodsl import registry
+from compodsl.errors import CompoError
+from compodsl.runtime.experts import EXPERTS, _scale_into, build_expert
+
+SPEC = "specs/modular/reach_positions.compo"
+TOLERANCE = 0.03
+
+
+@pytest.fixture(scope="module")
+def program() -> compodsl.program.Program:
+    return compodsl.compile(SPEC)
+
+
+@pytest.mark.parametrize("backend", ["mujoco", "pybullet"])
+def test_reach_expert_reaches_every_target(program: compodsl.program.Program, backend: str) -> None:
+    schema = registry.get("reach_osc")
+    assert schema is not None
+    params = schema.schema.model_validate({"gain": 8.0})
+    worst = []
+    for world in program.worlds:
+        env = program.make_env(world, backend)
+        expert = build_expert("reach_osc", params, env.scene, env.sim)
+        reach = sum(env.scene.robot.params.links)
+        for seed in range(2):
+            env.reset(seed=100 + seed)
+            expert.reset()
+            dists = []
+            for _ in range(env.scene.settings.horizon):
+                env.step(expert.act().astype(np.float32))
+                dists.append(np.linalg.norm(env.sim.site_position(env.scene.robot.fingertip)
+                                            - env.sim.element_position(env.scene.task.target)))
+            target = env.sim.element_position(env.scene.task.target)
+            gap = max(0.0, float(np.linalg.norm(target[:2])) - reach)
+            final = float(np.mean(dists[-5:]))
+            worst.append(final - gap)
+            assert final <= gap + TOLERANCE, (world.name, seed, final, gap)
+        env.close()
+    assert len(worst) == 2 * len(program.worlds)
+
+
+def test_torques_are_scaled_not_clipped() -> None:
+    low, high = np.array([-2.0, -2.0]), np.array([2.0, 2.0])
+    tau = _scale_into(np.array([4.0, -1.0]), low, high)
+    assert np.allclose(tau, [2.0, -0.5])  # direction kept
+    assert np.allclose(_scale_into(np.array([1.0, -1.0]), low, high), [1.0, -1.0])
+
+
+def test_experts_attach_to_vocabulary_kinds() -> None:
+    for name in ("reach_osc", "push_waypoints", "drawer_waypoints"):
+        kind = registry.get(name)
+        assert kind is not None and kind.impls["runtime"] is EXPERTS[name]
+
+
+def test_unimplemented_expert_is_a_diagnostic(program: compodsl.program.Program) -> None:
+    env = program.make_env("arm3/red", "mujoco")
+    with pytest.raises(CompoError, match="no runtime implementation"):
+        build_expert("pour_demo", None, env.scene, env.sim)
+    env.close()

@@ -1,0 +1,92 @@
+"""`compodsl run` end to end: reach_positions at the quick budget on both
+backends (report schema, every world x method, artefacts, checkpoints that
+load), and on a small spec: determinism, interrupt-then-resume equality."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+
+import compodsl
+from compodsl import checkpoint
+from compodsl.runtime.run import RunOptions, run
+from compodsl.runtime.train import Interrupted
+
+REACH = Path("specs/modular/reach_positions.compo")
+TINY = Path(__file__).parent / "tiny_reach.compo"
+REPORT_KEYS = {"spec", "spec_sha256", "backend", "seed", "budget", "versions", "results"}
+RESULT_KEYS = {"world", "split", "method", "metric", "value", "episodes"}
+
+
+@pytest.mark.parametrize("backend", ["mujoco", "pybullet"])
+def test_quick_run_of_reach_positions(tmp_path: Path, backend: str) -> None:
+    out = tmp_path / "run"
+    rep = run(RunOptions(REACH, backend=backend, budget="quick", out=out, progress=False))
+    on_disk = json.loads((out / "report.json").read_text())
+    assert on_disk == rep
+    assert REPORT_KEYS <= set(rep) and rep["backend"] == backend and rep["budget"] == "quick"
+    assert {"collection", "training", "evaluation", "total"} <= set(rep["wall_time_s"])
+    program = compodsl.compile(REACH)
+    assert rep["spec_sha256"] == program.spec_sha256
+    for r in rep["results"]:
+        assert set(r) == RESULT_KEYS and r["episodes"] == 4 and r["value"] >= 0
+    got = {(r["world"], r["method"]) for r in rep["results"]}
+    for w in program.worlds:
+        assert (w.name, "composed") in got and (w.name, "random") in got
+        assert ((w.name, "wrong:task=red") in got) == (w.value("task") != "red")
+    assert {r["split"] for r in rep["results"] if r["world"] == "arm4/black"} == {"holdout"}
+    # the expert reference reaches what the policies are measured against
+    assert max(r["value"] for r in rep["reference"]) < 0.1
+    for name in ("report.md", "metrics.csv", "manifest.json", "plots/training_loss.png", "plots/evaluation.png"):
+        assert (out / name).stat().st_size > 0, name
+    assert "Held-out world `arm4/black`" in (out / "report.md").read_text()
+    rows = list(csv.DictReader((out / "metrics.csv").open()))
+    assert len(rows) == sum(r["episodes"] for r in rep["results"] + rep["reference"])
+    bank = program.new_bank(5)
+    assert set(checkpoint.load(bank, out / "checkpoints")) == set(checkpoint._members(bank))
+
+
+def _tiny(out: Path, **kw: object) -> dict:
+    return run(RunOptions(TINY, out=out, progress=False, **kw))  # type: ignore[arg-type]
+
+
+def test_seeded_runs_are_deterministic_and_resume_equals_uninterrupted(tmp_path: Path) -> None:
+    a = _tiny(tmp_path / "a")
+    b = _tiny(tmp_path / "b")
+    assert a["results"] == b["results"] and a["reference"] == b["reference"]
+    other = _tiny(tmp_path / "c", seed=1)
+    assert other["results"] != a["results"]
+
+    # interrupted in the middle of the DAgger round's training, then resumed
+    with pytest.raises(Interrupted):
+        _tiny(tmp_path / "r", stop_after="train:1@2")
+    state = json.loads((tmp_path / "r" / "state.json").read_text())
+    assert state["done"] == ["collect:0", "train:0", "collect:1"]
+    resumed = _tiny(tmp_path / "r", resume=True)
+    assert resumed["results"] == a["results"]
+    assert (tmp_path / "r" / "metrics.csv").read_text() == (tmp_path / "a" / "metrics.csv").read_text()
+
+    # interrupted between stages (after a collection), then resumed
+    with pytest.raises(Interrupted):
+        _tiny(tmp_path / "s", stop_after="collect:1")
+    assert _tiny(tmp_path / "s", resume=True)["results"] == a["results"]
+
+
+def test_resume_refuses_another_configuration(tmp_path: Path) -> None:
+    from compodsl.errors import CompoError
+
+    with pytest.raises(Interrupted):
+        _tiny(tmp_path / "r", stop_after="collect:0")
+    with pytest.raises(CompoError, match="another seed"):
+        _tiny(tmp_path / "r", seed=3, resume=True)
+
+
+def test_missing_budget_is_a_diagnostic(tmp_path: Path) -> None:
+    from compodsl.errors import CompoError
+
+    with pytest.raises(CompoError, match="no budget `full`") as e:
+        _tiny(tmp_path / "x", budget="full")
+    assert e.value.diagnostics[0].span is not None
