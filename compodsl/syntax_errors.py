@@ -5,10 +5,14 @@ token by token. On an unexpected token it records a diagnostic, drops the
 broken statement from the parser stack back to a synchronising frame (the
 innermost open `{`, else the top level), skips input to a token that frame
 can take (a `}`, a statement at the start of a line, `name =`, a top-level
-keyword) and resumes. Unexpected characters are reported and skipped. We
-drive the loop ourselves rather than through `Lark.parse(on_error=...)`
-because resuming there restarts the lexer, and recovery needs to push the
-synchronising token back.
+keyword) and resumes. Unexpected characters are reported and skipped (an
+unclosed string is read as the string it was meant to be). It starts where a
+plain parse of the file failed, so a good file costs nothing extra; we drive
+lark's interactive parser ourselves rather than through
+`Lark.parse(on_error=...)` because resuming there restarts the lexer, and
+recovery must push the synchronising token back. Skipping reads tokens with
+the lexer of all terminals, and at most `MAX_SYNTAX_ERRORS` are reported, so
+even a file of garbage is handled in linear time.
 
 Messages come in two grades. Common mistakes are recognised from labelled
 bad snippets (`MISTAKES`), the way lark's `match_examples` does it: each
@@ -37,14 +41,6 @@ from compodsl.spans import Span
 
 _OPENERS = {"LPAR": "RPAR", "LSQB": "RSQB", "LBRACE": "RBRACE"}
 _CLOSERS = {v: k for k, v in _OPENERS.items()}
-_PUNCT = {"(": "LPAR", ")": "RPAR", "[": "LSQB", "]": "RSQB", "{": "LBRACE", "}": "RBRACE"}
-
-# Words that start a top-level declaration; seen at the start of a line
-# while recovering, they end the broken statement.
-TOP_LEVEL_WORDS = frozenset({
-    "import", "let", "robot", "element", "camera", "scene", "observation", "cost", "dov", "universe",
-    "arch", "module", "embedding", "attention", "constraint", "skill", "rule", "tasks", "train", "evaluate",
-})
 
 _TOKEN_WORDS = {
     "LBRACE": "`{`", "RBRACE": "`}`", "LPAR": "`(`", "RPAR": "`)`", "LSQB": "`[`", "RSQB": "`]`",
@@ -53,8 +49,6 @@ _TOKEN_WORDS = {
     "NAME": "a name", "NUMBER": "a number", "INT": "an integer", "STRING": "a string",
     "SIZE": "a size like 3x3", "$END": "end of file",
 }
-
-
 MAX_SYNTAX_ERRORS = 100
 
 
@@ -87,6 +81,20 @@ def _terminal_patterns(parser: Lark) -> dict[str, str]:
 def keyword_types(parser: Lark) -> dict[str, str]:
     """Keyword text -> its terminal name (`"train"` -> `"TRAIN"`)."""
     return {v: k for k, v in _terminal_patterns(parser).items() if v.isidentifier()}
+
+
+@lru_cache(maxsize=4)
+def top_level_words(parser: Lark) -> frozenset[str]:
+    """Keywords that start a top-level declaration (read from the parse table,
+    so a declaration added to the grammar is known here too). Seen at the
+    start of a line while recovering, they end the broken statement."""
+    by_type = {v: k for k, v in keyword_types(parser).items()}
+    words: set[str] = set()
+    for actions in parser.parse_interactive("").parser_state.parse_conf.parse_table.states.values():
+        let = actions.get("LET")
+        if let is not None and let[0] is Shift:
+            words.update(by_type[t] for t, (kind, _) in actions.items() if kind is Shift and t in by_type)
+    return frozenset(words)
 
 
 def describe_token(parser: Lark, tok: Token) -> str:
@@ -374,6 +382,7 @@ class Recovery:
         self.lines = _Lines(text)
         self.diagnostics: list[Diagnostic] = []
         self.keywords = keyword_types(parser)
+        self.top_words = top_level_words(parser)
         self._last_error_line = 0
         self._shifted_since_error = 99
         self._last_error_key: tuple[Any, ...] | None = None
@@ -509,7 +518,7 @@ class Recovery:
         opener = values[brace]
         start = self.lines.start(tok.line)
         first = _leading_word(self.text, start)
-        if opener.line >= tok.line or first not in TOP_LEVEL_WORDS:
+        if opener.line >= tok.line or first not in self.top_words:
             return False
         self.report_unclosed(opener, tok.line, first)
         self._shifted_since_error = 99  # that line is read again from its start: its errors are real
@@ -621,7 +630,7 @@ class Recovery:
             del values[:]
             ps.feed_token(Token("COMPODSL", "compodsl", 0, 1, 1, 1, 1, 0))
             ps.feed_token(Token("INT", "1", 0, 1, 1, 1, 1, 0))
-            if reuse and str(tok) in TOP_LEVEL_WORDS:
+            if reuse and str(tok) in self.top_words:
                 tokens.push_back(tok)
                 return True
             return False
@@ -659,7 +668,7 @@ class Recovery:
                         reset_guard(values)
                     return True
             elif braces == 0 and line_start and (
-                    str(t) in TOP_LEVEL_WORDS and (not in_block or t.column == 1)
+                    str(t) in self.top_words and (not in_block or t.column == 1)
                     or not in_block and t.column == 1 and t.type not in _CLOSERS and t is not tok):
                 if in_block:
                     self.report_unclosed(values[keep - 1], t.line or 0, str(t))
