@@ -512,8 +512,9 @@ class Printer:
 
     # -- sequences with comments -------------------------------------------------
     def seq(self, key: Key, items: Sequence[Any], docs: Sequence[Doc], sep: Doc, last_sep: Doc,
-            line: Doc, blank: bool = False) -> tuple[Doc, Doc]:
-        """(comments after the opening bracket, the items with their comments)."""
+            line: Doc, blank: bool = False, prefix: str = "") -> tuple[Doc, Doc]:
+        """(comments after the opening bracket, the items with their comments).
+        `prefix` starts every item but the first, after its leading comments."""
         n = self.notes
         opening: list[Doc] = []
         for i, c in enumerate(n.opening.get(key, ())):
@@ -530,7 +531,7 @@ class Printer:
                 prev_end = c.line
             if blank and prev_end is not None and item.span.line - prev_end >= 2:
                 parts.append(HARD)
-            parts += [doc, sep if i < len(items) - 1 else last_sep]
+            parts += [prefix if i else "", doc, sep if i < len(items) - 1 else last_sep]
             trail = n.trailing.get(id(item), ())
             for j, c in enumerate(trail):
                 parts += [Suffix("  " + c.text) if j == 0 else [HARD, Suffix(c.text)], BREAK]
@@ -656,7 +657,7 @@ class Printer:
             key = (id(s), "preds")
             self.hoist_last_trailing(s, s.predicates)
             docs = [self.predicate(p) for p in s.predicates]
-            opening, body = self.seq(key, s.predicates, docs, "", "", [LINE, "and "])
+            opening, body = self.seq(key, s.predicates, docs, "", "", LINE, prefix="and ")
             return Group(["success ", Nest(INDENT, [opening, HARD if opening else "", body])])
         raise TypeError(f"not a block statement: {type(s).__name__}")
 

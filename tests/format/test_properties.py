@@ -14,10 +14,14 @@ random places, and checked:
 
 from __future__ import annotations
 
+import hashlib
+import json
 import re
+import tempfile
 from collections import Counter
 from collections.abc import Callable
 from functools import lru_cache
+from pathlib import Path
 
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
@@ -54,32 +58,47 @@ def reserved() -> frozenset[str]:
     return frozenset(_keywords() | set(registry.names()) | {"obs", "ref", "demo", "episode", "true", "false"})
 
 
-def _parses(text: str) -> list[str] | None:
-    """None if the text checks clean, else the names the diagnostics blame."""
+def _parses(text: str) -> list[tuple[str, str]] | None:
+    """None if the text checks clean, else (parameter, message) for each blamed parameter."""
     try:
         compodsl.parse(text, "probe.compo")
         return None
     except CompoError as e:
-        return [m for d in e.diagnostics for m in re.findall(r"(?:parameter|setting) `(\w+)`", d.message)] or ["?"]
+        out = [(m, d.message) for d in e.diagnostics for m in re.findall(r"(?:parameter|setting) `(\w+)`", d.message)]
+        return out or [("?", "")]
+
+
+# What a diagnostic says it expected -> the candidates worth trying first.
+_TAGS = {"sc_el": "element", "[sc_el]": "element", "sc_cam": "camera", "sc_robot": "robot", "sc_scene": "scene",
+         "sc_obs": "observation", "[sc_obs]": "observation", "sc_cost": "cost", "sc_dov": "dov", "sc_dov.v1": "dov",
+         "sc_skill": "skill", "[sc_skill]": "skill", "sc_tasks": "tasks", "sc_univ": "universe", "sc_emb": "embedding",
+         "sc_att": "attention", "sc_rule": "rule", "[sc_rule]": "rule", "sc_let": "let", '"x"': "string",
+         "1..3": "range", "3x3": "size", "rgba(1, 0, 0, 1)": "colour", "obs.ee": "obs.", "[1, 1, 1]": "3 numbers",
+         "[0, 0]": "2 numbers", "true": "true"}
 
 
 def solve(fields: list[str], make: Callable[[dict[str, str]], str], scaffold: str,
-          extra: list[str] | None = None) -> dict[str, str] | None:
-    """Candidate values for `fields` that make `scaffold + make(values)` check clean."""
-    cands = CANDIDATES + (extra or [])
+          extra: list[tuple[str, str]] | None = None) -> dict[str, str] | None:
+    """Candidate values for `fields` that make `scaffold + make(values)` check
+    clean; after a failure, candidates matching what the message expected go first."""
+    cands = [(c, _TAGS.get(c, "")) for c in CANDIDATES] + (extra or [])
+    tried: dict[str, set[int]] = {f: {0} for f in fields}
     choice = dict.fromkeys(fields, 0)
-    for _ in range(4 * len(cands)):
-        values = {f: cands[i] for f, i in choice.items()}
+    for _ in range(3 * len(cands)):
+        values = {f: cands[i][0] for f, i in choice.items()}
         blamed = _parses(scaffold + make(values))
         if blamed is None:
             return values
-        bad = [f for f in blamed if f in choice]
+        bad = {f: m for f, m in blamed if f in choice}
         if not bad:
             return None
-        for f in set(bad):
-            choice[f] += 1
-            if choice[f] >= len(cands):
+        for f, message in bad.items():
+            left = [i for i in range(len(cands)) if i not in tried[f]]
+            if not left:
                 return None
+            hinted = [i for i in left if cands[i][1] and cands[i][1] in message.split("found")[0]]
+            choice[f] = (hinted or left)[0]
+            tried[f].add(choice[f])
     return None
 
 
@@ -95,15 +114,37 @@ def _optional(kind: registry.Kind) -> list[str]:
     return [n for n, f in kind.schema.model_fields.items() if not f.is_required() and not n.startswith("_")]
 
 
-def _role_calls() -> list[str]:
-    """A no-argument call of one kind per role, for parameters that take a role."""
+_GUESS = {"camera": "sc_cam", "embedding": "sc_emb", "object": "sc_el", "objects": "[sc_el]", "world": "sc_el",
+          "tasks": "sc_tasks", "dov": "sc_dov", "value": "sc_dov.v1", "init": "scratch()"}
+
+
+def _role_calls() -> list[tuple[str, str]]:
+    """A call of one kind per role, for parameters that take a role: one with
+    no required parameters if there is one, else required ones guessed from
+    their names (the probes that use them check them)."""
     out = []
     for role in registry.ROLES:
-        for k in registry.kinds(role):
-            if role not in ("settings", "layer") and not _required(k):
-                out += [f"{k.name}()", f"[{k.name}()]"]
-                break
+        if role in ("settings", "layer"):
+            continue
+        ks = sorted(registry.kinds(role), key=lambda k: len(_required(k)))
+        for k in ks[:2]:
+            call = _call(k.name, {p: _GUESS.get(p, "1") for p in _required(k)})
+            out += [(call, role), (f"[{call}]", role)]
     return out
+
+
+def _default_text(value: object) -> str | None:
+    """A parameter's default written as DSL text, when it is plain data."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value) if value >= 0 else None
+    if isinstance(value, str) and value.isprintable() and '"' not in value and "\\" not in value:
+        return f'"{value}"'
+    if isinstance(value, (list, tuple)) and value and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                           and x >= 0 for x in value):
+        return "[" + ", ".join(repr(x) for x in value) + "]"
+    return None
 
 
 class Vocabulary:
@@ -122,11 +163,14 @@ class Vocabulary:
         required = solve(_required(kind), make, self.scaffold, self.extra)
         if required is None:
             return None
+        # Optional parameters from their defaults (valid by construction), kept if they check.
         optional: dict[str, str] = {}
-        for f in _optional(kind)[:4]:
-            got = solve([f], lambda v, f=f: make({**required, **v}), self.scaffold, self.extra)
-            if got is not None:
-                optional.update(got)
+        for f in _optional(kind):
+            text = _default_text(kind.schema.model_fields[f].default)
+            if text is not None:
+                optional[f] = text
+        if optional and _parses(self.scaffold + make({**required, **optional})) is not None:
+            optional = {f: t for f, t in optional.items() if _parses(self.scaffold + make({**required, f: t})) is None}
         return required, optional
 
     def _declare(self, line: str) -> bool:
@@ -152,10 +196,10 @@ class Vocabulary:
         self._first("predicate", lambda c: f"skill sc_skill {{ success {c} }}")
         self._declare("tasks sc_tasks = [sc_skill]")
         self._first("task", lambda c: f"dov sc_dov {{ v1 = {c} }}")
-        self._declare("rule sc_rule { }") or self._block_decl("rule", "rule sc_rule")
         self._block_decl("universe", "universe sc_univ = sc_dov")
         self._declare("embedding sc_emb(x) { dense 4 }")
         self._block_decl("attention", "attention sc_att[sc_dov]")
+        self._block_decl("rule", "rule sc_rule")
         for k in registry.kinds():
             if k.role in ("settings",):
                 block = k.name.split(":")[0]
@@ -214,12 +258,38 @@ class Vocabulary:
             "loss": lambda c: f"constraint probe_k: sc_emb(obs.a) ~ sc_emb(obs.b) loss {c}",
             "case": lambda c: f"evaluate {{ case probe = {c} }}",
             "value": lambda c: f"let probe = {c}",
+            "expert": lambda c: f"train {{ expert = {c} }}",
+            "method": lambda c: f"train {{ method = {c} }}",
+            "optimizer": lambda c: f"train {{ optimizer = {c} }}",
+            "metric": lambda c: f"evaluate {{ metric = {c} }}",
+            "baseline": lambda c: f"evaluate {{ baselines = [{c}] }}",
         }.get(role)
 
 
 @lru_cache(maxsize=1)
 def vocabulary() -> Vocabulary:
-    return Vocabulary()
+    """Built once per registry and test version (the search takes seconds), then
+    reused from the temp folder; any change to a kind's schema rebuilds it."""
+    fingerprint = hashlib.sha256(Path(__file__).read_bytes())
+    for k in sorted(registry.kinds(), key=lambda k: k.name):
+        fingerprint.update(repr((k.name, k.role, k.positional, k.schema.model_fields)).encode())
+    cache = Path(tempfile.gettempdir()) / f"compodsl-vocabulary-{fingerprint.hexdigest()[:16]}.json"
+    v = Vocabulary.__new__(Vocabulary)
+    try:
+        v.__dict__.update(json.loads(cache.read_text()))
+        v.layers = [(n, tuple(p), r, o) for n, p, r, o in v.layers]
+        v.calls = {role: [tuple(x) for x in xs] for role, xs in v.calls.items()}  # type: ignore[misc]
+        v.blocks = {b: (r, o) for b, (r, o) in v.blocks.items()}
+        v.extra = [(c, t) for c, t in v.extra]
+        return v
+    except (OSError, ValueError, TypeError, KeyError):
+        pass
+    v = Vocabulary()
+    try:
+        cache.write_text(json.dumps(v.__dict__))
+    except OSError:
+        pass
+    return v
 
 
 # ---- strategies ------------------------------------------------------------------
