@@ -36,7 +36,7 @@ from lark.exceptions import UnexpectedCharacters, UnexpectedInput, UnexpectedTok
 from lark.lexer import PatternStr
 from lark.parsers.lalr_analysis import Shift
 
-from compodsl.errors import Diagnostic
+from compodsl.errors import Diagnostic, did_you_mean
 from compodsl.spans import Span
 
 _OPENERS = {"LPAR": "RPAR", "LSQB": "RSQB", "LBRACE": "RBRACE"}
@@ -169,8 +169,8 @@ MISTAKES: tuple[Mistake, ...] = (
             ()),  # recognised by its words (`_PYTHON_WORDS`) at the start of a line, in any state
     Mistake("E014", "module `{name}` has no input list after its name, found {found}",
             "list its inputs in parentheses: `module name[dov](z, obs.intrinsic) -> output { ... }`",
-            ("module x[robot] -> z { dense 8 }", "module x -> z { dense 8 }", "module x[a.b] -> z = n",
-             "module x[robot] { dense 8 }", "module x { dense 8 }", "module x[robot] = n")),
+            tuple(f"module x{index} {rest}" for index in ("", "[robot]", "[a.b]")
+                  for rest in ("-> z { dense 8 }", "-> z = n", "{ dense 8 }", "= n", "z -> y { dense 8 }"))),
     Mistake("E016", "world names separate the values of their dovs with `/`, found {found}",
             "write one value per dov joined by `/`, e.g. `holdout arm4/black`",
             ("universe u = a * b { holdout arm4-black }", "universe u = a * b { holdout arm4/x-black }",
@@ -185,8 +185,9 @@ MISTAKES: tuple[Mistake, ...] = (
              "observation o { intrinsic q == 1 }")),
     Mistake("E024", "module `{name}` does not name its output: expected `->` after its inputs, found {found}",
             "write `-> output` after the inputs: `module name[dov](inputs) -> output { ... }`",
-            ("module m(x) { dense 8 }", "module m[d](x) { dense 8 }", "module m(x) = a",
-             "module m[d](x, y) = a.b", "module m[d](x) z { dense 8 }")),
+            tuple(f"module m{index}{inputs} {rest}" for index in ("", "[d]", "[a.b]")
+                  for inputs in ("()", "(x)", "(x, y)", "(x.a, f(y), z)")
+                  for rest in ("{ dense 8 }", "= a", "z { dense 8 }", "z = a"))),
     Mistake("E027", "missing `=` after `{prev}`, found {found}",
             "a declaration is written `let name = value` or `element name = kind(...)`",
             ("let x 1", "element e block()", "robot r planar_arm()", "camera c camera()", "let x [1]",
@@ -576,6 +577,9 @@ class Recovery:
         if opener is not None and opener.line != tok.line and _OPENERS[opener.type] in e.expected:
             hint = (f"is the `{opener}` at line {opener.line}, column {opener.column} "
                     f"missing its `{_closer_text(opener.type)}`?")
+        if hint is None and tok.type == "NAME":
+            words = [w for w, t in self.keywords.items() if t in e.expected]
+            hint = did_you_mean(str(tok), words)
         return Diagnostic("E001", f"unexpected {found}" + expected_text(expected), span, hint)
 
     def at_end(self, e: UnexpectedToken, ps: Any) -> Diagnostic:
