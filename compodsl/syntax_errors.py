@@ -129,13 +129,20 @@ class Mistake:
     """A common mistake: its code, words, and bad snippets that exhibit it.
 
     `message` and `hint` may use {found} (the offending token), {prev} (the
-    token before it) and {expected}.
+    token before it), {name} (the declaration's name) and {expected}. `at`
+    lists the tokens (by text, or by terminal name) an example's first error
+    must be at: an example that fails elsewhere would teach a wrong
+    signature, so it is left out (and `tests/diagnostics` flags it).
     """
 
     code: str
     message: str
     hint: str
     examples: tuple[str, ...]
+    at: tuple[str, ...] | None = None  # None: any token
+
+    def fails_at(self, tok: Token) -> bool:
+        return self.at is None or tok.type in self.at or str(tok) in self.at
 
 
 def _blocks(item: str) -> tuple[str, ...]:
@@ -154,15 +161,15 @@ _VALUES = ("1", "1.5", "-1", '"s"', "a", "a.b", "f(1)", "f()", "[1]", "1..2", "3
 MISTAKES: tuple[Mistake, ...] = (
     Mistake("E011", "`:` after `{prev}`: settings and arguments are written `name = value`",
             "write `{prev} = ...`",
-            (*_blocks("horizon: 100"), *_blocks("a = 1 horizon: 100"), *_blocks("a b: 100"),
+            (*_blocks("horizon: 100"), *_blocks("a = 1 horizon: 100"), "scene s { a b: 1 }", "dov d { a b: 1 }",
              "let x: 1", "let x = f(a: 1)", "let x = f(1, a: 1)", "element e = block(size: 1)",
              "module m(x) -> y { dense 8 rate: 1 }", "observation o { intrinsic q: 1 }",
-             "cost c { extrinsic q: 1 }")),
+             "cost c { extrinsic q: 1 }"), at=(":",)),
     Mistake("E012", "`,` between statements: statements in a block are separated by spaces or new lines",
             "remove the `,`",
             tuple(s for v in _VALUES for s in _blocks(f"a = {v}, b = 1"))
             + ("scene s { a, b }", "dov d { a, b }", "observation o { intrinsic q = 1, intrinsic r = 1 }",
-               "cost c { intrinsic q = 1, extrinsic r = 1 }")),
+               "cost c { intrinsic q = 1, extrinsic r = 1 }"), at=(",",)),
     Mistake("E013", "{found} is Python, not compodsl: specs declare things, they define no functions",
             "declare an architecture with `arch name(inputs) { layer -> layer }`, "
             "a value with `let name = ...`, or a skill with `skill name { success ... }`",
@@ -170,40 +177,43 @@ MISTAKES: tuple[Mistake, ...] = (
     Mistake("E014", "module `{name}` has no input list after its name, found {found}",
             "list its inputs in parentheses: `module name[dov](z, obs.intrinsic) -> output { ... }`",
             tuple(f"module x{index} {rest}" for index in ("", "[robot]", "[a.b]")
-                  for rest in ("-> z { dense 8 }", "-> z = n", "{ dense 8 }", "= n", "z -> y { dense 8 }"))),
+                  for rest in ("-> z { dense 8 }", "-> z = n", "{ dense 8 }", "= n", "z -> y { dense 8 }")),
+            at=("->", "{", "=", "NAME")),
     Mistake("E016", "world names separate the values of their dovs with `/`, found {found}",
             "write one value per dov joined by `/`, e.g. `holdout arm4/black`",
             ("universe u = a * b { holdout arm4-black }", "universe u = a * b { holdout arm4/x-black }",
              "universe u = a * b { train arm4-black }", "universe u = a * b { holdout arm4.black }",
-             "universe u = a * b { holdout arm4 black }", "universe u = a * b { holdout arm4/b, a-b }",
+             "universe u = a * b { holdout arm4/b, a-b }",
              "universe u = a * b { train arm4/b, a-b }", "universe u = a * b { holdout arm4_x/a.b }",
-             "universe u = a * b { holdout *-b }")),
+             "universe u = a * b { holdout *-b }"), at=("-", ".")),
     Mistake("E020", "`==` is not an operator: a setting is written `name = value`",
             "write a single `=`",
             (*_blocks("a == 1"), *_blocks("b = 2 a == 1"), "let a == 1", "element e == block()",
              "let a = f(b == 1)", "element e = block(size == 1)",
-             "observation o { intrinsic q == 1 }")),
+             "observation o { intrinsic q == 1 }"), at=("=",)),
     Mistake("E024", "module `{name}` does not name its output: expected `->` after its inputs, found {found}",
             "write `-> output` after the inputs: `module name[dov](inputs) -> output { ... }`",
             tuple(f"module m{index}{inputs} {rest}" for index in ("", "[d]", "[a.b]")
                   for inputs in ("()", "(x)", "(x, y)", "(x.a, f(y), z)")
-                  for rest in ("{ dense 8 }", "= a", "z { dense 8 }", "z = a"))),
+                  for rest in ("{ dense 8 }", "= a", "z { dense 8 }", "z = a")),
+            at=("{", "=", "NAME")),
     Mistake("E027", "missing `=` after `{prev}`, found {found}",
             "a declaration is written `let name = value` or `element name = kind(...)`",
             ("let x 1", "element e block()", "robot r planar_arm()", "camera c camera()", "let x [1]",
              "let x f()", "let x \"s\"")),
     Mistake("E028", "expected a value after `{prev}`, found {found}",
             "write a value after `{prev}`",
-            (*_blocks("a = }"), "let x =", "let x = \nlet y = 1",
+            (*_blocks("a = }"), "let x =",
              "let x = f(a = )", "let x = [1, , 2]", "let x = f(1, , 2)", "let x = 1 +", "let x = 1 + }",
-             "element e =", "let x = (1 + )", "let x = 1 * \nlet y = 1")),
+             "element e =", "let x = (1 + )"), at=("}", ")", "]", ",", "$END")),
 )
 
 
 MISTAKES += (
     Mistake("E029", "unexpected `=` after `{prev}`: the statement before it has no value",
             "give it a value (`name = value`), or remove the stray `=`",
-            (*_blocks("a = b = 1"), *_blocks("a = b.c = 1"), "let x = b = 1", "let x = f(a = b = 1)")),
+            (*_blocks("a = b = 1"), *_blocks("a = b.c = 1"), "let x = b = 1", "let x = f(a = b = 1)"),
+            at=("=",)),
 )
 MISTAKES_BY_CODE = {m.code: m for m in MISTAKES}
 _PYTHON_WORDS = frozenset({"def", "class", "return", "from", "function", "fn", "lambda", "if", "for", "while"})
@@ -217,20 +227,28 @@ def mistake_signatures(parser: Lark) -> dict[tuple[int, str], Mistake]:
     state numbers are only stable within one process, hence not stored. A
     signature two labels share keeps the first: list specific mistakes first.
     """
-    from compodsl.parser import isolated_parse_state
-
     table: dict[tuple[int, str], Mistake] = {}
-    with isolated_parse_state("<example>"):
-        for mistake in MISTAKES:
-            for example in mistake.examples:
-                sig = _first_error(parser, "compodsl 1\n" + example)
-                if sig is not None and sig not in table:
-                    table[sig] = mistake
+    for mistake, _example, state, tok in example_errors(parser):
+        if tok is not None and mistake.fails_at(tok):
+            table.setdefault((state, tok.type), mistake)
     return table
 
 
-def _first_error(parser: Lark, text: str) -> tuple[int, str] | None:
-    """The signature of the first error, reached the way `Recovery.run` reaches it."""
+def example_errors(parser: Lark) -> list[tuple[Mistake, str, int, Token | None]]:
+    """Each labelled example with the LALR state and token of its first error."""
+    from compodsl.parser import isolated_parse_state
+
+    out = []
+    with isolated_parse_state("<example>"):
+        for mistake in MISTAKES:
+            for example in mistake.examples:
+                state, tok = _first_error(parser, "compodsl 1\n" + example)
+                out.append((mistake, example, state, tok))
+    return out
+
+
+def _first_error(parser: Lark, text: str) -> tuple[int, Token | None]:
+    """Where the first error is, reached the way `Recovery.run` reaches it."""
     from compodsl.parser import reset_guard
 
     reset_guard([])
@@ -248,10 +266,10 @@ def _first_error(parser: Lark, text: str) -> tuple[int, str] | None:
             ps.feed_token(tok)
         ps.feed_token(Token("$END", ""), True)
     except UnexpectedToken as e:
-        return (ps.position, e.token.type)
+        return ps.position, e.token
     except (UnexpectedCharacters, SyntaxLimit):
-        return None
-    return None
+        pass
+    return ps.position, None
 
 
 def _fill(template: str, values: dict[str, str]) -> str:

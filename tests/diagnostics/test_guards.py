@@ -161,3 +161,14 @@ def test_cli_exit_codes_and_json_keys(tmp_path: Path) -> None:
     assert set(items[0]) == {"file", "line", "column", "end_line", "end_column", "severity", "code", "message", "hint"}
     assert runner.invoke(app, ["check", str(tmp_path / "missing.compo")]).exit_code == 2
     assert runner.invoke(app, ["check", "--format", "yaml", str(good)]).exit_code == 2
+
+
+def test_labelled_examples_fail_where_their_mistake_is() -> None:
+    """An example whose first error is elsewhere would teach a wrong signature."""
+    from compodsl.parser import lark_parser
+    from compodsl.syntax_errors import MISTAKES, example_errors
+
+    wrong = [(m.code, example, str(tok)) for m, example, _, tok in example_errors(lark_parser())
+             if tok is None or not m.fails_at(tok)]
+    assert not wrong
+    assert all(m.examples for m in MISTAKES if m.code != "E013")  # E013 is told by its words
