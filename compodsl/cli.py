@@ -208,6 +208,8 @@ def fmt(
     write: Annotated[bool, typer.Option("--write", "-w", help="Rewrite the files in place.")] = False,
 ) -> None:
     """Print spec files in canonical form (gofmt semantics); comments are kept."""
+    import shutil
+
     from compodsl.errors import CompoError
     from compodsl.formatter import format_text
     from compodsl.parser import parse_source
@@ -248,6 +250,7 @@ def fmt(
         elif write:
             tmp = path.with_name(path.name + ".fmt-tmp")
             tmp.write_text(out, encoding="utf-8")
+            shutil.copymode(path, tmp)
             tmp.replace(path)
             typer.echo(f"formatted {path}", err=True)
         else:

@@ -323,11 +323,9 @@ def _start(n: Any) -> Pos:
     return (n.span.line, n.span.column)
 
 
-_END_OVERRIDE: dict[int, Pos] = {}
-
-
-def _end(n: Any) -> Pos:
-    return _END_OVERRIDE.get(id(n)) or (n.span.end_line, n.span.end_column)
+def _end(n: Any, ends: dict[int, Pos] | None = None) -> Pos:
+    """Where node `n` ends; `ends` corrects declarations whose span stops early."""
+    return (ends or {}).get(id(n)) or (n.span.end_line, n.span.end_column)
 
 
 def _closing_braces(src: ast.SourceFile, text: str) -> dict[int, Pos]:
@@ -365,10 +363,10 @@ _BLOCK_ITEMS: dict[type, str] = {
 }
 
 
-def boxes(n: Any) -> list[_Box]:
+def boxes(n: Any, ends: dict[int, Pos] | None = None) -> list[_Box]:
     """The item sequences directly inside node `n`, in source order
     (expressions are looked through down to their calls and lists)."""
-    whole = (_start(n), _end(n))
+    whole = (_start(n), _end(n, ends))
     t = type(n)
     if t in _BLOCK_ITEMS:
         return [_Box((id(n), "items"), tuple(getattr(n, _BLOCK_ITEMS[t])), *whole)]
@@ -389,15 +387,15 @@ def boxes(n: Any) -> list[_Box]:
         if n.inputs:
             out.append(_Box((id(n), "inputs"), n.inputs, _start(n), mark))
         if isinstance(n.body, ast.Pipeline):
-            out.append(_Box((id(n.body), "layers"), n.body.layers, mark, _end(n)))
+            out.append(_Box((id(n.body), "layers"), n.body.layers, mark, _end(n, ends)))
         return out
     if isinstance(n, ast.Tasks):
         lst = n.family.items if isinstance(n.family, ast.Sample) else n.family
         return [_Box((id(lst), "items"), lst.items, _start(lst), _end(lst)),
-                _Box((id(n), "settings"), n.settings, _end(lst), _end(n))]
+                _Box((id(n), "settings"), n.settings, _end(lst), _end(n, ends))]
     out = []
     for child in _exprs(n):
-        out.extend(boxes(child))
+        out.extend(boxes(child, ends))
     return out
 
 
@@ -429,13 +427,15 @@ class Notes:
     opening: dict[Key, list[ast.Comment]] = field(default_factory=dict)
     dangling: dict[Key, list[ast.Comment]] = field(default_factory=dict)
     preamble: list[ast.Comment] = field(default_factory=list)
+    ends: dict[int, Pos] = field(default_factory=dict)  # see `_closing_braces`
 
     def any_inside(self, key: Key) -> bool:
         return bool(self.opening.get(key) or self.dangling.get(key))
 
 
-def attach(src: ast.SourceFile, header_line: int) -> Notes:
-    notes = Notes()
+def attach(src: ast.SourceFile, header_line: int, ends: dict[int, Pos] | None = None) -> Notes:
+    """Give every comment of `src` its place (see `Notes`)."""
+    notes = Notes(ends=dict(ends or {}))
     top = _Box((id(src), "decls"), src.decls, (0, 0), (1 << 30, 0))
     for c in src.comments:
         if c.line < header_line:
@@ -449,11 +449,11 @@ def _attach_in(notes: Notes, c: ast.Comment, box: _Box) -> None:
     p = (c.line, c.column)
     prev = None
     for item in box.items:
-        if _start(item) <= p < _end(item):
+        if _start(item) <= p < _end(item, notes.ends):
             _attach_inside(notes, c, item)
             return
         if _start(item) > p:
-            if not c.own_line and prev is not None and _end(prev)[0] == c.line:
+            if not c.own_line and prev is not None and _end(prev, notes.ends)[0] == c.line:
                 notes.trailing.setdefault(id(prev), []).append(c)
             elif not c.own_line and prev is None:
                 notes.opening.setdefault(box.key, []).append(c)
@@ -461,7 +461,7 @@ def _attach_in(notes: Notes, c: ast.Comment, box: _Box) -> None:
                 notes.leading.setdefault(id(item), []).append(c)
             return
         prev = item
-    if not c.own_line and prev is not None and _end(prev)[0] == c.line:
+    if not c.own_line and prev is not None and _end(prev, notes.ends)[0] == c.line:
         notes.trailing.setdefault(id(prev), []).append(c)
     else:
         notes.dangling.setdefault(box.key, []).append(c)
@@ -469,7 +469,7 @@ def _attach_in(notes: Notes, c: ast.Comment, box: _Box) -> None:
 
 def _attach_inside(notes: Notes, c: ast.Comment, item: Any) -> None:
     p = (c.line, c.column)
-    for box in boxes(item):
+    for box in boxes(item, notes.ends):
         if box.holds(p):
             _attach_in(notes, c, box)
             return
@@ -535,7 +535,7 @@ class Printer:
             trail = n.trailing.get(id(item), ())
             for j, c in enumerate(trail):
                 parts += [Suffix("  " + c.text) if j == 0 else [HARD, Suffix(c.text)], BREAK]
-            prev_end = max([_end(item)[0], *(c.line for c in trail)])
+            prev_end = max([_end(item, n.ends)[0], *(c.line for c in trail)])
         for c in n.dangling.get(key, ()):
             if blank and prev_end is not None and c.line - prev_end >= 2:
                 parts.append(HARD)
@@ -683,7 +683,7 @@ class Printer:
         arrow: Doc = [LINE, "-> "]
         opening, _ = self.seq(key, (), (), "", "", "")
         noted = n.any_inside(key) or any(n.leading.get(id(x)) or n.trailing.get(id(x)) for x in p.layers)
-        if self.from_ir or (owner.span.line == _end(owner)[0] and not noted):
+        if self.from_ir or (owner.span.line == _end(owner, n.ends)[0] and not noted):
             return Group(["{", Nest(INDENT, [LINE, Fill(_join(docs, arrow))]), LINE, "}"])
         # The author's line breaks before `->` are kept; each line is filled.
         lines: list[list[int]] = []
@@ -785,15 +785,12 @@ class Printer:
 # ---- entry points -----------------------------------------------------------------
 def format_source(src: ast.SourceFile, text: str | None = None) -> str:
     """Canonical text of a parsed file, with every comment kept. `text` (the
-    source the AST came from) places comments written above the header."""
-    _END_OVERRIDE.clear()
-    if text is not None:
-        _END_OVERRIDE.update(_closing_braces(src, text))
-    try:
-        notes = attach(src, header_line(text) if text is not None else 1)
-        return render(Printer(notes, from_ir=False).source(src)).rstrip("\n") + "\n"
-    finally:
-        _END_OVERRIDE.clear()
+    source the AST came from) places comments written above the header and
+    right after a module's or embedding's closing `}` exactly; without it
+    they may move by a line."""
+    ends = _closing_braces(src, text) if text is not None else {}
+    notes = attach(src, header_line(text) if text is not None else 1, ends)
+    return render(Printer(notes, from_ir=False).source(src)).rstrip("\n") + "\n"
 
 
 def format_text(text: str, file: str = "<string>") -> str:
