@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import json
 import sys
-from enum import Enum, StrEnum
+from enum import StrEnum
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 
@@ -27,7 +27,7 @@ app = typer.Typer(
 )
 
 
-class OutputFormat(str, Enum):
+class OutputFormat(StrEnum):
     text = "text"
     json = "json"
 
@@ -40,7 +40,7 @@ def _version(value: bool) -> None:
 
 @app.callback()
 def main(
-    version: Annotated[Optional[bool], typer.Option("--version", callback=_version, is_eager=True,
+    version: Annotated[bool | None, typer.Option("--version", callback=_version, is_eager=True,
                                                     help="Print the version and exit.")] = None,
 ) -> None:
     """compodsl: check, format and compile .compo spec files."""
@@ -62,7 +62,7 @@ def _usage(message: str) -> typer.Exit:
     return typer.Exit(2)
 
 
-LibOption = Annotated[Optional[list[Path]], typer.Option("--lib", help="Extra library folder for imports (repeatable).")]
+LibOption = Annotated[list[Path] | None, typer.Option("--lib", help="Extra library folder for imports (repeatable).")]
 
 
 @app.command()

@@ -16,13 +16,18 @@ import tomllib
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from pydantic import ValidationError
 
 from compodsl import ast, ir, registry
 from compodsl.errors import (
-    CompoError, Diagnostic, DiagnosticSink, ResolveError, SourceMap, did_you_mean,
+    CompoError,
+    Diagnostic,
+    DiagnosticSink,
+    ResolveError,
+    SourceMap,
+    did_you_mean,
 )
 from compodsl.parser import parse_source
 from compodsl.spans import Span
@@ -93,6 +98,7 @@ class FileResolver:
             if isinstance(d, ast.Module):
                 self._collect_module(d)
                 continue
+            assert isinstance(name, str)
             if name in self.symbols or name in self.aliases:
                 prev = self.symbols[name].span if name in self.symbols else self.aliases[name]
                 self.sink.error("E102", f"`{name}` is already defined at line {prev.line}", _name_span(d, name),
@@ -198,7 +204,10 @@ class FileResolver:
         return ir.Cost.make(kind="cost", name=d.name, terms=self._fields(d.terms, ("cost",), "cost"), span=d.span)
 
     def d_dov(self, d: ast.Dov) -> ir.Dov:
-        values, seen = [], {}
+        values: list[ir.DovValue] = []
+        seen: dict[str, ast.Node] = {}
+        value: Any
+        node: ast.Node
         for item in d.items:
             if isinstance(item, ast.Member):
                 name, value, node = item.name.parts[-1], self.name(item.name), item.name
@@ -211,7 +220,8 @@ class FileResolver:
                                 "each value of a degree of variation needs its own name")
             seen[name] = item
             if isinstance(value, ir.Call):
-                self.check_call(value, node, roles=("task", "robot", "element"), context=f"a value of dov `{d.name}`")
+                self.check_call(value, cast(ast.Call, node), roles=("task", "robot", "element"),
+                                context=f"a value of dov `{d.name}`")
             elif isinstance(value, ir.Ref):
                 self.expect_decl(value, node, ("element", "let", "skill"), f"a value of dov `{d.name}`")
             values.append(ir.DovValue.make(kind="dov_value", name=name, value=value, span=item.span))
@@ -337,7 +347,7 @@ class FileResolver:
         for layer in p.layers:
             missing_arrow = next((a for a in layer.args if self._is_layer_word(a)), None)
             if missing_arrow is not None:
-                word = missing_arrow.dotted  # type: ignore[attr-defined]
+                word = cast(ast.Name, missing_arrow).dotted
                 self.sink.error("E017", f"missing `->` before layer `{word}`", missing_arrow.span,
                                 f"write `{layer.name} ... -> {word}`: layers of a pipeline are joined by `->`")
                 continue
@@ -574,8 +584,8 @@ class FileResolver:
                     self.validate(k, v.args, v.kwargs, node, f"`{v.fn}`")
             for a, n in zip(v.args, node.args):
                 self._walk_calls(a, n, roles)
-            for a, n in zip(v.kwargs, node.kwargs):
-                self._walk_calls(a.value, n.value, roles)
+            for kw, kw_node in zip(v.kwargs, node.kwargs):
+                self._walk_calls(kw.value, kw_node.value, roles)
         elif isinstance(v, ir.BinOp):
             assert isinstance(node, ast.BinOp)
             self._walk_calls(v.left, node.left, roles)
