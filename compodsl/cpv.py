@@ -142,9 +142,10 @@ def training_batch(model: GridModel, data: PairedDataset, pairs: NDArray[np.int6
     """One sample per pair: a random step t of its demonstration."""
     starts, ends = data.offsets[pairs], data.offsets[pairs + 1] - 1  # state indices of o_0 and o_T
     t = starts + (rng.random(len(pairs)) * (ends - starts)).astype(np.int64)  # a state with an action
+    now = frames(model, data.states.take(t))
     return {
-        "obs.image": frames(model, data.states.take(t)),
-        "episode.t.image": frames(model, data.states.take(t)),
+        "obs.image": now,
+        "episode.t.image": now,  # the homomorphism loss splits the episode at the observed step
         "episode.first.image": frames(model, data.states.take(starts)),
         "episode.last.image": frames(model, data.states.take(ends)),
         "ref.first.image": frames(model, data.ref_first.take(pairs)),
@@ -311,12 +312,6 @@ def success_rate(model: GridModel, setting: EvalSetting, act: Actor, episodes_n:
     n = episodes_n or setting.episodes
     eps = episodes(model, setting, n, seed)
     return 100.0 * float(rollout(model, eps, act, setting.horizon).mean())
-
-
-def settings_of(program: Any) -> tuple[EvalSetting, ...]:
-    from compodsl.sequences import TaskProgram
-
-    return TaskProgram.from_spec(program.spec).settings
 
 
 __all__ = ["CompositionSetting", "PlanPolicy", "SequenceSetting", "episodes", "frames", "objective",
