@@ -50,7 +50,8 @@ class KeywordLexer(ContextualLexer):
     and a plain contextual lexer would read the next setting name `cost` as the
     keyword. Here a keyword token that the parse table would not shift (after
     its pending reductions) is retyped as a NAME when a NAME would be shifted.
-    The same wrapper tracks bracket depth to refuse absurd nesting early.
+    The same wrapper enforces the guards below (bracket depth, operators per
+    expression) before any tree exists.
     """
 
     keywords: frozenset[str] = frozenset()
