@@ -71,9 +71,10 @@ class PlanPolicy(nn.Module):
         self.table = policy.table
         self.program = program
 
-    def forward(self, batch: Batch, combine: str = "sum") -> Tensor:
+    def forward(self, batch: Batch, combine: str = "sum", embeddings: Any = None) -> Tensor:
         outputs: dict[str, Tensor] = {}
         p = self.policy
+        embeddings = embeddings if embeddings is not None else p.embeddings
         for n in p.order:
             fs = self.table.families[n]
             ins = []
@@ -82,7 +83,7 @@ class PlanPolicy(nn.Module):
                     ins.append(outputs[plan.name])
                 elif plan.kind == "expr":
                     assert plan.expr is not None
-                    ins.append(_evaluate(plan.expr, batch, p.embeddings, combine))
+                    ins.append(_evaluate(plan.expr, batch, embeddings, combine))
                 else:
                     ins.append(_read(batch, path, combine))
             outputs[n] = p.parts[n](ins)
@@ -214,11 +215,29 @@ def train(policy: PlanPolicy, model: GridModel, data: PairedDataset, settings: T
     return result
 
 
+class _SharedCalls:
+    """The bank's embeddings, each call on the same input tensors computed once
+    per batch: `g(ref.first, ref.last)` feeds both the policy and the pair loss,
+    `g(episode.first, episode.last)` both the homomorphism and the pair loss."""
+
+    def __init__(self, embeddings: nn.ModuleDict) -> None:
+        self.embeddings = embeddings
+        self.memo: dict[tuple[str, tuple[int, ...]], Tensor] = {}
+
+    def __getitem__(self, name: str) -> Callable[[list[Tensor]], Tensor]:
+        def call(args: list[Tensor]) -> Tensor:
+            key = (name, tuple(id(a) for a in args))
+            if key not in self.memo:
+                self.memo[key] = self.embeddings[name](args)
+            return self.memo[key]
+        return call
+
+
 def objective(policy: PlanPolicy, losses: Sequence[ConstraintLoss], batch: Batch) -> tuple[Tensor, dict[str, float]]:
     """The summed constraint losses on one batch (the policy's logits are `action`)."""
     batch = dict(batch)
-    batch["action"] = policy(batch)
-    embeddings = policy.policy.embeddings
+    embeddings: Any = _SharedCalls(policy.policy.embeddings)
+    batch["action"] = policy(batch, embeddings=embeddings)
     terms = {c.name: c(lambda r: batch[r.text], embeddings) for c in losses}
     total = sum(terms.values(), start=torch.zeros(()))
     return total, {**{k: float(v.detach()) for k, v in terms.items()}, "total": float(total.detach())}

@@ -116,6 +116,18 @@ def test_the_objective_is_the_sum_of_the_spec_constraints(full: Program, world: 
         ce = F.cross_entropy(policy(b), b["demo.action"])
     assert parts["imitation"] == pytest.approx(float(ce), rel=1e-5)
     assert parts["total"] == pytest.approx(parts["imitation"] + parts["homomorphism"] + parts["pair"], rel=1e-5)
+    # each embedding call on the same inputs runs once per batch, with the same result as running them all
+    emb = policy.policy.embeddings
+    with torch.no_grad():
+        read = dict(b, action=policy(b))
+        plain = {c.name: float(c(lambda r: read[r.text], emb)) for c in losses}
+    assert plain == pytest.approx({k: v for k, v in parts.items() if k != "total"}, rel=1e-5)
+    g = emb["g"]
+    runs = []
+    hook = g.register_forward_hook(lambda *args: runs.append(1))
+    cpv.objective(policy, losses, b)
+    hook.remove()
+    assert len(runs) == 4  # g(ref), g(o_0, o_t), g(o_t, o_T), g(o_0, o_T); seven calls in the spec
 
 
 def test_training_on_the_spec_losses_lowers_them(full: Program, world: GridModel, data: PairedDataset) -> None:
