@@ -222,7 +222,10 @@ def _task_element(scene: Scene, *fields: str) -> str:
 
 @expert_impl("push_waypoints")
 class PushExpert(WaypointExpert):
-    """Push a block to its goal: behind the block on the goal line, then along it."""
+    """Push a block to its goal: to a point well behind the block on the
+    goal line (approaching from behind so the arm does not sweep the block
+    away), then close in to `offset` behind it and push along the line from
+    the block's current position to the goal, re-aimed every step."""
 
     def waypoints(self) -> list[Array]:
         block = self.sim.element_position(_task_element(self.scene, "block", "object"))
@@ -231,11 +234,20 @@ class PushExpert(WaypointExpert):
         d[2] = 0.0
         d /= max(float(np.linalg.norm(d)), 1e-6)
         tip_z = self.sim.site_position(self.osc.tip)[2]
-        behind = block - float(self.params.offset) * d
-        behind[2] = tip_z
-        push = goal.copy()
-        push[2] = tip_z
-        return [behind, push]
+        offset = float(self.params.offset)
+        far = block - 2.0 * offset * d
+        behind = block - offset * d
+        push = goal - 0.5 * offset * d
+        for point in (far, behind, push):
+            point[2] = tip_z
+        return [far, behind, push]
+
+    def act(self) -> Array:
+        points = self.waypoints()
+        tip = self.sim.site_position(self.osc.tip)
+        if self.stage < 2 and np.linalg.norm(points[self.stage] - tip) < self.tolerance:
+            self.stage += 1
+        return self.osc.torque(points[self.stage])
 
 
 @expert_impl("drawer_waypoints")

@@ -21,9 +21,9 @@ from compodsl.vocabulary.blocks import EvaluateSettings, TrainSettings
 from compodsl.vocabulary.types import CallValue, DeclRef
 from compodsl.worlds import World
 
-#: Used when the spec gives no `validation` fraction / `patience`: a run
-#: always holds out episodes to stop on, so a `full` budget cannot overfit
-#: silently.
+#: Used when the spec gives no `validation` fraction (and no `patience`:
+#: a tenth of a round's epochs, at least 3): a run always holds out
+#: episodes to stop on, so a `full` budget cannot overfit silently.
 DEFAULT_VALIDATION = 0.1
 
 
@@ -165,7 +165,7 @@ def make_plan(program: Program, budget: str) -> RunPlan:
     baselines = tuple(_baseline(v, program) for v in e_raw.get("baselines", []))
     validation = float(train.validation) or DEFAULT_VALIDATION
     per_round = max(1, -(-train.epochs // (dagger + 1)))
-    patience = int(train.patience) if train.patience else max(3, per_round // 5)
+    patience = int(train.patience) if train.patience else max(3, per_round // 10)
     return RunPlan(budget, train, tuple(experts), dagger, noise, lr, wd, betas, validation, patience,
                    evaluate, metric, last, baselines)
 

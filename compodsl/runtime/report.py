@@ -176,7 +176,7 @@ def _plots(folder: Path, report: dict[str, Any], histories: Sequence[dict[str, A
         ax.axvline(start + 0.5, color="grey", lw=0.6, ls=":")
     ax.set_yscale("log")
     ax.set_xlabel("epoch (dotted: DAgger round)")
-    ax.set_ylabel("action MSE")
+    ax.set_ylabel("action squared error")
     ax.legend()
     fig.tight_layout()
     _save(fig, folder / "training_loss.png")

@@ -8,8 +8,13 @@ world that uses it, so shared modules get the gradient of all their
 worlds), and returns the loss history.
 
 Each step draws `batch` samples from every world (the thesis' batch of 25
-per world); the loss is the mean over worlds of each world's mean squared
-action error. Adam with the spec's learning rate and weight decay; the
+per world); the loss is the mean over worlds of each world's mean over
+samples of the squared action error summed over action dimensions (GPS's
+Euclidean policy loss with unit precision; the spec's weight decay is
+calibrated against that scale: with a per-dimension mean instead, Adam's
+L2 term of 0.005 dominates and the fit stalls, validation MSE 0.30 against
+0.22 after 1000 steps on reach_positions' expert data). Adam with the
+spec's learning rate and weight decay (L2 added to the gradient); the
 modules' own dropout and bottlenecks are the spec's regularisers. Whole
 episodes are held out for validation; the epoch with the lowest validation
 loss is kept, and a round stops after `patience` epochs without
@@ -97,7 +102,7 @@ class TrainConfig:
 def _loss(policy: Any, data: dict[str, WorldData], rows: dict[str, Tensor]) -> Tensor:
     batch = {w: {k: v[rows[w]] for k, v in d.obs.items()} for w, d in data.items()}
     pred = policy(batch)
-    losses = [((pred[w] - data[w].action[rows[w]]) ** 2).mean() for w in data]
+    losses = [((pred[w] - data[w].action[rows[w]]) ** 2).sum(dim=-1).mean() for w in data]
     return torch.stack(losses).mean()
 
 
