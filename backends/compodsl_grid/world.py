@@ -128,6 +128,10 @@ def find_scene(spec: ir.Spec) -> tuple[ir.Scene, ir.Spec]:
     if not candidates:
         raise GridError(Diagnostic("E602", "no crafting world: no scene has a `grid_world` member", spec.span,
                                    "declare `element world = grid_world(...)` and list it in a `scene`"))
+    if len(candidates) > 1:
+        names = ", ".join(f"`{sc.name}`" for sc, _ in candidates)
+        raise GridError(Diagnostic("E603", f"several scenes hold a grid world ({names})", candidates[1][0].span,
+                                   "declare a universe whose `scene` names the one to run"))
     return candidates[0]
 
 

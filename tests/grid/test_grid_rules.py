@@ -226,3 +226,9 @@ def test_a_rule_that_both_transforms_and_removes_is_a_check_error(tmp_path: Path
     text = edit(crafting_text(), "hammer removes = true }", "hammer removes = true becomes = house }")
     with pytest.raises(compodsl.CompoError, match="either `becomes` another object or `removes` it"):
         load_text(tmp_path, text)
+
+
+def test_two_crafting_scenes_without_a_universe_to_choose_are_ambiguous(tmp_path: Path) -> None:
+    text = edit(crafting_text(), "\nscene crafting", "\nscene small { world agent tree }\nscene crafting")
+    with pytest.raises(GridError, match="several scenes hold a grid world"):
+        compile_world(load_text(tmp_path, text))
