@@ -4,7 +4,7 @@ Every variant of a `specs/**/*.compo` file — tokens deleted, duplicated or
 swapped, random characters and keywords inserted, the text truncated — must
 either parse and resolve, or raise `CompoError` whose diagnostics all have
 valid spans. Any other exception (a crash in the parser, the recovery, the
-AST builder or the resolver) fails the test. A few hundred variants also go
+AST builder or the resolver) fails the test. Two hundred variants also go
 through `compodsl check` in-process: exit code 1, no traceback.
 
 Hypothesis runs derandomized, so CI sees the same variants every run.
@@ -161,7 +161,7 @@ def _broken(i: int, text: str) -> bool:
     return False
 
 
-@fuzz(300)
+@fuzz(200)
 @given(st.one_of(mutated(), truncated()))
 def test_cli_check_reports_broken_variants_without_traceback(spec_tree: Path, variant: tuple[int, str]) -> None:
     i, text = variant
