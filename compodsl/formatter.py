@@ -829,75 +829,81 @@ def format_spec_lines(spec: ir.Spec) -> tuple[str, list[tuple[int, int]]]:
 _NOWHERE = Span("<ir>", 0, 0, 0, 0)
 
 
-def _name(dotted: str) -> ast.Name:
-    return ast.Name(_NOWHERE, tuple(dotted.split(".")))
+def _at(node: ir.Node) -> Span:
+    """The IR node's span (from the parser or a JSON position) for its AST node."""
+    return node.span if node.span is not None else _NOWHERE
 
 
-def _number(v: int | float) -> ast.Number:
-    return ast.Number(_NOWHERE, number_value_text(v))
+def _name(dotted: str, span: Span = _NOWHERE) -> ast.Name:
+    return ast.Name(span, tuple(dotted.split(".")))
+
+
+def _number(v: int | float, span: Span = _NOWHERE) -> ast.Number:
+    return ast.Number(span, number_value_text(v))
 
 
 def value_to_ast(v: Any) -> Any:
     """An IR value as the expression that resolves back to it."""
+    at = _at(v)
     if isinstance(v, ir.Number):
         if v.value < 0 or (isinstance(v.value, float) and math.copysign(1.0, v.value) < 0):
-            return ast.Neg(_NOWHERE, _number(-v.value))
-        return _number(v.value)
+            return ast.Neg(at, _number(-v.value, at))
+        return _number(v.value, at)
     if isinstance(v, ir.String):
-        return ast.String(_NOWHERE, v.value)
+        return ast.String(at, v.value)
     if isinstance(v, ir.Bool):
-        return ast.Bool(_NOWHERE, v.value)
+        return ast.Bool(at, v.value)
     if isinstance(v, ir.Size):
-        return ast.Size(_NOWHERE, v.rows, v.cols)
+        return ast.Size(at, v.rows, v.cols)
     if isinstance(v, ir.Range):
-        return ast.Range(_NOWHERE, _number(v.lo), _number(v.hi))
+        return ast.Range(at, _number(v.lo, at), _number(v.hi, at))
     if isinstance(v, ir.Ref):
-        return _name(v.text)
+        return _name(v.text, at)
     if isinstance(v, ir.List):
-        return ast.ListExpr(_NOWHERE, tuple(value_to_ast(x) for x in v.items))
+        return ast.ListExpr(at, tuple(value_to_ast(x) for x in v.items))
     if isinstance(v, ir.Call):
-        return ast.Call(_NOWHERE, _name(v.fn), tuple(value_to_ast(a) for a in v.args), _kwargs(v.kwargs))
+        return ast.Call(at, _name(v.fn, at), tuple(value_to_ast(a) for a in v.args), _kwargs(v.kwargs))
     if isinstance(v, ir.BinOp):
-        return ast.BinOp(_NOWHERE, v.op, value_to_ast(v.left), value_to_ast(v.right))
+        return ast.BinOp(at, v.op, value_to_ast(v.left), value_to_ast(v.right))
     if isinstance(v, ir.Neg):
-        return ast.Neg(_NOWHERE, value_to_ast(v.operand))
+        return ast.Neg(at, value_to_ast(v.operand))
     raise TypeError(f"not an IR value: {type(v).__name__}")
 
 
 def _kwargs(kwargs: Sequence[ir.KwArg]) -> tuple[ast.KwArg, ...]:
-    return tuple(ast.KwArg(_NOWHERE, k.name, value_to_ast(k.value)) for k in kwargs)
+    return tuple(ast.KwArg(_at(k), k.name, value_to_ast(k.value)) for k in kwargs)
 
 
 def _settings(settings: Sequence[ir.Setting]) -> tuple[ast.Setting, ...]:
-    return tuple(ast.Setting(_NOWHERE, s.name, value_to_ast(s.value)) for s in settings)
+    return tuple(ast.Setting(_at(s), s.name, value_to_ast(s.value)) for s in settings)
 
 
 def _pipeline(p: ir.Pipeline) -> ast.Pipeline:
-    return ast.Pipeline(_NOWHERE, tuple(
-        ast.Layer(_NOWHERE, x.name, tuple(value_to_ast(a) for a in x.args), _kwargs(x.kwargs)) for x in p.layers))
+    return ast.Pipeline(_at(p), tuple(
+        ast.Layer(_at(x), x.name, tuple(value_to_ast(a) for a in x.args), _kwargs(x.kwargs)) for x in p.layers))
 
 
 def _body(pipeline: ir.Pipeline | None, arch: ir.Ref | None) -> ast.Pipeline | ast.ArchUse:
     if pipeline is not None:
         return _pipeline(pipeline)
     assert arch is not None
-    return ast.ArchUse(_NOWHERE, _name(arch.text))
+    return ast.ArchUse(_at(arch), _name(arch.text, _at(arch)))
 
 
 def _patterns(ps: Sequence[ir.WorldPattern]) -> tuple[ast.WorldPattern, ...]:
-    return tuple(ast.WorldPattern(_NOWHERE, p.parts) for p in ps)
+    return tuple(ast.WorldPattern(_at(p), p.parts) for p in ps)
 
 
 def _dov_value(v: ir.DovValue) -> ast.Member | ast.Setting:
     if isinstance(v.value, ir.Ref) and v.value.text.rsplit(".", 1)[-1] == v.name:
-        return ast.Member(_NOWHERE, _name(v.value.text))
-    return ast.Setting(_NOWHERE, v.name, value_to_ast(v.value))
+        return ast.Member(_at(v), _name(v.value.text, _at(v.value)))
+    return ast.Setting(_at(v), v.name, value_to_ast(v.value))
 
 
 def decl_to_ast(d: Any) -> Any:
     from compodsl.resolve import import_alias
 
-    N = _NOWHERE
+    N = _at(d)
     if isinstance(d, ir.Import):
         return ast.Import(N, d.path, None if d.alias == import_alias(d.path) else d.alias)
     if isinstance(d, ir.Let):
@@ -905,10 +911,10 @@ def decl_to_ast(d: Any) -> Any:
     if isinstance(d, ir.Element):
         return ast.Element(N, d.role, d.name, value_to_ast(d.value))
     if isinstance(d, ir.Scene):
-        return ast.Scene(N, d.name, (*(ast.Member(N, _name(m.text)) for m in d.members), *_settings(d.settings)))
+        return ast.Scene(N, d.name, (*(ast.Member(_at(m), _name(m.text, _at(m))) for m in d.members), *_settings(d.settings)))
     if isinstance(d, (ir.Observation, ir.Cost)):
         fields = d.fields if isinstance(d, ir.Observation) else d.terms
-        split = tuple(ast.SplitField(N, f.side, f.name, value_to_ast(f.value)) for f in fields)
+        split = tuple(ast.SplitField(_at(f), f.side, f.name, value_to_ast(f.value)) for f in fields)
         return (ast.Observation if isinstance(d, ir.Observation) else ast.Cost)(N, d.name, split)
     if isinstance(d, ir.Dov):
         return ast.Dov(N, d.name, tuple(_dov_value(v) for v in d.values))
@@ -918,20 +924,20 @@ def decl_to_ast(d: Any) -> Any:
             items.append(ast.Holdout(N, _patterns(d.holdout)))
         if d.train:
             items.append(ast.TrainWorlds(N, _patterns(d.train)))
-        return ast.Universe(N, d.name, tuple(_name(r.text) for r in d.dovs), tuple(items))
+        return ast.Universe(N, d.name, tuple(_name(r.text, _at(r)) for r in d.dovs), tuple(items))
     if isinstance(d, ir.Arch):
         return ast.Arch(N, d.name, d.params, _pipeline(d.pipeline))
     if isinstance(d, ir.Module):
-        return ast.Module(N, d.name, _name(d.dov.text) if d.dov is not None else None,
+        return ast.Module(N, d.name, _name(d.dov.text, _at(d.dov)) if d.dov is not None else None,
                           tuple(value_to_ast(x) for x in d.inputs), d.output, _body(d.pipeline, d.arch))
     if isinstance(d, ir.Embedding):
         return ast.Embedding(N, d.name, d.params, _body(d.pipeline, d.arch))
     if isinstance(d, ir.Attention):
-        return ast.Attention(N, d.name, _name(d.dov.text) if d.dov is not None else None, _settings(d.settings))
+        return ast.Attention(N, d.name, _name(d.dov.text, _at(d.dov)) if d.dov is not None else None, _settings(d.settings))
     if isinstance(d, ir.Constraint):
         return ast.Constraint(N, d.name, value_to_ast(d.lhs), value_to_ast(d.rhs), value_to_ast(d.loss))
     if isinstance(d, ir.Skill):
-        success = [ast.Success(N, tuple(ast.Predicate(N, value_to_ast(p.expr), p.change) for p in d.success))]
+        success = [ast.Success(N, tuple(ast.Predicate(_at(p), value_to_ast(p.expr), p.change) for p in d.success))]
         return ast.Skill(N, d.name, d.params, (*(success if d.success else []), *_settings(d.settings)))
     if isinstance(d, ir.Rule):
         return ast.Rule(N, d.name, _settings(d.settings))
@@ -943,8 +949,8 @@ def decl_to_ast(d: Any) -> Any:
             family = ast.Sample(N, lst, value_to_ast(d.length), d.replacement)
         return ast.Tasks(N, d.name, family, _settings(d.settings))
     if isinstance(d, (ir.Train, ir.Evaluate)):
-        budgets = tuple(ast.Budget(N, b.name, _settings(b.settings)) for b in d.budgets)
-        cases = tuple(ast.Case(N, c.name, value_to_ast(c.value)) for c in d.cases)
+        budgets = tuple(ast.Budget(_at(b), b.name, _settings(b.settings)) for b in d.budgets)
+        cases = tuple(ast.Case(_at(c), c.name, value_to_ast(c.value)) for c in d.cases)
         return ast.Run(N, d.kind, d.name, (*_settings(d.settings), *budgets, *cases))
     raise TypeError(f"not an IR declaration: {type(d).__name__}")
 

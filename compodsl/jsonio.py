@@ -281,24 +281,23 @@ def _with_spans(node: Any, path: tuple[str | int, ...], where: JsonText) -> Any:
 
 def json_source_file(text: str, file: str) -> ast.SourceFile:
     """A JSON spec as the surface AST of its DSL text, every node's span at
-    the JSON object of its declaration: the `.compo` front end (imports,
-    names, kinds) then runs on it unchanged. Raises SchemaError."""
+    its JSON value: the `.compo` front end (imports, names, kinds) then runs
+    on it unchanged and reports at JSON lines. Raises SchemaError."""
     return _source_of(*validate_json(text, file))
 
 
 def _source_of(spec: ir.Spec, where: JsonText) -> ast.SourceFile:
-    from compodsl.formatter import format_spec_lines
+    from compodsl.formatter import format_spec_lines, spec_to_ast
     from compodsl.parser import parse_source
 
-    file = where.file
     dsl, ranges = format_spec_lines(spec)
     decl_spans = [where.span(pointer(("decls", i))) for i in range(len(spec.decls))]
-    try:
-        parsed = parse_source(dsl, file)
+    try:  # what the printed text parses to is what the tree below stands for
+        parse_source(dsl, where.file)
     except CompoError as e:  # a name the grammar reads as a keyword, and the like
         raise SchemaError([_unwritable(d, ranges, decl_spans, where) for d in e.diagnostics]) from None
-    decls = tuple(_respan(d, s) for d, s in zip(parsed.decls, decl_spans, strict=True))
-    return ast.SourceFile(where.span(""), parsed.version, decls, ())
+    src = spec_to_ast(spec)  # every node at its JSON value (`validate_json` set the spans)
+    return ast.SourceFile(where.span(""), src.version, src.decls, ())
 
 
 def _unwritable(d: Diagnostic, ranges: list[tuple[int, int]], spans: list[Span], where: JsonText) -> Diagnostic:
@@ -315,30 +314,16 @@ def _decl_at(line: int, ranges: list[tuple[int, int]]) -> int | None:
     return None
 
 
-def _respan(node: Any, span: Span) -> Any:
-    changes: dict[str, Any] = {}
-    for f in dataclasses.fields(node):
-        v = getattr(node, f.name)
-        if f.name == "span":
-            changes["span"] = span
-        elif isinstance(v, ast.Node):
-            changes[f.name] = _respan(v, span)
-        elif isinstance(v, tuple) and any(isinstance(x, ast.Node) for x in v):
-            changes[f.name] = tuple(_respan(x, span) if isinstance(x, ast.Node) else x for x in v)
-    return dataclasses.replace(node, **changes)
-
-
 def spec_from_json(text: str, filename: str = "<json>") -> ir.Spec:
     """Validate a JSON spec and run a `.compo` file's checks on it (imports
     are not followed, as with `compodsl.parse`; `compodsl.load` follows
     them). Raises SchemaError or ResolveError; messages start with the JSON
-    pointer of the declaration or value."""
+    pointer of the value, spans are its position in `text`."""
     from compodsl.resolve import resolve_source
 
     spec, where = validate_json(text, filename)
     src = _source_of(spec, where)
-    starts = {(s.line, s.column): pointer(("decls", i))
-              for i, s in enumerate(where.span(pointer(("decls", i))) for i in range(len(spec.decls)))}
+    starts = {where.position(start): at for at, (start, _) in where.values.items()}  # no two values share a start
     try:
         resolve_source(src)
     except CompoError as e:
@@ -355,9 +340,12 @@ def _at_pointer(d: Diagnostic, starts: dict[tuple[int, int], str], where: JsonTe
     span = d.span
     for name in re.findall(r"`([A-Za-z_][\w.]*)`", d.message):
         hit = _string_under(where, at, name)
-        if hit is not None:
+        if hit is not None and (not hit.endswith("/name") or d.code in ("E202", "E102", "E207")):
             at, span = hit, where.span(hit)
             break
+    else:
+        if at + "/value" in where.values and d.code == "E204":  # a parameter's value is wrong
+            at, span = at + "/value", where.span(at + "/value")
     return dataclasses.replace(d, message=f"{at}: {d.message}", span=span)
 
 

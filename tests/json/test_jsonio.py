@@ -146,7 +146,10 @@ def test_load_and_check_read_json_files_with_imports(tmp_path: Path) -> None:
     (tmp_path / "main.json").write_text(spec_to_json(spec).replace("lib.blk", "lib.blok"))
     out = runner.invoke(app, ["check", str(tmp_path / "main.json")])
     assert out.exit_code == 1
-    assert "main.json:" in out.output and "E107" in out.output
+    [report] = [line for line in out.output.splitlines() if "error[E107]" in line]
+    line = int(report.split(":")[1])
+    ref = (tmp_path / "main.json").read_text().splitlines()[line - 1:line + 2]  # the ref object starts there
+    assert ref[0].rstrip().endswith("{") and '"target": "lib.blok"' in ref[1] + ref[2]
 
 
 def test_schema_describes_what_spec_to_json_writes() -> None:
