@@ -172,3 +172,20 @@ def test_labelled_examples_fail_where_their_mistake_is() -> None:
              if tok is None or not m.fails_at(tok)]
     assert not wrong
     assert all(m.examples for m in MISTAKES if m.code != "E013")  # E013 is told by its words
+
+
+def test_cli_shows_the_import_chain_of_an_error_in_a_library(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(CASES / "import_error_in_library")
+    result = CliRunner().invoke(app, ["check", "main.compo"])
+    assert result.exit_code == 1
+    lines = result.stdout.splitlines()
+    assert lines[0] == "lib/arms.compo:2:50: error[E202]: unknown parameter `torque` for `planar_arm`"
+    assert lines[3:6] == ["  imported from lib/all.compo:2:1", "  imported from main.compo:2:1",
+                          "  hint: did you mean `torque_limit`?"]
+
+
+def test_checking_every_golden_case_at_once_never_crashes() -> None:
+    result = CliRunner().invoke(app, ["check", str(CASES)])
+    assert result.exit_code == 1
+    assert result.exception is None or isinstance(result.exception, SystemExit)
+    assert "internal error" not in result.output and "Traceback" not in result.output
