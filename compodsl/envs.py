@@ -513,6 +513,7 @@ class _Group:
 
     def __init__(self, envs: list[CompoEnv], index: list[int]) -> None:
         self.envs, self.index = envs, np.array(index)
+        self.order = list(index)
         e0 = envs[0]
         k = len(envs)
         self.keys = list(e0.sources)  # same order in every env of the group (same spec, same kinds)
@@ -521,17 +522,19 @@ class _Group:
         self.ctrl = np.zeros((k, len(e0._low)))
         self.low = np.array([e._low for e in envs])
         self.high = np.array([e._high for e in envs])
+        kinds = {key: key.partition(":")[0] for key in self.keys}
+        static = {key for key, src in e0.sources.items() if src.static}
+        gathered = [key for key in self.keys if kinds[key] in BATCH_KINDS and key not in static]
         self.batch: Any = None
         make_batch = getattr(e0.sim, "batch", None)
         if make_batch is not None:
-            self.batch = make_batch([e.sim for e in envs])
-        kinds = {key: key.partition(":")[0] for key in self.keys}
-        self.gathered = [key for key in self.keys if self.batch is not None and kinds[key] in BATCH_KINDS]
-        static = {key for key, src in e0.sources.items() if src.static}
-        self.static = sorted(static)
+            # the backend writes the robot state straight into these batch arrays
+            self.batch = make_batch([e.sim for e in envs], {kinds[key]: self.buffers[key] for key in gathered})
+        done = set(gathered) if self.batch is not None else set()
         self.per_world = [[(self.buffers[key], j, e.sources[key].read) for key in self.keys
-                           if key not in static and key not in self.gathered]
+                           if key not in static and key not in done]
                           for j, e in enumerate(envs)]
+        self.any_per_world = any(self.per_world)
         self.cost_plan = _plan_costs(e0)
 
     def after_reset(self, j: int) -> None:
@@ -541,17 +544,14 @@ class _Group:
 
     def step(self, actions: Sequence[Array]) -> tuple[Array, dict[int, str]]:
         ctrl = self.ctrl
-        for j, i in enumerate(self.index):
-            ctrl[j] = actions[i]
-        np.minimum(np.maximum(ctrl, self.low, out=ctrl), self.high, out=ctrl)
+        np.minimum(np.maximum([actions[i] for i in self.order], self.low, out=ctrl), self.high, out=ctrl)
         faults: dict[int, str] = {}
         if self.batch is not None:
             self.batch.step(ctrl)
-            for key in self.gathered:
-                self.batch.gather(key, self.buffers[key])
-            for reads in self.per_world:
-                for buf, row, read in reads:
-                    buf[row] = read()
+            if self.any_per_world:
+                for reads in self.per_world:
+                    for buf, row, read in reads:
+                        buf[row] = read()
             faults = self.batch.faults()
         else:
             for j, e in enumerate(self.envs):
@@ -577,9 +577,10 @@ class _Group:
         for w, a, b in self.cost_plan:
             if a:
                 d = buf[a] - buf[b]
-                total += w * np.sqrt(np.einsum("ij,ij->i", d, d))
+                dist = np.sqrt(np.einsum("ij,ij->i", d, d))
+                total += dist if w == 1.0 else dist * w
             else:
-                total += w * np.einsum("ij,ij->i", self.ctrl, self.ctrl)
+                total += np.einsum("ij,ij->i", self.ctrl, self.ctrl) * w
         return total
 
 
@@ -613,7 +614,7 @@ class MultiWorldEnv:
 
     Worlds with equal observation shapes and action sizes form a group with
     one preallocated batch array per field. Per step, a group's controls are
-    clipped in one operation, its robot state is gathered by the backend's
+    clipped in one operation, its robot state is written by the backend's
     batch stepper (`Sim.batch`) straight into the batch arrays, and costs of
     the form `w * distance(a, b)` / `w * torque_squared()` are computed once
     for the whole group. `step` returns one observation dict per world whose
@@ -651,22 +652,26 @@ class MultiWorldEnv:
     def step(self, actions: Sequence[Array]) -> tuple[list[dict[str, Array]], Array, Array, Array, dict[str, Any]]:
         """Step every world once with its action; returns (observations, rewards,
         terminated, truncated, info) with `info["faults"]` mapping world -> fault."""
-        cost = np.zeros(self.n)
+        reward = np.empty(self.n)
         faults: dict[int, str] = {}
         for g in self.groups:
             c, f = g.step(actions)
-            cost[g.index] = c
-            faults.update({int(g.index[j]): why for j, why in f.items()})
+            reward[g.index] = c
+            if f:
+                faults.update({int(g.index[j]): why for j, why in f.items()})
+        np.negative(reward, out=reward)
         self.t += 1
         truncated = self.t >= self.horizon
-        for i, why in faults.items():
-            warnings.warn(f"world {self.envs[i].scene.world}: {why}; episode truncated", RuntimeWarning, stacklevel=2)
-            truncated[i] = True
-        bad = ~np.isfinite(cost)
-        if bad.any():
-            cost[bad] = 0.0
-            truncated |= bad
-        return self.obs, -cost, np.zeros(self.n, dtype=bool), truncated, {"faults": faults}
+        if faults or not math.isfinite(float(reward.sum())):
+            bad = ~np.isfinite(reward)
+            reward[bad] = 0.0
+            for i in np.nonzero(bad)[0].tolist():
+                faults.setdefault(i, "the cost is NaN or Inf")
+            for i, why in faults.items():
+                warnings.warn(f"world {self.envs[i].scene.world}: {why}; episode truncated", RuntimeWarning,
+                              stacklevel=2)
+                truncated[i] = True
+        return self.obs, reward, np.zeros(self.n, dtype=bool), truncated, {"faults": faults}
 
     def close(self) -> None:
         for e in self.envs:

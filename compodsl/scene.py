@@ -906,3 +906,48 @@ def wxyz_to_xyzw(q: Quat) -> tuple[float, float, float, float]:
 
 def xyzw_to_wxyz(q: Any) -> Quat:
     return (float(q[3]), float(q[0]), float(q[1]), float(q[2]))
+
+
+# ---- planar kinematics, for batches -----------------------------------------------------
+@dataclass(frozen=True)
+class PlanarChain:
+    """A serial chain of z-axis hinges with untilted bodies (a planar arm),
+    ending at its fingertip site: forward kinematics and fingertip velocity for
+    many worlds at once, in numpy. Exact (the engines compute the same sums),
+    and backend-neutral, so a batch of worlds needs no per-world kinematics call."""
+
+    base: np.ndarray  # (3,) world position of the root body
+    offsets: np.ndarray  # (n, 3): from joint i to joint i+1 in body i's frame; the last row ends at the site
+
+    def tip(self, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Fingertip positions and velocities, (k, 3) each, for joint angles and velocities (k, n)."""
+        theta, omega = np.cumsum(q, axis=1), np.cumsum(qd, axis=1)
+        c, s = np.cos(theta), np.sin(theta)
+        ox, oy, oz = self.offsets[:, 0], self.offsets[:, 1], self.offsets[:, 2]
+        vx, vy = c * ox - s * oy, s * ox + c * oy
+        pos = np.stack([vx.sum(1), vy.sum(1), np.full(len(q), oz.sum())], axis=1) + self.base
+        vel = np.stack([-(omega * vy).sum(1), (omega * vx).sum(1), np.zeros(len(q))], axis=1)
+        return pos, vel
+
+
+def planar_chain(robot: SceneElement | None) -> PlanarChain | None:
+    """The robot as a PlanarChain, or None when it is not one."""
+    if robot is None or robot.body is None or robot.fingertip is None:
+        return None
+    body: Body | None = robot.body
+    offsets: list[Vec3] = []
+    base: Vec3 = robot.body.pos
+    while body is not None:
+        j = body.joint
+        if j is None or j.type != "hinge" or tuple(j.axis) != (0.0, 0.0, 1.0) or body.quat != IDENTITY:
+            return None
+        moving = [c for c in body.children if c.joint is not None]
+        site = next((s for s in body.sites if s.name == robot.fingertip), None)
+        if site is not None and not moving:
+            offsets.append(site.pos)
+            return PlanarChain(np.asarray(base, dtype=float), np.asarray(offsets, dtype=float))
+        if len(moving) != 1:
+            return None
+        offsets.append(moving[0].pos)
+        body = moving[0]
+    return None

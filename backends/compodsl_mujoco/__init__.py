@@ -12,7 +12,6 @@ offscreen buffer): MuJoCo's defaults render ~25 frames/s here, these ~2,000.
 
 from __future__ import annotations
 
-import math
 import re
 from collections.abc import Sequence
 from pathlib import Path
@@ -100,6 +99,9 @@ def build_spec(scene: Scene, state: InitialState | None = None) -> mujoco.MjSpec
     spec.option.timestep = scene.settings.timestep
     spec.option.gravity = [0.0, 0.0, scene.settings.gravity]
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_EULER
+    # A NaN state must reach the env's fault check (and truncate the episode), not be
+    # silently replaced by MuJoCo's automatic reset to the initial pose.
+    spec.option.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
     spec.visual.quality.shadowsize = 0
     spec.visual.quality.offsamples = 0
     w = max([c.width for c in scene.cameras] + [MIN_OFFSCREEN[0]])
@@ -210,14 +212,20 @@ class MujocoSim:
                 for g in b.geoms:
                     self.seg_lut[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, g.name)] = idx + 1
         self._renderers: dict[tuple[int, int, bool], mujoco.Renderer] = {}
-        self._bad_qacc = self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC]  # a live view
-        self._bad_qacc_seen = self._bad_qacc.number
+        # True when the position/velocity stage (kinematics, sensors) matches the
+        # state. A MujocoBatch steps with plain mj_step and leaves it stale; the
+        # first query then runs mj_step1.
+        self._fresh = True
         # MjData's arrays are fixed views: take them once (each attribute access costs a binding call)
         self._qpos_view, self._qvel_view, self._ctrl_view = self.data.qpos, self.data.qvel, self.data.ctrl
         self._site_xpos, self._sensordata = self.data.site_xpos, self.data.sensordata
         self._xpos = self.data.xpos
         self._qpos_sl, self._qvel_sl = _as_slice(self.qpos_adr), _as_slice(self.dof_adr)
         mujoco.mj_forward(m, self.data)
+
+    def _sync(self) -> None:
+        mujoco.mj_step1(self.model, self.data)
+        self._fresh = True
 
     # -- control
     def reset(self, state: InitialState) -> None:
@@ -233,8 +241,8 @@ class MujocoSim:
         for jname, q in state.qpos.items():
             jid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, jname)
             d.qpos[m.jnt_qposadr[jid]] = q
-        self._bad_qacc_seen = self._bad_qacc.number
         mujoco.mj_forward(m, d)
+        self._fresh = True
 
     def step(self, ctrl: np.ndarray) -> None:
         """`substeps` physics steps with `ctrl`, split so that no stage is computed
@@ -244,47 +252,56 @@ class MujocoSim:
         the observation (`mj_step1` + `mj_step2` is exactly `mj_step`)."""
         m, d = self.model, self.data
         self._ctrl_view[:] = ctrl  # MuJoCo clamps to ctrlrange itself (ctrllimited)
-        mujoco.mj_step2(m, d)
-        if self.substeps > 1:
-            mujoco.mj_step(m, d, self.substeps - 1)
+        if self._fresh:
+            mujoco.mj_step2(m, d)
+            if self.substeps > 1:
+                mujoco.mj_step(m, d, self.substeps - 1)
+        else:
+            mujoco.mj_step(m, d, self.substeps)
         mujoco.mj_step1(m, d)
+        self._fresh = True
 
     def faulted(self) -> str | None:
-        """MuJoCo resets the state itself on a NaN/Inf acceleration and counts it in
-        a warning; divergence shows in the velocities. A few scalar reads."""
-        n = self._bad_qacc.number
-        if n != self._bad_qacc_seen:
-            self._bad_qacc_seen = n
-            return "mujoco found a bad acceleration (NaN or Inf) and reset the state"
-        # NaN in positions shows up as a bad acceleration above; divergence in the velocities
+        """NaN or Inf anywhere in the dynamics ends up in the velocities (MuJoCo's
+        automatic reset is off), and so does divergence: one dot product."""
         qvel = self._qvel_view
-        if not float(qvel @ qvel) < 1e8:
-            qpos = self._qpos_view
-            if not (np.isfinite(qpos).all() and np.isfinite(qvel).all()):
-                return "the state has NaN or Inf"
-            return "joint velocities above 1e4: the simulation diverged"
-        return None
+        if float(qvel @ qvel) < 1e8:
+            return None
+        if not (np.isfinite(self._qpos_view).all() and np.isfinite(qvel).all()):
+            return "the state has NaN or Inf"
+        return "joint velocities above 1e4: the simulation diverged"
 
     # -- state
     def qpos(self) -> np.ndarray:
+        if not self._fresh:
+            self._sync()
         return self._qpos_view[self._qpos_sl]
 
     def qvel(self) -> np.ndarray:
+        if not self._fresh:
+            self._sync()
         return self._qvel_view[self._qvel_sl]
 
     def set_joint_positions(self, q: Sequence[float]) -> None:
         self.data.qpos[self.qpos_adr] = q
         self.data.qvel[:] = 0
         mujoco.mj_forward(self.model, self.data)
+        self._fresh = True
 
     def site_position(self, site: str) -> np.ndarray:
+        if not self._fresh:
+            self._sync()
         return self._site_xpos[self.site_ids[site]].copy()
 
     def site_velocity(self, site: str) -> np.ndarray:
+        if not self._fresh:
+            self._sync()
         a = self.site_vel_adr[site]
         return self._sensordata[a:a + 3].copy()
 
     def site_jacobian(self, site: str) -> np.ndarray:
+        if not self._fresh:
+            self._sync()
         jacp = np.zeros((3, self.model.nv))
         mujoco.mj_jacSite(self.model, self.data, jacp, None, self.site_ids[site])
         return jacp[:, self.dof_adr]
@@ -300,6 +317,8 @@ class MujocoSim:
         return self.data.qfrc_bias[self.dof_adr].copy()
 
     def element_position(self, element: str) -> np.ndarray:
+        if not self._fresh:
+            self._sync()
         return self._xpos[self.body_ids[element]].copy()
 
     # -- images
@@ -329,11 +348,15 @@ class MujocoSim:
         return cam
 
     def render(self, camera: Camera) -> np.ndarray:
+        if not self._fresh:
+            self._sync()
         r = self._renderer(camera, False)
         r.update_scene(self.data, camera=self._camera(camera))
         return r.render()
 
     def segmentation(self, camera: Camera) -> np.ndarray:
+        if not self._fresh:
+            self._sync()
         r = self._renderer(camera, True)
         r.update_scene(self.data, camera=self._camera(camera))
         seg = r.render()
@@ -342,8 +365,8 @@ class MujocoSim:
         return np.where(geom, self.seg_lut[np.clip(ids, 0, len(self.seg_lut) - 1)], 0).astype(np.int32)
 
     @staticmethod
-    def batch(sims: Sequence[MujocoSim]) -> MujocoBatch:
-        return MujocoBatch(sims)
+    def batch(sims: Sequence[MujocoSim], outputs: dict[str, np.ndarray]) -> MujocoBatch:
+        return MujocoBatch(sims, outputs)
 
     def close(self) -> None:
         for r in self._renderers.values():
@@ -352,61 +375,92 @@ class MujocoSim:
 
 
 class MujocoBatch:
-    """Several MujocoSims with the same robot layout stepped together: one call
-    per world for the physics, then each robot-state field gathered for all
-    worlds into the caller's batch array, and one fault check for all."""
+    """Several MujocoSims with the same robot layout stepped together.
 
-    def __init__(self, sims: Sequence[MujocoSim]) -> None:
+    Robots that are planar chains (`compodsl.scene.PlanarChain`) are stepped
+    with the very call a raw loop makes, `mj_step(m, d, substeps)`, their joint
+    state copied into the batch arrays, and fingertip positions and velocities
+    computed for all worlds at once by planar kinematics (equal to MuJoCo's);
+    each world's kinematics stage is brought up to date only when something
+    reads it. Other robots take the split step and MuJoCo's sites.
+
+    `outputs` maps robot-state kinds (`compodsl.envs.BATCH_KINDS`) to the
+    caller's (worlds, ...) arrays, which the batch writes in place."""
+
+    def __init__(self, sims: Sequence[MujocoSim], outputs: dict[str, np.ndarray]) -> None:
+        from compodsl.scene import planar_chain
+
         self.sims = list(sims)
-        self.models = [s.model for s in sims]
-        self.datas = [s.data for s in sims]
-        self.ctrls = [s._ctrl_view for s in sims]
-        self.n = sims[0].substeps - 1
+        self.n = sims[0].substeps
         k, nj = len(sims), len(sims[0].dof_adr)
-        self.q, self.qd, self.tp, self.tv = np.zeros((k, nj)), np.zeros((k, nj)), np.zeros((k, 3)), np.zeros((k, 3))
+        self.q = outputs.get("joint_positions", np.zeros((k, nj)))
+        self.qd = outputs.get("joint_velocities", np.zeros((k, nj)))
+        self.tp = outputs.get("fingertip_position", np.zeros((k, 3)))
+        self.tv = outputs.get("fingertip_velocity", np.zeros((k, 3)))
+        chains = [planar_chain(s.scene.robot) for s in sims]
+        self.planar = all(c is not None for c in chains)
+        if self.planar:
+            # offsets as complex numbers x + iy: rotating by theta is multiplying by e^{i theta}
+            self.base = np.array([c.base for c in chains if c is not None])
+            off = np.array([c.offsets for c in chains if c is not None])
+            self.offsets = off[:, :, 0] + 1j * off[:, :, 1]
+            self.height = off[:, :, 2].sum(1) + self.base[:, 2]
+        self._rows: tuple[np.ndarray, list[np.ndarray]] | None = None
+        self._fast: list[tuple[Any, ...]] | None = None
         self.plan = []
         for s in sims:
             tip = s.scene.robot.fingertip if s.scene.robot is not None else None
             if tip is None:
                 raise ValueError("a MujocoBatch steps robots with a fingertip")
             a = s.site_vel_adr[tip]
-            self.plan.append((s.model, s.data, s._ctrl_view, (s._qpos_view, s._qpos_sl), (s._qvel_view, s._qvel_sl),
-                              (s._site_xpos, s.site_ids[tip]), (s._sensordata, slice(a, a + 3))))
+            self.plan.append((s, s.model, s.data, s._ctrl_view, s._qpos_view, s._qpos_sl, s._qvel_view, s._qvel_sl,
+                              s._site_xpos, s.site_ids[tip], s._sensordata, slice(a, a + 3)))
 
     def step(self, ctrl: np.ndarray) -> None:
-        """Step every world, copying its robot state into the batch arrays in the same pass."""
-        step1, step2, step, n = mujoco.mj_step1, mujoco.mj_step2, mujoco.mj_step, self.n
-        q, qd, tp, tv = self.q, self.qd, self.tp, self.tv
-        for j, (m, d, c, (qv, qs), (vv, vs), (xp, k), (sd, ss)) in enumerate(self.plan):
-            c[:] = ctrl[j]
-            step2(m, d)
-            if n:
+        """Step every world, writing the robot state into the output arrays."""
+        q, qd, n = self.q, self.qd, self.n
+        if self.planar:
+            if self._rows is None or self._rows[0] is not ctrl:
+                self._bind(ctrl)
+            step = mujoco.mj_step
+            for s, m, d, c, row, qsrc, qdst, vsrc, vdst in self._fast:  # type: ignore[union-attr]
+                c[:] = row
                 step(m, d, n)
-            step1(m, d)
+                s._fresh = False
+                qdst[:] = qsrc
+                vdst[:] = vsrc
+            z = np.exp(1j * np.cumsum(q, axis=1)) * self.offsets  # each link's vector, rotated
+            tip = z.sum(1)
+            vel = (1j * np.cumsum(qd, axis=1) * z).sum(1)  # d/dt of r e^{i theta} = i omega r e^{i theta}
+            tp, tv = self.tp, self.tv
+            tp[:, 0] = tip.real + self.base[:, 0]
+            tp[:, 1] = tip.imag + self.base[:, 1]
+            tp[:, 2] = self.height
+            tv[:, 0] = vel.real
+            tv[:, 1] = vel.imag
+            tv[:, 2] = 0.0
+            return
+        for j, (s, _, _, _, qv, qs, vv, vs, xp, k, sd, ss) in enumerate(self.plan):
+            s.step(ctrl[j])
             q[j] = qv[qs]
             qd[j] = vv[vs]
-            tp[j] = xp[k]
-            tv[j] = sd[ss]
+            self.tp[j] = xp[k]
+            self.tv[j] = sd[ss]
 
-    def gather(self, kind: str, out: np.ndarray) -> None:
-        """Copy a robot-state source (`compodsl.envs.BATCH_KINDS`) of every world into `out`."""
-        out[:] = {"joint_positions": self.q, "joint_velocities": self.qd, "fingertip_position": self.tp,
-                  "fingertip_velocity": self.tv}[kind]
+    def _bind(self, ctrl: np.ndarray) -> None:
+        """Views fixed for the loop: each world's control row, its MjData's joint
+        state and its rows of the output arrays (no indexing in the hot loop)."""
+        rows = [ctrl[j] for j in range(len(self.sims))]
+        self._rows = (ctrl, rows)
+        self._fast = [(s, m, d, c, rows[j], qv[qs], self.q[j], vv[vs], self.qd[j])
+                      for j, (s, m, d, c, qv, qs, vv, vs, *_) in enumerate(self.plan)]
 
     def faults(self) -> dict[int, str]:
-        out: dict[int, str] = {}
-        qd = self.qd
-        if not float(np.einsum("ij,ij->", qd, qd)) < 1e8 or not math.isfinite(float(self.q.sum())):
-            for j, s in enumerate(self.sims):  # NaN or divergence somewhere: find where
-                f = s.faulted()
-                if f is not None:
-                    out[j] = f
-            return out
-        for j, s in enumerate(self.sims):
-            if s._bad_qacc.number != s._bad_qacc_seen:
-                s._bad_qacc_seen = s._bad_qacc.number
-                out[j] = "mujoco found a bad acceleration (NaN or Inf) and reset the state"
-        return out
+        """One check over the batch's velocities; the worlds are looked at one by one only when it fails."""
+        qd = self.qd.ravel()
+        if float(qd @ qd) < 1e8:
+            return {}
+        return {j: f for j, s in enumerate(self.sims) if (f := s.faulted()) is not None}
 
 
 def _as_slice(idx: np.ndarray) -> slice | np.ndarray:

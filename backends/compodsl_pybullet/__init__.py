@@ -362,8 +362,8 @@ class PybulletSim:
         return out
 
     @staticmethod
-    def batch(sims: Sequence[PybulletSim]) -> PybulletBatch:
-        return PybulletBatch(sims)
+    def batch(sims: Sequence[PybulletSim], outputs: dict[str, np.ndarray]) -> PybulletBatch:
+        return PybulletBatch(sims, outputs)
 
     def close(self) -> None:
         if self.client >= 0:
@@ -383,11 +383,11 @@ class PybulletBatch:
     state read, one fingertip link read); the robot state lands in batch arrays
     that every requested field is copied from in one operation."""
 
-    def __init__(self, sims: Sequence[PybulletSim]) -> None:
+    def __init__(self, sims: Sequence[PybulletSim], outputs: dict[str, np.ndarray]) -> None:
         self.sims = list(sims)
+        self.outputs = outputs  # robot-state kind -> the caller's (worlds, ...) array, written in place
         k, nj = len(sims), len(sims[0].robot_joints)
         self.q, self.qd = np.zeros((k, nj)), np.zeros((k, nj))
-        self.tip_pos, self.tip_vel = np.zeros((k, 3)), np.zeros((k, 3))
         self.plan = []
         for s in sims:
             tip = s.scene.robot.fingertip if s.scene.robot is not None else None
@@ -416,15 +416,17 @@ class PybulletBatch:
                 tips.append(ls[4] + ls[6])
         qq = np.array([[x[:2] for x in row] for row in joint_rows])  # (worlds, joints, 2)
         self.q, self.qd = qq[:, :, 0], qq[:, :, 1]
+        out = self.outputs
+        if "joint_positions" in out:
+            out["joint_positions"][:] = self.q
+        if "joint_velocities" in out:
+            out["joint_velocities"][:] = self.qd
         if tips:
             t = np.array(tips)
-            self.tip_pos, self.tip_vel = t[:, :3], t[:, 3:]
-
-    def gather(self, kind: str, out: np.ndarray) -> None:
-        """Copy a robot-state source (`compodsl.envs.BATCH_KINDS`) of every world into `out`."""
-        src = {"joint_positions": self.q, "joint_velocities": self.qd, "fingertip_position": self.tip_pos,
-               "fingertip_velocity": self.tip_vel}[kind]
-        out[:] = src
+            if "fingertip_position" in out:
+                out["fingertip_position"][:] = t[:, :3]
+            if "fingertip_velocity" in out:
+                out["fingertip_velocity"][:] = t[:, 3:]
 
     def faults(self) -> dict[int, str]:
         if float(np.einsum("ij,ij->", self.qd, self.qd)) < 1e8 and math.isfinite(float(self.q.sum())):

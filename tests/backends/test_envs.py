@@ -114,3 +114,18 @@ def test_multi_world_stepping_equals_single_envs(backend: str) -> None:
             assert rew[i] == pytest.approx(r, rel=1e-5, abs=1e-6)
             assert truncated[i] == tr
     multi.close()
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_multi_world_fault_truncates_only_that_world(backend: str) -> None:
+    multi = make_multi_env(load("specs/modular/reach_positions.compo"), ["arm3/red", "arm3/green", "arm3/black"], backend)
+    multi.reset(seed=0)
+    multi.envs[1].sim.set_joint_positions([np.nan, 0.0, 0.0])
+    with pytest.warns(RuntimeWarning, match="arm3/green"):
+        _, reward, _, truncated, info = multi.step([np.zeros(3, dtype=np.float32)] * 3)
+    assert list(truncated) == [False, True, False] and set(info["faults"]) == {1}
+    assert np.isfinite(reward).all()
+    multi.reset_world(1, seed=0)
+    _, _, _, truncated, info = multi.step([np.zeros(3, dtype=np.float32)] * 3)
+    assert not truncated.any() and not info["faults"]
+    multi.close()

@@ -1,7 +1,9 @@
 <mujoco model="arm3_red">
   <compiler angle="radian" inertiafromgeom="false"/>
 
-  <option timestep="0.01" gravity="0 0 0"/>
+  <option timestep="0.01" gravity="0 0 0">
+    <flag autoreset="disable"/>
+  </option>
 
   <statistic extent="2" center="0 0 0"/>
 
