@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from lark import Lark, Token, Transformer
 from lark.exceptions import UnexpectedInput
@@ -475,7 +475,8 @@ def parse_source(text: str, file: str = "<string>") -> ast.SourceFile:
     _GUARDS.guard = Guard()
     try:
         try:
-            header, decls = parser.parse(text)
+            # The inline BuildAst turns the tree into `start`'s (header, decls).
+            header, decls = cast(tuple[Token, tuple[ast.Decl, ...]], parser.parse(text))
         except UnexpectedInput as failure:  # go on from there to find every syntax error
             _, diagnostics = parse_recovering(parser, text, file, failure)
             raise SyntaxCompoError(diagnostics or [Diagnostic("E001", "syntax error", Span.point(file, 1, 1))]) \
