@@ -401,6 +401,7 @@ class Recovery:
         self.lines = _Lines(text)
         self.diagnostics: list[Diagnostic] = []
         self.keywords = keyword_types(parser)
+        self.keyword_types = frozenset(self.keywords.values())
         self.top_words = top_level_words(parser)
         self._last_error_line = 0
         self._shifted_since_error = 99
@@ -436,10 +437,8 @@ class Recovery:
                 self._shifted_since_error += 1
             except UnexpectedToken as e:
                 self.unexpected(e, ps, tokens)
-        end = Token.new_borrow_pos("$END", "", last) if last is not None else Token("$END", "", 0, 1, 1)
-        if last is not None:
-            end = Token("$END", "", last.end_pos, last.end_line, last.end_column, last.end_line,
-                        last.end_column, last.end_pos)
+        end = Token("$END", "", 0, 1, 1) if last is None else \
+            Token("$END", "", last.end_pos, last.end_line, last.end_column, last.end_line, last.end_column, last.end_pos)
         try:
             return ps.feed_token(end, True)
         except UnexpectedToken as e:
@@ -449,16 +448,16 @@ class Recovery:
     def retype(self, tok: Token, ps: Any) -> Token:
         from compodsl.parser import retype_keyword
 
-        kind = self.keywords.get(str(tok)) if tok.type in ("NAME", *self.keywords.values()) else None
+        kind = self.keywords.get(str(tok)) if tok.type == "NAME" or tok.type in self.keyword_types else None
         if kind is not None and tok.type != kind:
             tok = Token.new_borrow_pos(kind, str(tok), tok)
-        return retype_keyword(tok, ps, frozenset(self.keywords.values()))
+        return retype_keyword(tok, ps, self.keyword_types)
 
     def report(self, d: Diagnostic) -> None:
         self.diagnostics.append(d)
         if len(self.diagnostics) >= MAX_SYNTAX_ERRORS:
             self.diagnostics.append(Diagnostic(
-                "E055", f"more than {MAX_SYNTAX_ERRORS} syntax errors; the rest of the file is not checked",
+                "E055", f"{MAX_SYNTAX_ERRORS} syntax errors; the rest of the file is not checked",
                 d.span, "fix these first (is this a compodsl file?)"))
             raise _TooManyErrors()
 
