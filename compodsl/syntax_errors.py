@@ -808,5 +808,6 @@ def parse_recovering(parser: Lark, text: str, file: str,
         result = None
         rec.report(Diagnostic(e.code, e.message, Span.point(file, e.token.line or 1, e.token.column or 1,
                                                             len(str(e.token)) or 1), e.hint))
-    diags = sorted(rec.diagnostics, key=lambda d: (d.span.line, d.span.column) if d.span else (0, 0))
+    # A line read again after an unclosed block may repeat a character error.
+    diags = sorted(dict.fromkeys(rec.diagnostics), key=lambda d: (d.span.line, d.span.column) if d.span else (0, 0))
     return result, diags
