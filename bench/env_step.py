@@ -9,6 +9,12 @@ substeps (control_dt / timestep physics steps per control step):
 (b) 16 worlds: `MultiWorldEnv.step` (batched observations and costs) against
     a bare loop stepping the same 16 models once each.
 
+Both sides run the same physics: in MuJoCo a constant torque of 0.5 N m on
+every joint (the raw loop sets `d.ctrl` once; MuJoCo keeps it), in PyBullet
+zero torque (a bare `stepSimulation` applies none: PyBullet clears torques
+after every step), which is its cheapest physics, so there the env's
+overhead weighs the most.
+
 World: `reach_positions` (state observations: joint angles and velocities,
 fingertip position and velocity, four block positions; cost = distance + 0.1
 torque squared). ratio = candidate rate / raw rate (> 1: candidate faster), the median over
@@ -35,6 +41,7 @@ import compodsl  # noqa: E402
 from compodsl.envs import CompoEnv, MultiWorldEnv, make_env  # noqa: E402
 
 SPEC = Path(__file__).resolve().parent.parent / "specs" / "modular" / "reach_positions.compo"
+TORQUE = {"mujoco": 0.5, "pybullet": 0.0}  # what the raw loop can hold on each engine (see above)
 
 
 def raw_stepper(env: CompoEnv, backend: str):  # type: ignore[no-untyped-def]
@@ -43,7 +50,7 @@ def raw_stepper(env: CompoEnv, backend: str):  # type: ignore[no-untyped-def]
         import mujoco
 
         m, d, n = env.sim.model, env.sim.data, env.sim.substeps  # type: ignore[attr-defined]
-        d.ctrl[:] = 0.5
+        d.ctrl[:] = TORQUE["mujoco"]
         return lambda: mujoco.mj_step(m, d, n)
     import pybullet as p
 
@@ -74,7 +81,7 @@ def bench_backend(spec: compodsl.ir.Spec, backend: str, steps: int, repeats: int
         spec, __import__("compodsl.scene", fromlist=["find_universe"]).find_universe(spec))]
     env = make_env(spec, "arm3/red", backend)
     env.reset(seed=0)
-    action = np.full(env.action_space.shape, 0.5, dtype=np.float32)
+    action = np.full(env.action_space.shape, TORQUE[backend], dtype=np.float32)
 
     def env_loop(n: int) -> None:
         step = env.step
@@ -96,7 +103,7 @@ def bench_backend(spec: compodsl.ir.Spec, backend: str, steps: int, repeats: int
 
         sim = env.sim
         c, uid, acts, joints = sim.client, sim.robot_uid, sim.act_joints, sim.robot_joints  # type: ignore[attr-defined]
-        forces = [0.5] * len(acts)
+        forces = [TORQUE[backend]] * len(acts)
 
         def floor_loop(n: int) -> None:
             for _ in range(n):
@@ -110,7 +117,7 @@ def bench_backend(spec: compodsl.ir.Spec, backend: str, steps: int, repeats: int
     multi = MultiWorldEnv(envs)
     multi.reset(seed=0)
     groups = len(multi.groups)
-    actions = [np.full(e.action_space.shape, 0.5, dtype=np.float32) for e in envs]
+    actions = [np.full(e.action_space.shape, TORQUE[backend], dtype=np.float32) for e in envs]
     raws = [raw_stepper(e, backend) for e in envs]
 
     def multi_loop(n: int) -> None:

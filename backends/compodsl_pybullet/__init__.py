@@ -35,7 +35,7 @@ import pybullet as p
 from compodsl.backend import Capabilities
 from compodsl.envs import OBSERVATIONS
 from compodsl.errors import BackendError, Diagnostic
-from compodsl.scene import Camera, InitialState, Scene, SceneElement, wxyz_to_xyzw
+from compodsl.scene import Camera, InitialState, PlanarChain, Scene, SceneElement, wxyz_to_xyzw
 from compodsl_pybullet.urdf import UrdfLinks, element_urdf
 
 __all__ = ["PybulletBackend", "PybulletSim"]
@@ -388,10 +388,15 @@ class PybulletBatch:
         self.outputs = outputs  # robot-state kind -> the caller's (worlds, ...) array, written in place
         k, nj = len(sims), len(sims[0].robot_joints)
         self.q, self.qd = np.zeros((k, nj)), np.zeros((k, nj))
+        from compodsl.scene import planar_chain
+
+        chains = [planar_chain(s.scene.robot) for s in sims]
+        # planar arms: the fingertip from the core's planar kinematics, saving a link read per world
+        self.chains = [c for c in chains if c is not None] if all(c is not None for c in chains) else None
         self.plan = []
         for s in sims:
             tip = s.scene.robot.fingertip if s.scene.robot is not None else None
-            uid, link = s.links[tip] if tip is not None else (-1, -1)
+            uid, link = s.links[tip] if tip is not None and self.chains is None else (-1, -1)
             self.plan.append((s.client, s.robot_uid, s.act_joints, s.robot_joints, uid, link, s.servo))
 
     def step(self, ctrl: np.ndarray) -> None:
@@ -427,6 +432,12 @@ class PybulletBatch:
                 out["fingertip_position"][:] = t[:, :3]
             if "fingertip_velocity" in out:
                 out["fingertip_velocity"][:] = t[:, 3:]
+        elif self.chains is not None and ("fingertip_position" in out or "fingertip_velocity" in out):
+            pos, vel = planar_tips(self.chains, self.q, self.qd)
+            if "fingertip_position" in out:
+                out["fingertip_position"][:] = pos
+            if "fingertip_velocity" in out:
+                out["fingertip_velocity"][:] = vel
 
     def faults(self) -> dict[int, str]:
         if float(np.einsum("ij,ij->", self.qd, self.qd)) < 1e8 and math.isfinite(float(self.q.sum())):
@@ -438,3 +449,13 @@ class PybulletBatch:
             if f is not None:
                 out[j] = f
         return out
+
+
+def planar_tips(chains: Sequence[PlanarChain], q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Fingertip positions and velocities of worlds whose robots are planar chains of one length."""
+    base = np.array([c.base for c in chains])
+    off = np.array([c.offsets for c in chains])
+    z = np.exp(1j * np.cumsum(q, axis=1)) * (off[:, :, 0] + 1j * off[:, :, 1])
+    tip, vel = z.sum(1), (1j * np.cumsum(qd, axis=1) * z).sum(1)
+    pos = np.stack([tip.real, tip.imag, off[:, :, 2].sum(1)], axis=1) + base
+    return pos, np.stack([vel.real, vel.imag, np.zeros(len(q))], axis=1)

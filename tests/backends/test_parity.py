@@ -163,3 +163,24 @@ def test_position_servos_track_their_targets_alike(tmp_path) -> None:  # type: i
         o1, *_ = mj.step(target)
         o2, *_ = pb.step(target)
     np.testing.assert_allclose(o1["qpos"], o2["qpos"], atol=1e-3)
+
+
+@pytest.mark.parametrize("spec_file,world", ROBOT_WORLDS)
+def test_core_planar_kinematics_equal_both_engines(spec_file: str, world: str) -> None:
+    """The batch steppers' fingertip (core planar kinematics) against each engine's own."""
+    from compodsl.scene import planar_chain
+
+    mj, pb = pair(spec_file, world)
+    chain = planar_chain(mj.scene.robot)
+    assert chain is not None
+    tip = mj.scene.robot.fingertip  # type: ignore[union-attr]
+    rng = np.random.default_rng(2)
+    for _ in range(100):
+        q = rng.uniform(-3, 3, len(chain.offsets))
+        qd = rng.uniform(-2, 2, len(chain.offsets))
+        pos, vel = chain.tip(q[None], qd[None])
+        for env in (mj, pb):
+            env.reset(seed=0)
+            env.sim.set_joint_positions(q)
+            np.testing.assert_allclose(pos[0], env.sim.site_position(tip), atol=1e-6)
+        np.testing.assert_allclose(vel[0], mj.sim.site_jacobian(tip) @ qd, atol=1e-9)
