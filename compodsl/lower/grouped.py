@@ -60,26 +60,54 @@ class GroupedPolicy(nn.Module):
         self.stackable = {n: strategy == "stack" and _identical([m for m, _ in g]) for n, g in self.groups.items()}
 
     def forward(self, batch: dict[str, dict[str, Tensor]]) -> dict[str, Tensor]:
+        """Each world's actions (B_w, A_w), as the per-world loop returns them."""
+        out: dict[str, Tensor] = {}
+        for names, sizes, y in self.forward_groups(batch):
+            parts = (y,) if len(names) == 1 else torch.split(y, sizes, dim=0)
+            out.update(zip(names, parts, strict=True))
+        return {n: out[n] for n in self.names}
+
+    def forward_groups(self, batch: dict[str, dict[str, Tensor]]) -> list[tuple[list[str], list[int], Tensor]]:
+        """The root family's outputs before the final scatter: per root member,
+        the worlds it served, their sample counts and one concatenated tensor
+        (a loss can be computed on it directly, without splitting)."""
         obs = [batch[n] for n in self.names]
+        bsz = [next(iter(o.values())).shape[0] for o in obs]  # every field of a world has its batch size
         outs: list[dict[str, Tensor]] = [{} for _ in self.worlds]
+        result: list[tuple[list[str], list[int], Tensor]] = []
         for fam in self.order:
             plans = self.plans[fam]
             gathered = []
             for member, idx in self.groups[fam]:
-                per_world = [[gather_input(p, obs[i], outs[i], self.table, self.bank.embeddings) for p in plans]
-                             for i in idx]
-                sizes = [x[0].shape[0] for x in per_world]
-                ins = [x[0] if len(idx) == 1 else torch.cat(x, dim=0) for x in zip(*per_world, strict=False)]
+                sizes = [bsz[i] for i in idx]
+                ins = [self._gather(p, idx, obs, outs) for p in plans]
                 gathered.append((member, idx, sizes, ins))
             if self.stackable[fam] and len(gathered) > 1:
                 results = _run_stacked([g[0] for g in gathered], [g[3] for g in gathered])
             else:
                 results = [member(ins) for member, _, _, ins in gathered]
-            for (_, idx, sizes, _), y in zip(gathered, results, strict=False):
+            for (_, idx, sizes, _), y in zip(gathered, results, strict=True):
+                if fam == self.root:
+                    result.append(([self.names[i] for i in idx], sizes, y))
+                    continue
                 parts = (y,) if len(idx) == 1 else torch.split(y, sizes, dim=0)
-                for i, part in zip(idx, parts, strict=False):
+                for i, part in zip(idx, parts, strict=True):
                     outs[i][fam] = part
-        return {n: o[self.root] for n, o in zip(self.names, outs, strict=False)}
+        return result
+
+    def _per_world(self, p: InputPlan, idx: list[int], obs: list[dict[str, Tensor]],
+                   outs: list[dict[str, Tensor]]) -> list[Tensor]:
+        return [gather_input(p, obs[i], outs[i], self.table, self.bank.embeddings) for i in idx]
+
+    def _gather(self, p: InputPlan, idx: list[int], obs: list[dict[str, Tensor]],
+                outs: list[dict[str, Tensor]]) -> Tensor:
+        """One input of a member for all the worlds it serves, as one tensor."""
+        if len(idx) == 1:
+            return gather_input(p, obs[idx[0]], outs[idx[0]], self.table, self.bank.embeddings)
+        if p.kind == "side" and len(p.fields) > 1:
+            # concatenate each field across worlds, then the fields: 2 copies instead of one per world
+            return torch.cat([torch.cat([obs[i][f] for i in idx], dim=0) for f in p.fields], dim=-1)
+        return torch.cat(self._per_world(p, idx, obs, outs), dim=0)
 
 
 def _identical(members: list[BankModule]) -> bool:

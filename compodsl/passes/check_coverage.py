@@ -76,7 +76,7 @@ def check_coverage(c: Compilation) -> Compilation:
             continue
         i = w.space.dovs.index(f.dov)
         for j, v in enumerate(info.values):
-            n = plan.count("train", (i, j))
+            n = plan.count_with("train", i, j)
             trained[(f.name, v)] = n
             if n == 0:
                 world = w.first_with(f.dov, v)

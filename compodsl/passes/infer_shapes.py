@@ -288,7 +288,8 @@ class _LayerError(Exception):
 
 
 class ShapeInference:
-    def __init__(self, c: Compilation) -> None:
+    def __init__(self, c: Compilation, table: ShapeTable | None = None) -> None:
+        """Start shape inference, or (given the pass's table) continue typing from it."""
         self.c = c
         self.spec = c.spec
         self.worlds = c.need_worlds()
@@ -297,7 +298,15 @@ class ShapeInference:
         rd = self.worlds.robot_dov
         self.robot_dov = rd.name if rd is not None else None
         self.robots: dict[str, RobotFacts] = {}
-        if rd is not None:
+        self.fields: dict[str, ObsField] = {}
+        self.embeddings: dict[str, EmbeddingShapes] = {}
+        self.outputs: dict[str, Fact] = {}
+        if table is not None:
+            self.robots = table.robots
+            self.fields = table.fields
+            self.embeddings = dict(table.embeddings)
+            self.outputs = {fs.family.decl.output: fs.out for fs in table.families.values()}
+        elif rd is not None:
             for v in rd.decl.values:
                 target = v.value.target  # type: ignore[union-attr]
                 el = find(self.spec, target)
@@ -306,9 +315,6 @@ class ShapeInference:
         else:
             for el, owner in self._scene_robots():
                 self.robots[el.name] = robot_facts(el.value, owner)
-        self.fields: dict[str, ObsField] = {}
-        self.embeddings: dict[str, EmbeddingShapes] = {}
-        self.outputs: dict[str, Fact] = {}
 
     def _scene_robots(self) -> list[tuple[ir.Element, ir.Spec]]:
         r = setting(self.worlds.universe.settings, "robot")

@@ -137,9 +137,33 @@ class SplitPlan:
             n_train = total - held + kept
         return n_train if split == "train" else total - n_train
 
+    @cached_property
+    def _mentioned(self) -> list[set[int]]:
+        """Per DoV, the values some pattern, the rule or a kept world names; all other
+        values of that DoV are alike, so their per-value answers are computed once."""
+        out: list[set[int]] = [set() for _ in self.sizes]
+        for b, _ in self.holdout + self.train:
+            for d, x in enumerate(b):
+                if x is not None:
+                    out[d].add(x)
+        if self.rule is not None:
+            out[self.rule.dov].add(self.rule.value)
+            for k in self._kept():
+                for d, x in enumerate(k):
+                    out[d].add(x)
+        return out
+
+    def count_with(self, split: Split, dov: int, value: int) -> int:
+        """`count(split, (dov, value))`, memoised over values no pattern tells apart."""
+        key = (split, dov, value if value in self._mentioned[dov] else -1)
+        memo = self.__dict__.setdefault("_memo", {})
+        if key not in memo:
+            memo[key] = self.count(split, (dov, value))
+        return memo[key]  # type: ignore[no-any-return]
+
     def trains(self, dov: int, value: int) -> bool:
         """Does some training world have DoV `dov` = `value`?"""
-        return self.count("train", (dov, value)) > 0
+        return self.count_with("train", dov, value) > 0
 
     def covering_pattern(self, dov: int, value: int) -> ir.WorldPattern | None:
         """The first holdout pattern that holds out worlds with this value (for hints)."""

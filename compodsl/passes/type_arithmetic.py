@@ -48,10 +48,7 @@ def _scalar(s: Shape) -> str:
 
 def type_arithmetic(c: Compilation) -> Compilation:
     table = c.need_shapes()
-    inf = ShapeInference(c)
-    inf.fields = table.fields
-    inf.embeddings = dict(table.embeddings)
-    inf.outputs = {fs.family.decl.output: fs.out for fs in table.families.values()}
+    inf = ShapeInference(c, table)
     constraints = []
     for k in c.spec.of_kind(ir.Constraint):
         try:

@@ -1,0 +1,164 @@
+"""Grouped multi-world training steps against the per-world loop (issue 3).
+
+For the `reach_positions` (state) and `reach_colors` (image) module banks, at
+25 and 256 samples per training world, one full training step (forward,
+backward, Adam) is timed in one run, on the same data and the same bank:
+
+- baseline: the per-world loop, each training world's `WorldPolicy` on its
+  own samples, losses summed;
+- candidate: grouped execution (`GroupedPolicy`): each bank module runs once
+  on all samples routed to it (gather/scatter by world); the `stack` variant
+  additionally vmaps structurally identical members over stacked weights.
+
+Steps alternate between the methods so both see the same machine load.
+Prints one JSON line; `ratio` = loop time / grouped time for the state bank at
+25 samples per world (goal >= 2.5), `results` has every configuration
+(goal >= 1.0 for the image bank).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+
+import compodsl
+from compodsl.lower.grouped import GroupedPolicy
+from compodsl.passes.infer_shapes import ShapeInference
+from compodsl.program import Program
+
+ROOT = Path(__file__).resolve().parents[1]
+BANKS = {"state": "specs/modular/reach_positions.compo", "image": "specs/modular/reach_colors.compo"}
+
+
+def batch_for(p: Program, n: int, seed: int) -> tuple[dict[str, dict[str, torch.Tensor]], dict[str, torch.Tensor]]:
+    gen = torch.Generator().manual_seed(seed)
+    obs, targets = {}, {}
+    for w in p.train_worlds():
+        pol = p.policy(w)
+        obs[w.name] = {k: torch.rand((n,) + s, generator=gen) for k, s in pol.obs_shapes().items()}
+        for a in p.spec.of_kind(compodsl.ir.Attention):
+            obs[w.name][a.name] = torch.rand((n,) + ShapeInference(p.compilation).proposals_shape(a), generator=gen)
+        targets[w.name] = torch.randn(n, p.compilation.need_shapes().action_size(w), generator=gen)
+    return obs, targets
+
+
+def make_steps(p: Program, n: int) -> dict[str, Callable[[], float]]:
+    torch.manual_seed(0)
+    bank = p.new_bank(seed=0).train()
+    # fused Adam for both: the optimiser is a fixed cost per step, the same for either method
+    opt = torch.optim.Adam(bank.parameters(), lr=1e-3, weight_decay=0.005, fused=True)
+    obs, targets = batch_for(p, n, seed=1)
+    worlds = p.train_worlds()
+    policies = [p.policy(w, bank=bank) for w in worlds]
+    grouped = {s: GroupedPolicy(p, worlds, bank, strategy=s) for s in ("gather", "stack")}
+
+    def loss_of(out: dict[str, torch.Tensor]) -> torch.Tensor:
+        return torch.stack([torch.nn.functional.mse_loss(out[w], targets[w]) for w in out]).sum()
+
+    def loop() -> float:
+        opt.zero_grad(set_to_none=True)
+        loss = loss_of({pol.world.name: pol(obs[pol.world.name]) for pol in policies})
+        loss.backward()
+        opt.step()
+        return float(loss.detach())
+
+    def grouped_loss(strategy: str) -> torch.Tensor:
+        # the same loss, sum over worlds of each world's mean squared error, computed
+        # per root member on its concatenated output (no scatter back to worlds)
+        total = []
+        for names, sizes, y in grouped[strategy].forward_groups(obs):
+            t = targets[names[0]] if len(names) == 1 else torch.cat([targets[w] for w in names])
+            sq = (y - t).pow(2)
+            if len(set(sizes)) == 1:
+                total.append(sq.sum() / (sizes[0] * y.shape[1]))
+            else:
+                w = torch.cat([torch.full((s,), 1.0 / (s * y.shape[1])) for s in sizes])
+                total.append((sq.sum(1) * w).sum())
+        return torch.stack(total).sum()
+
+    def run(strategy: str) -> Callable[[], float]:
+        def step() -> float:
+            opt.zero_grad(set_to_none=True)
+            loss = grouped_loss(strategy)
+            loss.backward()
+            opt.step()
+            return float(loss.detach())
+        return step
+
+    with torch.no_grad():  # both methods compute the same loss on the same data
+        bank.eval()
+        a = float(loss_of({pol.world.name: pol(obs[pol.world.name]) for pol in policies}))
+        b = float(grouped_loss("gather"))
+        bank.train()
+    assert abs(a - b) <= 1e-5 * max(1.0, abs(a)), (a, b)
+
+    return {"loop": loop, "gather": run("gather"), "stack": run("stack")}
+
+
+def timed(steps: dict[str, Callable[[], float]], rounds: int, warmup: int = 2) -> dict[str, tuple[float, float]]:
+    """(fastest, median) seconds per step of each method. The fastest step is the
+    figure compared: other engineers' jobs share these cores, and the minimum over
+    interleaved rounds is the least disturbed by them; the median is reported too."""
+    for _ in range(warmup):
+        for f in steps.values():
+            f()
+    times: dict[str, list[float]] = {k: [] for k in steps}
+    for _ in range(rounds):
+        for k, f in steps.items():  # interleaved: every method sees the same load
+            t = time.perf_counter()
+            f()
+            times[k].append(time.perf_counter() - t)
+    return {k: (min(v), statistics.median(v)) for k, v in times.items()}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--rounds", type=int, default=30, help="timed steps per method (state bank)")
+    ap.add_argument("--image-rounds", type=int, default=6, help="timed steps per method (image bank)")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch threads (default 1: the cores are shared, more threads only add contention)")
+    ap.add_argument("--banks", nargs="+", choices=sorted(BANKS), default=list(BANKS))
+    args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    os.chdir(ROOT)
+    results = []
+    for bank, spec in BANKS.items():
+        if bank not in args.banks:
+            continue
+        p = compodsl.compile(spec)
+        for n in (25, 256):
+            rounds = args.rounds if bank == "state" else args.image_rounds
+            t = timed(make_steps(p, n), rounds)
+            results.append({"bank": bank, "samples_per_world": n, "worlds": len(p.train_worlds()),
+                            "modules": p.module_count(),
+                            **{f"{k}_ms": round(v[0] * 1e3, 3) for k, v in t.items()},
+                            **{f"{k}_median_ms": round(v[1] * 1e3, 3) for k, v in t.items()},
+                            "ratio_gather": round(t["loop"][0] / t["gather"][0], 3),
+                            "ratio_stack": round(t["loop"][0] / t["stack"][0], 3),
+                            "ratio_gather_median": round(t["loop"][1] / t["gather"][1], 3)})
+            print(json.dumps(results[-1]), flush=True)
+    head = next((r for r in results if r["bank"] == "state" and r["samples_per_world"] == 25), results[0])
+    image_min = min((r["ratio_gather"] for r in results if r["bank"] == "image"), default=None)
+    load = os.getloadavg()[0]
+    print(json.dumps({
+        "bench": "multiworld", "ratio": head["ratio_gather"],
+        "baseline": "per-world loop of WorldPolicy (forward, backward, Adam), reach_positions, 25 samples/world",
+        "candidate": "GroupedPolicy gather/scatter, same bank, data and optimiser",
+        "goal": {"state": 2.5, "image": 1.0},
+        "image_ratio_min": image_min,
+        "threads": torch.get_num_threads(), "load_avg": round(load, 2), "cores": os.cpu_count(),
+        "timing": "fastest of interleaved steps (medians in results)",
+        "results": results,
+    }))
+
+
+if __name__ == "__main__":
+    main()
