@@ -515,3 +515,37 @@ def test_generated_specs_round_trip(data: st.DataObject) -> None:
     kept = [c.text for c in parse_source(once, "gen.compo").comments]
     assert Counter(kept) == Counter(comments)
     assert all(len(line) <= 100 or "#" in line or '"' in line for line in once.splitlines())
+
+
+# ---- IR built in Python ------------------------------------------------------------
+def ir_values(depth: int = 3) -> st.SearchStrategy[compodsl.ir.Node]:
+    """Plain-data IR values as `parse` builds them (negatives are `Neg`)."""
+    ir = compodsl.ir
+    unsigned = st.one_of(st.integers(0, 10**30), st.floats(0, allow_nan=False, allow_infinity=False))
+    leaf = st.one_of(
+        unsigned.map(lambda v: ir.Number(value=v)),
+        st.text(st.characters(exclude_categories=[]), max_size=12).map(lambda s: ir.String(value=s)),
+        st.booleans().map(lambda b: ir.Bool(value=b)),
+        st.tuples(st.integers(0, 99), st.integers(0, 99)).map(lambda t: ir.Size(rows=t[0], cols=t[1])),
+        st.tuples(unsigned, unsigned).map(lambda t: ir.Range(lo=t[0], hi=t[1])),
+    )
+    if depth == 0:
+        return leaf
+    sub = ir_values(depth - 1)
+    return st.one_of(
+        leaf,
+        st.lists(sub, max_size=4).map(lambda xs: ir.List(items=tuple(xs))),
+        sub.map(lambda x: ir.Neg(operand=x)),
+        st.tuples(st.sampled_from("+-*/"), sub, sub).map(lambda t: ir.BinOp(op=t[0], left=t[1], right=t[2])),
+    )
+
+
+@settings(max_examples=150, derandomize=True, deadline=None)
+@given(st.lists(ir_values(), min_size=1, max_size=6))
+def test_python_built_values_print_and_read_back_equal(values: list[compodsl.ir.Node]) -> None:
+    ir = compodsl.ir
+    spec = ir.Spec(decls=tuple(ir.Let(name=f"v{i}", value=v) for i, v in enumerate(values)))
+    text = compodsl.format(spec)
+    assert compodsl.parse(text) == spec
+    assert format_text(text) == text
+    assert spec_from_json(spec_to_json(spec)) == spec
