@@ -213,8 +213,10 @@ def _grid(c: Compilation, gx: object) -> None:
                     total += 1
                     held += plan.split(World(names, (r, k) + combo)) == "holdout"
                 grid[i, j] = held / max(total, 1)
-    gx.imshow(grid, cmap=ListedColormap([TRAIN_COLOR, HOLDOUT_COLOR]) if len(dovs) <= 2 else "Oranges",
-              vmin=0, vmax=1, aspect="auto")
+    im = gx.imshow(grid, cmap=ListedColormap([TRAIN_COLOR, HOLDOUT_COLOR]) if len(dovs) <= 2 else "Oranges",
+                   vmin=0, vmax=1, aspect="auto")
+    if len(dovs) > 2:
+        gx.figure.colorbar(im, ax=gx, fraction=0.046, pad=0.04, label="share of worlds held out")
     gx.set_yticks(range(len(rv)), rv, fontsize=9)
     gx.set_xticks(range(len(cv)), cv, fontsize=9, rotation=30 if len(cv) > 6 else 0)
     gx.set_ylabel(rows.name + (f" (first {MAX_GRID} of {len(rows.values)})" if len(rows.values) > MAX_GRID else ""))
