@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import random
 import re
 import tempfile
 from collections import Counter
@@ -454,23 +455,22 @@ TOKEN = re.compile(r'"(?:[^"\\\n]|\\.)*"|->|\.\.|[0-9]+x[0-9]+|[0-9]+(?:\.[0-9]+
 
 @st.composite
 def messy(draw: st.DrawFn, text: str) -> tuple[str, list[str]]:
-    """The same tokens with random spacing and comments between them."""
-    tokens = TOKEN.findall(text)
+    """The same tokens with random spacing and comments between them (one
+    drawn seed drives a PRNG, so long files stay cheap for hypothesis)."""
+    rng = random.Random(draw(st.integers(0, 2**32)))
     out: list[str] = []
     comments: list[str] = []
-    for i, tok in enumerate(tokens):
+    for i, tok in enumerate(TOKEN.findall(text)):
         out.append(tok)
         if tok.startswith("#"):
             comments.append(tok)
             out.append("\n")
-            continue
-        r = draw(st.integers(0, 99))
-        if i > 1 and r < 6:
-            c = f"# c{len(comments)}" + draw(st.sampled_from(["", " note", "  tail ", " # x", ' "q"']))
+        elif i > 1 and rng.random() < 0.06:
+            c = f"# c{len(comments)}" + rng.choice(["", " note", "  tail ", " # x", ' "q"'])
             comments.append(c.rstrip())
-            out.append(draw(st.sampled_from(["  ", " "])) + c + "\n" + draw(st.sampled_from(["", "  ", "\n"])))
+            out.append(rng.choice(["  ", " "]) + c + "\n" + rng.choice(["", "  ", "\n"]))
         else:
-            out.append(draw(st.sampled_from([" "] * 6 + ["\n", "  ", "\n\n  ", "\t"])))
+            out.append(rng.choice([" "] * 6 + ["\n", "  ", "\n\n  ", "\t"]))
     return "".join(out), comments
 
 
@@ -549,3 +549,20 @@ def test_python_built_values_print_and_read_back_equal(values: list[compodsl.ir.
     assert compodsl.parse(text) == spec
     assert format_text(text) == text
     assert spec_from_json(spec_to_json(spec)) == spec
+
+
+SHIPPED = sorted((Path(__file__).resolve().parents[2] / "specs").rglob("*.compo"))
+
+
+@settings(max_examples=40, derandomize=True, deadline=None, phases=[Phase.explicit, Phase.generate],
+          suppress_health_check=[HealthCheck.too_slow])
+@given(st.data())
+def test_shipped_specs_respaced_with_comments_format_the_same(data: st.DataObject) -> None:
+    """The thesis specs, every token re-spaced and comments dropped in anywhere."""
+    path = data.draw(st.sampled_from(SHIPPED))
+    text = path.read_text(encoding="utf-8")
+    noisy, comments = data.draw(messy(text))
+    once = format_text(noisy, str(path))
+    same(compodsl.parse(once, str(path)), compodsl.parse(text, str(path)))
+    assert format_text(once, str(path)) == once
+    assert Counter(c.text for c in parse_source(once).comments) == Counter(comments)
