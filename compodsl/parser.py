@@ -232,7 +232,7 @@ class BuildAst(Transformer[Token, Any]):
     def false(self, c: list[Token]) -> ast.Bool:
         return ast.Bool(self._tspan(c[0]), False)
 
-    def list(self, c: list[Any]) -> ast.ListExpr:
+    def list_expr(self, c: list[Any]) -> ast.ListExpr:
         return ast.ListExpr(self._span(c), tuple(x for x in self._v(c) if x is not None))
 
     def range(self, c: list[Token]) -> ast.Range:
@@ -378,7 +378,7 @@ class BuildAst(Transformer[Token, Any]):
     def universe_decl(self, c: list[Any]) -> ast.Universe:
         brace = next(i for i, x in enumerate(c) if isinstance(x, Token) and x.type == "LBRACE")
         dovs = tuple(x for x in c[:brace] if isinstance(x, ast.Name))
-        items = tuple(x for x in c[brace:] if isinstance(x, ast.Node))
+        items: tuple[Any, ...] = tuple(x for x in c[brace:] if isinstance(x, ast.Node))
         return ast.Universe(self._span(c), str(c[1]), dovs, items)
 
     def arch_decl(self, c: list[Any]) -> ast.Arch:
@@ -388,7 +388,7 @@ class BuildAst(Transformer[Token, Any]):
         lpar = next(i for i, x in enumerate(c) if isinstance(x, Token) and x.type == "LPAR")
         rpar = max(i for i, x in enumerate(c) if isinstance(x, Token) and x.type == "RPAR" and i > lpar
                    and isinstance(c[i + 1], Token) and str(c[i + 1]) == "->")
-        inputs = tuple(x for x in c[lpar + 1:rpar] if isinstance(x, ast.Node))
+        inputs: tuple[Any, ...] = tuple(x for x in c[lpar + 1:rpar] if isinstance(x, ast.Node))
         body = c[-1]
         if isinstance(body, Token):  # "{" pipeline "}" arrives as three children
             body = c[-2]
@@ -417,7 +417,7 @@ class BuildAst(Transformer[Token, Any]):
 
     def _run(self, block: str, c: list[Any]) -> ast.Run:
         name = str(c[1]) if c[1] is not None else None
-        items = tuple(x for x in c[2:] if isinstance(x, ast.Node))
+        items: tuple[Any, ...] = tuple(x for x in c[2:] if isinstance(x, ast.Node))
         return ast.Run(self._span(c), block, name, items)
 
     def train_decl(self, c: list[Any]) -> ast.Run:
