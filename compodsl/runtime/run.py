@@ -19,8 +19,7 @@ import json
 import os
 import shutil
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -31,7 +30,7 @@ from compodsl.errors import CompoError, Diagnostic
 from compodsl.runtime import files, report
 from compodsl.runtime.collect import Executor, LocalExecutor, Setup, collect, jobs_for, merge
 from compodsl.runtime.evaluate import EvalJob, evaluate_world
-from compodsl.runtime.plan import make_plan
+from compodsl.runtime.plan import RunPlan, make_plan
 from compodsl.runtime.train import Interrupted, TrainConfig, train_round, world_data
 
 STATE = "state.json"
@@ -111,115 +110,147 @@ def run(opts: RunOptions, executor: Executor | None = None) -> dict[str, Any]:
 
 def _run(opts: RunOptions, executor: Executor | None) -> dict[str, Any]:
     t_start = time.perf_counter()
-    out = Path(opts.out or default_out(opts))
     import compodsl
 
     program = compodsl.compile(opts.spec, seed=opts.seed)
     plan = make_plan(program, opts.budget)
-    identity = {"spec": str(opts.spec), "spec_sha256": program.spec_sha256, "backend": opts.backend,
-                "seed": opts.seed, "budget": opts.budget, "versions": report.versions()}
-    state = _open_state(out, identity, opts.resume)
-    wall: dict[str, float] = state.setdefault("wall", {})
-    wall["compile"] = time.perf_counter() - t_start
-    setup = Setup(str(Path(opts.spec)), program.universe.name, opts.backend)
-    train_worlds = [w.name for w in program.train_worlds()]
     if plan.train.worlds != "train":
         raise CompoError(Diagnostic("E620", f"`worlds = {plan.train.worlds}` in a train block is not run by "
                                     "`compodsl run` yet", None, "train the universe's training split"))
-    all_worlds = [w.name for w in program.worlds]
-    experts = {w: plan.expert_for(program, program.world(w)).as_job() for w in all_worlds}
     workers = opts.workers or ((os.cpu_count() or 1) if opts.budget == "full" else 1)
     pool = executor or LocalExecutor(workers)
-
-    @contextmanager
-    def stage(name: str, kind: str) -> Iterator[None]:
-        t0 = time.perf_counter()
-        yield
-        wall[kind] = wall.get(kind, 0.0) + time.perf_counter() - t0
-        state["done"].append(name)
-        files.write_json(out / STATE, state)
-        if opts.stop_after == name:
-            raise Interrupted(f"stopped after stage {name}")
-
-    histories: list[dict[str, Any]] = state.setdefault("histories", [])
-    bank = program.new_bank(opts.seed)
     try:
         with Progress(opts.progress) as bars:
+            pipeline = Pipeline(opts, program, plan, pool, bars, workers)
+            pipeline.wall["compile"] = time.perf_counter() - t_start
             for r in range(plan.rounds):
-                data_dir = out / "data" / f"round{r}"
-                if f"collect:{r}" not in state["done"]:
-                    with stage(f"collect:{r}", "collection"):
-                        policy = str(out / "train" / f"round{r - 1}" / "final") if r > 0 else None
-                        jobs = jobs_for(setup, train_worlds, r, plan.train.demos, opts.seed, plan.noise, experts,
-                                        policy, chunk=max(1, plan.train.demos // 4))
-                        ticks = {w: bars.task(f"{'expert' if r == 0 else 'DAgger'} {r} {w}", plan.train.demos)
-                                 for w in train_worlds}
-                        parts = pool.map(collect, jobs, partial(_tick_job, jobs, ticks))
-                        for w in train_worlds:
-                            merged = merge([p for j, p in zip(jobs, parts, strict=True) if j.world == w])
-                            merged["episode"] = merged["episode"] + r * 1_000_000
-                            files.write_arrays(data_dir / f"{_slug(w)}.npz", merged)
-                round_dir = out / "train" / f"round{r}"
-                if f"train:{r}" not in state["done"]:
-                    with stage(f"train:{r}", "training"):
-                        if r > 0:
-                            ckpt.load(bank, out / "train" / f"round{r - 1}" / "final")
-                        data = {w: world_data(merge([files.read_arrays(out / "data" / f"round{k}" / f"{_slug(w)}.npz")
-                                                     for k in range(r + 1)]), plan.validation, opts.seed, w)
-                                for w in train_worlds}
-                        cfg = TrainConfig(opts.seed, r, plan.epochs_per_round, plan.train.batch, plan.lr,
-                                          plan.weight_decay, plan.betas, plan.patience)
-                        tick = bars.task(f"train round {r} ({sum(len(d.train_rows) for d in data.values())} rows)",
-                                         cfg.epochs)
-                        stop = None
-                        if opts.stop_after and opts.stop_after.startswith(f"train:{r}@"):
-                            stop = int(opts.stop_after.partition("@")[2])
-                        hist = train_round(program, bank, data, cfg, round_dir,
-                                           partial(_tick_epoch, tick),
-                                           stop)
-                        files.write_folder(round_dir / "final", lambda tmp: ckpt.save(bank, program, tmp))
-                        histories.append({"round": r, "rows": hist.rows, "best_epoch": hist.best_epoch})
-            final = out / "train" / f"round{plan.rounds - 1}" / "final"
-            methods = ["composed", *(b.label for b in plan.baselines)]
-            if "evaluate" not in state["done"]:
-                with stage("evaluate", "evaluation"):
-                    ev = plan.evaluate
-                    mlist = (("composed", "composed", None, None),
-                             *((b.label, b.kind, b.dov, b.value) for b in plan.baselines),
-                             ("expert", "expert", None, None))
-                    jobs_e = [EvalJob(setup, w, str(final), opts.seed + 1, mlist, tuple(ev.seeds), ev.positions,
-                                      ev.episodes, plan.metric_last, experts[w]) for w in _eval_worlds(program, ev)]
-                    tick = bars.task("evaluate worlds", len(jobs_e))
-                    results = pool.map(evaluate_world, jobs_e, lambda i, _res: tick(1, jobs_e[i].world))
-                    files.write_json(out / "eval" / "results.json", results)
-            evaluations = json.loads((out / "eval" / "results.json").read_text())
-            t_rep = time.perf_counter()
-            splits = {w.name: program.split(w) for w in program.worlds}
-            wall["report"] = 0.0
-            wall["total"] = sum(v for k, v in wall.items() if k != "total")
-            rep = report.build_report(identity, splits, evaluations, report.metric_name(plan.metric, plan.metric_last),
-                                      methods, wall)
-            files.write_folder(out / "checkpoints", lambda tmp: ckpt.save(bank_of(program, final), program, tmp))
-            manifest = {"identity": identity, "spec_files_sha256": report.file_hashes(program.spec),
-                        "seeds": {"run": opts.seed, "random_baseline": opts.seed + 1,
-                                  "evaluate": list(plan.evaluate.seeds)},
-                        "plan": {"rounds": plan.rounds, "epochs_per_round": plan.epochs_per_round,
-                                 "demos": plan.train.demos, "batch": plan.train.batch, "noise": plan.noise,
-                                 "lr": plan.lr, "weight_decay": plan.weight_decay, "validation": plan.validation,
-                                 "patience": plan.patience, "workers": workers},
-                        "command": report.command_line(), "stages": state["done"]}
-            report.write_all(out, rep, evaluations, histories, manifest, program.universe.name, methods)
-            wall["report"] = time.perf_counter() - t_rep
-            wall["total"] = sum(v for k, v in wall.items() if k != "total")
-            rep["wall_time_s"] = {k: round(v, 3) for k, v in wall.items()}
-            files.write_json(out / "report.json", rep)
-            if "report" not in state["done"]:
-                state["done"].append("report")
-            files.write_json(out / STATE, state)
-            return rep
+                pipeline.stage(f"collect:{r}", "collection", partial(pipeline.collect_round, r))
+                pipeline.stage(f"train:{r}", "training", partial(pipeline.train_round, r))
+            pipeline.stage("evaluate", "evaluation", pipeline.evaluate)
+            return pipeline.write_report()
     finally:
         if executor is None:
             pool.close()
+
+
+class Pipeline:
+    """The stages of one run folder; each stage runs once and is recorded in `state.json`."""
+
+    def __init__(self, opts: RunOptions, program: Any, plan: RunPlan, pool: Executor, bars: Progress,
+                 workers: int) -> None:
+        self.opts, self.program, self.plan, self.pool, self.bars, self.workers = opts, program, plan, pool, bars, workers
+        self.out = Path(opts.out or default_out(opts))
+        self.identity = {"spec": str(opts.spec), "spec_sha256": program.spec_sha256, "backend": opts.backend,
+                         "seed": opts.seed, "budget": opts.budget, "versions": report.versions()}
+        self.state = _open_state(self.out, self.identity, opts.resume)
+        self.wall: dict[str, float] = self.state.setdefault("wall", {})
+        self.histories: list[dict[str, Any]] = self.state.setdefault("histories", [])
+        self.setup = Setup(str(Path(opts.spec)), program.universe.name, opts.backend)
+        self.train_worlds = [w.name for w in program.train_worlds()]
+        self.experts = {w.name: plan.expert_for(program, w).as_job() for w in program.worlds}
+        self.methods = ["composed", *(b.label for b in plan.baselines)]
+        self.bank = program.new_bank(opts.seed)
+
+    def stage(self, name: str, kind: str, body: Callable[[], None]) -> None:
+        """Run `body` unless a resumed run already completed it; record it and its time."""
+        if name in self.state["done"]:
+            return
+        t0 = time.perf_counter()
+        body()
+        self.wall[kind] = self.wall.get(kind, 0.0) + time.perf_counter() - t0
+        self.state["done"].append(name)
+        files.write_json(self.out / STATE, self.state)
+        if self.opts.stop_after == name:
+            raise Interrupted(f"stopped after stage {name}")
+
+    def round_dir(self, r: int) -> Path:
+        return self.out / "train" / f"round{r}"
+
+    def data_file(self, r: int, world: str) -> Path:
+        return self.out / "data" / f"round{r}" / f"{world.replace('/', '__')}.npz"
+
+    def collect_round(self, r: int) -> None:
+        """Round 0: the expert with noise; round r: the policy of round r-1, relabelled by the expert."""
+        plan = self.plan
+        policy = str(self.round_dir(r - 1) / "final") if r > 0 else None
+        jobs = jobs_for(self.setup, self.train_worlds, r, plan.train.demos, self.opts.seed, plan.noise, self.experts,
+                        policy, chunk=max(1, plan.train.demos // 4))
+        ticks = {w: self.bars.task(f"{'expert' if r == 0 else 'DAgger'} {r} {w}", plan.train.demos)
+                 for w in self.train_worlds}
+        parts = self.pool.map(collect, jobs, partial(_tick_job, jobs, ticks))
+        for w in self.train_worlds:
+            merged = merge([p for j, p in zip(jobs, parts, strict=True) if j.world == w])
+            merged["episode"] = merged["episode"] + r * 1_000_000  # episode ids unique across rounds
+            files.write_arrays(self.data_file(r, w), merged)
+
+    def train_round(self, r: int) -> None:
+        """Train on the data of rounds 0..r, warm-started from round r-1 (resumes mid-round)."""
+        plan, opts = self.plan, self.opts
+        if r > 0:
+            ckpt.load(self.bank, self.round_dir(r - 1) / "final")
+        data = {w: world_data(merge([files.read_arrays(self.data_file(k, w)) for k in range(r + 1)]),
+                              plan.validation, opts.seed, w) for w in self.train_worlds}
+        cfg = TrainConfig(opts.seed, r, plan.epochs_per_round, plan.train.batch, plan.lr, plan.weight_decay,
+                          plan.betas, plan.patience)
+        rows = sum(len(d.train_rows) for d in data.values())
+        tick = self.bars.task(f"train round {r} ({rows} rows)", cfg.epochs)
+        stop = None
+        if opts.stop_after and opts.stop_after.startswith(f"train:{r}@"):
+            stop = int(opts.stop_after.partition("@")[2])
+        hist = train_round(self.program, self.bank, data, cfg, self.round_dir(r), partial(_tick_epoch, tick), stop)
+        files.write_folder(self.round_dir(r) / "final", lambda tmp: ckpt.save(self.bank, self.program, tmp))
+        self.histories.append({"round": r, "rows": hist.rows, "best_epoch": hist.best_epoch})
+
+    @property
+    def final(self) -> Path:
+        return self.round_dir(self.plan.rounds - 1) / "final"
+
+    def evaluate(self) -> None:
+        plan, ev = self.plan, self.plan.evaluate
+        methods = (("composed", "composed", None, None),
+                   *((b.label, b.kind, b.dov, b.value) for b in plan.baselines),
+                   ("expert", "expert", None, None))
+        jobs = [EvalJob(self.setup, w, str(self.final), self.opts.seed + 1, methods, tuple(ev.seeds), ev.positions,
+                        ev.episodes, plan.metric_last, self.experts[w]) for w in _eval_worlds(self.program, ev)]
+        tick = self.bars.task("evaluate worlds", len(jobs))
+        results = self.pool.map(evaluate_world, jobs, partial(_tick_world, jobs, tick))
+        files.write_json(self.out / "eval" / "results.json", results)
+
+    def write_report(self) -> dict[str, Any]:
+        program, plan, out, wall = self.program, self.plan, self.out, self.wall
+        t0 = time.perf_counter()
+        evaluations = json.loads((out / "eval" / "results.json").read_text())
+        splits = {w.name: program.split(w) for w in program.worlds}
+        files.write_folder(out / "checkpoints", lambda tmp: ckpt.save(bank_of(program, self.final), program, tmp))
+        manifest = {"identity": self.identity, "spec_files_sha256": report.file_hashes(program.spec),
+                    "seeds": {"run": self.opts.seed, "random_baseline": self.opts.seed + 1,
+                              "evaluate": list(plan.evaluate.seeds)},
+                    "plan": {"rounds": plan.rounds, "epochs_per_round": plan.epochs_per_round,
+                             "demos": plan.train.demos, "batch": plan.train.batch, "noise": plan.noise,
+                             "lr": plan.lr, "weight_decay": plan.weight_decay, "validation": plan.validation,
+                             "patience": plan.patience, "workers": self.workers},
+                    "command": report.command_line(), "stages": self.state["done"]}
+        metric = report.metric_name(plan.metric, plan.metric_last)
+        wall["report"] = 0.0
+        rep = report.build_report(self.identity, splits, evaluations, metric, self.methods, _totals(wall))
+        report.write_all(out, rep, evaluations, self.histories, manifest, program.universe.name, self.methods)
+        wall["report"] = time.perf_counter() - t0
+        rep["wall_time_s"] = {k: round(v, 3) for k, v in _totals(wall).items()}
+        files.write_json(out / "report.json", rep)
+        files.write_text(out / "report.md", report.markdown(rep, evaluations, program.universe.name, self.methods))
+        if "report" not in self.state["done"]:
+            self.state["done"].append("report")
+        files.write_json(out / STATE, self.state)
+        return rep
+
+
+def _totals(wall: dict[str, float]) -> dict[str, float]:
+    return {**{k: v for k, v in wall.items() if k != "total"},
+            "total": sum(v for k, v in wall.items() if k != "total")}
+
+
+def _tick_world(jobs: list[Any], tick: Callable[[int, str], None], i: int, _result: object) -> None:
+    tick(1, jobs[i].world)
 
 
 def _tick_job(jobs: list[Any], ticks: dict[str, Callable[[int, str], None]], i: int, _result: object) -> None:
@@ -242,10 +273,6 @@ def _eval_worlds(program: Any, ev: Any) -> list[str]:
     if isinstance(ev.worlds, list):
         return [program.world(w).name for w in ev.worlds]
     return [w.name for w in program.worlds.split(ev.worlds)]
-
-
-def _slug(world: str) -> str:
-    return world.replace("/", "__")
 
 
 def _open_state(out: Path, identity: dict[str, Any], resume: bool) -> dict[str, Any]:
