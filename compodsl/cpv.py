@@ -138,20 +138,51 @@ def _evaluate(v: ir.Value, batch: Batch, embeddings: nn.ModuleDict, combine: str
 
 
 # ---- training batches -----------------------------------------------------------------
-def training_batch(model: GridModel, data: PairedDataset, pairs: NDArray[np.int64], rng: np.random.Generator
-                   ) -> Batch:
-    """One sample per pair: a random step t of its demonstration."""
-    starts, ends = data.offsets[pairs], data.offsets[pairs + 1] - 1  # state indices of o_0 and o_T
-    t = starts + (rng.random(len(pairs)) * (ends - starts)).astype(np.int64)  # a state with an action
-    now = frames(model, data.states.take(t))
+@dataclass(frozen=True)
+class _Side:
+    states: GridState
+    actions: NDArray[np.int8]
+    offsets: NDArray[np.int64]
+
+
+def training_batch(model: GridModel, data: PairedDataset, pairs: NDArray[np.int64], rng: np.random.Generator,
+                   swap: bool = True) -> Batch:
+    """One sample per pair: a random step t of its demonstration. With `swap`,
+    each pair is used either way round with equal odds (the reference is
+    imitated and the demonstration shown), as the authors' loader does."""
+    n = len(pairs)
+    flip = rng.random(n) < 0.5 if swap else np.zeros(n, bool)
+    demo_side = _Side(data.states, data.actions, data.offsets)
+    ref_side = _Side(data.ref_states, data.ref_actions, data.ref_offsets)
+
+    def pick(index: Callable[[_Side], NDArray[np.int64]], side_of: NDArray[np.bool_]) -> GridState:
+        """States from the demo side, or from the reference side where `side_of`."""
+        out = demo_side.states.take(index(demo_side))
+        if side_of.any():
+            out.put(np.flatnonzero(side_of), ref_side.states.take(index(ref_side)[side_of]))
+        return out
+
+    u = rng.random(n)
+    def step(side: _Side) -> NDArray[np.int64]:
+        starts, ends = side.offsets[pairs], side.offsets[pairs + 1] - 1
+        return starts + (u * (ends - starts)).astype(np.int64)  # a state with an action
+
+    def first(side: _Side) -> NDArray[np.int64]:
+        return side.offsets[pairs]
+
+    def last(side: _Side) -> NDArray[np.int64]:
+        return side.offsets[pairs + 1] - 1
+
+    now = frames(model, pick(step, flip))
+    actions = np.where(flip, ref_side.actions[step(ref_side)], demo_side.actions[step(demo_side)])
     return {
         "obs.image": now,
         "episode.t.image": now,  # the homomorphism loss splits the episode at the observed step
-        "episode.first.image": frames(model, data.states.take(starts)),
-        "episode.last.image": frames(model, data.states.take(ends)),
-        "ref.first.image": frames(model, data.ref_first.take(pairs)),
-        "ref.last.image": frames(model, data.ref_last.take(pairs)),
-        "demo.action": torch.from_numpy(data.actions[t].astype(np.int64)),
+        "episode.first.image": frames(model, pick(first, flip)),
+        "episode.last.image": frames(model, pick(last, flip)),
+        "ref.first.image": frames(model, pick(first, ~flip)),
+        "ref.last.image": frames(model, pick(last, ~flip)),
+        "demo.action": torch.from_numpy(actions.astype(np.int64)),
     }
 
 

@@ -11,6 +11,8 @@ any batch of them when training needs pixels.
 and expert settings; each entry is a folder with `data.npz` (plain arrays,
 loaded without pickle) and `manifest.json`:
 `{"spec_sha256", "family", "seed", "pairs", "attempts", "discarded", ...}`.
+Both trajectories of a pair are stored whole, so training can use a pair
+either way round.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ from compodsl import ir
 from compodsl.planner import Demo, demonstrate, min_counts
 from compodsl.sequences import TaskFamily, count_changes
 
-FORMAT = 1  # bump when the stored arrays change meaning
+FORMAT = 2  # bump when the stored arrays change meaning
 MAX_WORLD_TRIES = 8  # fresh worlds tried per side of a pair before the task is dropped
 _STATE_FIELDS = ("cells", "agent", "held", "hunger", "counts")
 
@@ -49,23 +51,39 @@ def spec_sha256(spec: ir.Spec) -> str:
 class PairedDataset:
     """N (reference, demonstration) pairs; demo i's states are
     `states[offsets[i]:offsets[i+1]]`, its actions the same slice of `actions`
-    minus one at the end (`actions` holds -1 on each demo's last state)."""
+    minus one at the end (`actions` holds -1 on each demo's last state). The
+    references are stored whole the same way (`ref_states`, `ref_actions`,
+    `ref_offsets`): a pair can be used either way round, as the authors'
+    loader does (cdevin/cpv `composite_dataset.py`, `ref_is_exp`)."""
 
     manifest: dict[str, Any]
-    ref_first: GridState  # [N]
-    ref_last: GridState  # [N]
     states: GridState  # [sum of demo lengths + 1 each]
     actions: NDArray[np.int8]  # aligned with `states`; -1 on a demo's final state
     offsets: NDArray[np.int64]  # [N + 1]
+    ref_states: GridState
+    ref_actions: NDArray[np.int8]
+    ref_offsets: NDArray[np.int64]
     tasks: NDArray[np.int8]  # [N, longest task], skill numbers (manifest["skills"]), -1 padded
     changes: NDArray[np.int16]  # [N, K + 1], the reference's count changes
 
     def __len__(self) -> int:
         return int(self.offsets.shape[0] - 1)
 
+    @property
+    def ref_first(self) -> GridState:
+        return self.ref_states.take(self.ref_offsets[:-1])
+
+    @property
+    def ref_last(self) -> GridState:
+        return self.ref_states.take(self.ref_offsets[1:] - 1)
+
     def demo(self, i: int) -> tuple[GridState, NDArray[np.int8]]:
         a, b = int(self.offsets[i]), int(self.offsets[i + 1])
         return self.states.take(slice(a, b)), self.actions[a:b - 1]
+
+    def reference(self, i: int) -> tuple[GridState, NDArray[np.int8]]:
+        a, b = int(self.ref_offsets[i]), int(self.ref_offsets[i + 1])
+        return self.ref_states.take(slice(a, b)), self.ref_actions[a:b - 1]
 
     def task(self, i: int) -> tuple[str, ...]:
         names = self.manifest["skills"]
@@ -81,8 +99,9 @@ class PairedDataset:
     def save(self, folder: Path) -> None:
         folder.mkdir(parents=True, exist_ok=True)
         arrays: dict[str, NDArray[Any]] = {"actions": self.actions, "offsets": self.offsets, "tasks": self.tasks,
-                                           "changes": self.changes}
-        for prefix, st in (("ref_first", self.ref_first), ("ref_last", self.ref_last), ("states", self.states)):
+                                           "changes": self.changes, "ref_actions": self.ref_actions,
+                                           "ref_offsets": self.ref_offsets}
+        for prefix, st in (("ref_states", self.ref_states), ("states", self.states)):
             for f in _STATE_FIELDS:
                 arrays[f"{prefix}.{f}"] = getattr(st, f)
         tmp = folder / "data.tmp.npz"
@@ -96,8 +115,8 @@ class PairedDataset:
         with np.load(folder / "data.npz", allow_pickle=False) as z:
             def state(prefix: str) -> GridState:
                 return GridState(*(z[f"{prefix}.{f}"] for f in _STATE_FIELDS))
-            return cls(manifest, state("ref_first"), state("ref_last"), state("states"), z["actions"],
-                       z["offsets"], z["tasks"], z["changes"])
+            return cls(manifest, state("states"), z["actions"], z["offsets"], state("ref_states"), z["ref_actions"],
+                       z["ref_offsets"], z["tasks"], z["changes"])
 
 
 def _successful_demo(model: GridModel, task: tuple[Any, ...], rng: np.random.Generator, noise: float,
@@ -118,7 +137,7 @@ def build_paired(model: GridModel, family: TaskFamily, pairs: int, seed: int, no
     rng = np.random.Generator(np.random.PCG64(seed))
     skills = sorted({s.name for s in family.pool})
     longest = family.length[1] if family.sample else len(family.pool)
-    firsts, lasts, demos_states, demo_actions = [], [], [], []
+    refs_states, ref_actions, demos_states, demo_actions = [], [], [], []
     tasks = np.full((pairs, longest), -1, np.int8)
     changes = np.zeros((pairs, model.n_kinds + 1), np.int16)
     attempts = discarded = tasks_dropped = 0
@@ -136,8 +155,8 @@ def build_paired(model: GridModel, family: TaskFamily, pairs: int, seed: int, no
             if ref is None or demo is None:
                 tasks_dropped += 1
                 continue
-            firsts.append(ref.states.take([0]))
-            lasts.append(ref.states.take([len(ref)]))
+            refs_states.append(ref.states)
+            ref_actions.append(np.concatenate([ref.actions, np.array([-1], np.int8)]))
             demos_states.append(demo.states)
             demo_actions.append(np.concatenate([demo.actions, np.array([-1], np.int8)]))
             tasks[i, : len(task)] = [skills.index(s.name) for s in task]
@@ -148,16 +167,17 @@ def build_paired(model: GridModel, family: TaskFamily, pairs: int, seed: int, no
             i += 1
             bar.advance(job)
     offsets = np.concatenate([[0], np.cumsum([len(s) for s in demos_states])]).astype(np.int64)
+    ref_offsets = np.concatenate([[0], np.cumsum([len(s) for s in refs_states])]).astype(np.int64)
     manifest = {
         "format": FORMAT, "spec_sha256": spec_hash, "family": family.name, "seed": seed, "pairs": pairs,
         "noise": noise, "steps_per_skill": steps_per_skill, "skills": skills, "kinds": list(model.kinds),
         "attempts": attempts, "discarded": discarded, "tasks_dropped": tasks_dropped,
         "task_lengths": {str(k): v for k, v in sorted(lengths.items())},
-        "demo_steps": int(offsets[-1] - pairs), "seconds": round(time.perf_counter() - t0, 2),
+        "demo_steps": int(offsets[-1] - pairs), "reference_steps": int(ref_offsets[-1] - pairs), "seconds": round(time.perf_counter() - t0, 2),
         "world": describe(model),
     }
-    return PairedDataset(manifest, GridState.concat(firsts), GridState.concat(lasts),
-                         GridState.concat(demos_states), np.concatenate(demo_actions), offsets, tasks, changes)
+    return PairedDataset(manifest, GridState.concat(demos_states), np.concatenate(demo_actions), offsets,
+                         GridState.concat(refs_states), np.concatenate(ref_actions), ref_offsets, tasks, changes)
 
 
 def cache_key(spec_hash: str, family: str, pairs: int, seed: int, noise: float, steps_per_skill: int) -> str:

@@ -48,7 +48,7 @@ def data(world: GridModel, tasks: TaskProgram) -> PairedDataset:
 
 def test_a_batch_holds_each_path_the_spec_reads(world: GridModel, data: PairedDataset) -> None:
     pairs = np.array([0, 3, 5])
-    b = cpv.training_batch(world, data, pairs, np.random.default_rng(0))
+    b = cpv.training_batch(world, data, pairs, np.random.default_rng(0), swap=False)
     assert b["obs.image"].shape == (3, 33, 30, 3) and b["demo.action"].shape == (3,)
     for j, i in enumerate(pairs):
         states, actions = data.demo(int(i))
@@ -58,6 +58,22 @@ def test_a_batch_holds_each_path_the_spec_reads(world: GridModel, data: PairedDa
         # the observed step has the demonstrated action
         t = next(k for k in range(len(actions)) if torch.equal(b["obs.image"][j], cpv.frames(world, states.take([k]))[0]))
         assert b["demo.action"][j] == actions[t]
+
+
+def test_pairs_are_used_either_way_round(world: GridModel, data: PairedDataset) -> None:
+    pairs = np.arange(len(data))
+    b = cpv.training_batch(world, data, pairs, np.random.default_rng(1))
+    flipped = 0
+    for j, i in enumerate(pairs):
+        demo, _ = data.demo(int(i))
+        ref, ref_actions = data.reference(int(i))
+        as_given = torch.equal(b["episode.first.image"][j], cpv.frames(world, demo.take([0]))[0])
+        if not as_given:  # the reference is imitated, the demonstration shown
+            flipped += 1
+            assert torch.equal(b["episode.first.image"][j], cpv.frames(world, ref.take([0]))[0])
+            assert torch.equal(b["ref.last.image"][j], cpv.frames(world, demo.take([len(demo) - 1]))[0])
+            assert int(b["demo.action"][j]) in ref_actions.tolist()
+    assert 0 < flipped < len(pairs)
 
 
 def test_every_variant_builds_its_policy_from_the_spec(world: GridModel, data: PairedDataset) -> None:

@@ -39,6 +39,9 @@ def test_pairs_show_one_task_in_two_different_worlds(built: tuple[datasets.Paire
         assert ref == want  # ... and so did its reference
         # different random worlds
         assert not (states.cells[0] == data.ref_first.cells[i]).all()
+        ref_states, ref_actions = data.reference(i)
+        assert (ref_states.cells[0] == data.ref_first.cells[i]).all() and (ref_actions >= 0).all()
+        assert count_changes(ref_states.counts[0], ref_states.counts[-1], model.kinds) == want
 
 
 def test_the_manifest_records_the_spec_seed_and_counts(built: tuple[datasets.PairedDataset, Path],
@@ -68,6 +71,7 @@ def test_a_second_call_loads_the_cache_instead_of_rebuilding(built: tuple[datase
     assert again.manifest == data.manifest
     assert (again.states.cells == data.states.cells).all() and (again.actions == data.actions).all()
     assert (again.offsets == data.offsets).all() and (again.changes == data.changes).all()
+    assert (again.ref_states.cells == data.ref_states.cells).all() and (again.ref_offsets == data.ref_offsets).all()
 
 
 def test_other_settings_are_other_cache_entries_and_seeds_reproduce(spec: ir.Spec, model: GridModel,
