@@ -7,6 +7,7 @@ intermediate parse tree is made. Syntax errors become `SyntaxCompoError`s.
 
 from __future__ import annotations
 
+import re
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -430,11 +431,24 @@ class BuildAst(Transformer[Token, Any]):
         return c[0], tuple(c[1:])
 
 
+_ESCAPES = {"n": "\n", "t": "\t", "r": "\r", "0": "\0", "\\": "\\", '"': '"', "'": "'"}
+_ESCAPE = re.compile(r"\\(u[0-9a-fA-F]{4}|U[0-9a-fA-F]{8}|x[0-9a-fA-F]{2}|.)", re.DOTALL)
+
+
+def _unescape(m: re.Match[str]) -> str:
+    e = m.group(1)
+    if e[0] in "uUx" and len(e) > 1:
+        return chr(int(e[1:], 16))
+    return _ESCAPES.get(e, "\\" + e)  # an unknown escape stays as written
+
+
 def _unquote(text: str) -> str:
+    """The value of a string literal. Escapes are decoded one by one, so text
+    beside them keeps every non-ASCII character (`"é\\n"` is `é` + newline)."""
     body = text[1:-1]
     if "\\" not in body:
         return body
-    return body.encode("utf-8").decode("unicode_escape")
+    return _ESCAPE.sub(_unescape, body)
 
 
 _BUILDER = BuildAst()
