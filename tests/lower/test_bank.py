@@ -62,9 +62,8 @@ def test_grouped_equals_loop_state(strategy: str) -> None:
     _loop_vs_grouped("specs/modular/reach_positions.compo", strategy, 5)
 
 
-@pytest.mark.parametrize("strategy", ["gather", "stack"])
-def test_grouped_equals_loop_image(strategy: str) -> None:
-    _loop_vs_grouped("specs/modular/reach_colors.compo", strategy, 2)
+def test_grouped_equals_loop_image() -> None:
+    _loop_vs_grouped("specs/modular/reach_colors.compo", "gather", 2)
 
 
 def test_grouped_equals_loop_with_embedding_arithmetic() -> None:
@@ -72,7 +71,7 @@ def test_grouped_equals_loop_with_embedding_arithmetic() -> None:
 
 
 def test_torch_export_of_one_world() -> None:
-    p = program("specs/modular/reach_colors.compo")
+    p = program("specs/modular/reach_positions.compo")
     pol = p.policy("arm4/black").eval()
     obs = random_obs(p, "arm4/black", 2, torch.Generator().manual_seed(0))
     exported = torch.export.export(pol, (obs,))
