@@ -128,9 +128,9 @@ class Program:
 
     def make_env(self, world: str | World, backend: str = "mujoco", **options: Any) -> Any:
         """A gymnasium env of one world, from the backend plugin (compodsl.envs)."""
-        from compodsl.envs import make_env  # type: ignore[import-not-found,unused-ignore]
+        from compodsl.envs import make_env
 
-        return make_env(self.spec, self.world(world), backend, **options)
+        return make_env(self.spec, self.world(world), backend, universe=self.universe.name, **options)
 
     def module_count(self) -> int:
         cov = self.compilation.coverage
