@@ -373,8 +373,11 @@ def run_(
     try:
         rep = run_pipeline(opts)
     except CompoError as e:
+        sources = SourceMap()
         for d in e.diagnostics:
-            typer.echo(d.render(SourceMap()), err=True)
+            if d.span is not None and Path(d.span.file).is_file():
+                sources.add(d.span.file, Path(d.span.file).read_text(errors="replace"))
+            typer.echo(d.render(sources), err=True)
         raise typer.Exit(1) from None
     _run_summary(rep, out or default_out(opts))
 
