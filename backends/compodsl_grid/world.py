@@ -85,7 +85,7 @@ class GridModel:
         try:
             return self.kinds.index(name) + 1
         except ValueError:
-            raise GridError(Diagnostic("E601", f"the crafting world has no object kind `{name}`", None,
+            raise GridError(Diagnostic("E632", f"the crafting world has no object kind `{name}`", None,
                                        did_you_mean(name, self.kinds))) from None
 
     def blocks(self, entered: int, held: int) -> bool:
@@ -126,11 +126,11 @@ def find_scene(spec: ir.Spec) -> tuple[ir.Scene, ir.Spec]:
                     candidates.append((scene, owner))
                     break
     if not candidates:
-        raise GridError(Diagnostic("E602", "no crafting world: no scene has a `grid_world` member", spec.span,
+        raise GridError(Diagnostic("E633", "no crafting world: no scene has a `grid_world` member", spec.span,
                                    "declare `element world = grid_world(...)` and list it in a `scene`"))
     if len(candidates) > 1:
         names = ", ".join(f"`{sc.name}`" for sc, _ in candidates)
-        raise GridError(Diagnostic("E603", f"several scenes hold a grid world ({names})", candidates[1][0].span,
+        raise GridError(Diagnostic("E634", f"several scenes hold a grid world ({names})", candidates[1][0].span,
                                    "declare a universe whose `scene` names the one to run"))
     return candidates[0]
 
@@ -149,28 +149,28 @@ def compile_world(spec: ir.Spec) -> GridModel:
         p = params(f.decl.value, f.owner)
         if isinstance(p, GridWorld):
             if world is not None:
-                diags.append(Diagnostic("E603", f"scene `{scene.name}` has two grid worlds", m.span,
+                diags.append(Diagnostic("E634", f"scene `{scene.name}` has two grid worlds", m.span,
                                         "keep one `grid_world` per scene"))
             world = (p, f)
         elif isinstance(p, GridAgent):
             if agent is not None:
-                diags.append(Diagnostic("E603", f"scene `{scene.name}` has two agents", m.span,
+                diags.append(Diagnostic("E634", f"scene `{scene.name}` has two agents", m.span,
                                         "keep one `grid_agent` per scene"))
             agent = (p, f)
         elif isinstance(p, GridObject):
             objects.append((f.decl.name, p, f))
         else:
-            diags.append(Diagnostic("E604", f"`{m.text}` is a `{f.decl.value.fn}`, which the grid backend "
+            diags.append(Diagnostic("E635", f"`{m.text}` is a `{f.decl.value.fn}`, which the grid backend "
                                     "cannot place", m.span, "crafting scenes hold grid_world, grid_agent and "
                                     "grid_object elements"))
     if world is None:
-        diags.append(Diagnostic("E602", f"scene `{scene.name}` has no `grid_world` member", scene.span,
+        diags.append(Diagnostic("E633", f"scene `{scene.name}` has no `grid_world` member", scene.span,
                                 "add the grid: `element world = grid_world(...)`"))
     if agent is None:
-        diags.append(Diagnostic("E602", f"scene `{scene.name}` has no `grid_agent` member", scene.span,
+        diags.append(Diagnostic("E633", f"scene `{scene.name}` has no `grid_agent` member", scene.span,
                                 "add the agent: `element agent = grid_agent(color = ...)`"))
     if not objects:
-        diags.append(Diagnostic("E602", f"scene `{scene.name}` has no `grid_object` members", scene.span,
+        diags.append(Diagnostic("E633", f"scene `{scene.name}` has no `grid_object` members", scene.span,
                                 "declare object kinds with `grid_object(...)` and list them in the scene"))
     names = [n for n, _, _ in objects]
     for i, n in enumerate(names):
