@@ -497,8 +497,13 @@ def make_env(spec: ir.Spec | str | Path, world: World | str, backend: str | Back
         import compodsl
 
         spec = compodsl.load(spec)
-    scene = lower(spec, world, universe)
     b = backends.get_backend(backend) if backend is None or isinstance(backend, str) else backend
+    own = getattr(b, "make_env", None)
+    if callable(own):
+        # A backend that compiles worlds itself (the crafting grid) rather than
+        # from a physics scene builds its own envs.
+        return own(spec, world)  # type: ignore[no-any-return]
+    scene = lower(spec, world, universe)
     sim = backends.build(scene, b)
     return CompoEnv(scene, sim, b.name, render_mode=render_mode, shaping=shaping)
 
