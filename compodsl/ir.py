@@ -36,8 +36,37 @@ class Node(BaseModel):
 
     @classmethod
     def make(cls, **fields: Any) -> Any:
-        """Build without validation (the resolver's inputs are already typed)."""
-        return cls.model_construct(**fields)
+        """Build without validation (the resolver's inputs are already typed).
+
+        What `model_construct` does, with the field order and defaults worked
+        out once per class: the resolver makes one node per AST node, and
+        pydantic's general path (aliases, factories) dominated its cost."""
+        plan = _MAKE_PLANS.get(cls)
+        if plan is None:
+            plan = _MAKE_PLANS[cls] = _make_plan(cls)
+        if plan is _NO_PLAN:
+            return cls.model_construct(**fields)
+        names, defaults = plan
+        node = cls.__new__(cls)
+        _set(node, "__dict__", {n: fields[n] if n in fields else defaults[n] for n in names})
+        _set(node, "__pydantic_fields_set__", set(fields))
+        _set(node, "__pydantic_extra__", None)
+        _set(node, "__pydantic_private__", None)
+        return node
+
+
+_set = object.__setattr__
+_NO_PLAN: tuple[tuple[str, ...], dict[str, Any]] = ((), {})
+_MAKE_PLANS: dict[type, tuple[tuple[str, ...], dict[str, Any]]] = {}
+
+
+def _make_plan(cls: type[Node]) -> tuple[tuple[str, ...], dict[str, Any]]:
+    fields = cls.model_fields
+    if cls.__pydantic_post_init__ or any(
+        f.default_factory is not None or f.alias or f.validation_alias for f in fields.values()
+    ):
+        return _NO_PLAN
+    return tuple(fields), {n: f.default for n, f in fields.items() if not f.is_required()}
 
 
 def _hashable(v: Any) -> Any:
