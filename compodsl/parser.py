@@ -20,12 +20,11 @@ from typing import Any, cast
 from lark import Lark, Token, Transformer
 from lark.exceptions import UnexpectedInput
 from lark.lexer import ContextualLexer, LexerState, PatternStr
-from lark.parsers.lalr_analysis import Shift
 
 from compodsl import ast
 from compodsl.errors import Diagnostic, SyntaxCompoError
 from compodsl.spans import Span
-from compodsl.syntax_errors import SyntaxLimit, parse_recovering
+from compodsl.syntax_errors import SyntaxLimit, parse_recovering, shifts_on
 
 MAX_FILE_BYTES = 2_000_000
 MAX_NESTING = 48
@@ -156,19 +155,7 @@ def shifts(parser_state: Any, terminal: str) -> bool:
 
 def _shifts(parser_state: Any, terminal: str) -> bool:
     """Would the LALR parser shift `terminal` now, after any reductions?"""
-    states = parser_state.parse_conf.parse_table.states
-    stack = list(parser_state.state_stack)
-    while True:
-        action = states[stack[-1]].get(terminal)
-        if action is None:
-            return False
-        kind, arg = action
-        if kind is Shift:
-            return True
-        size = len(arg.expansion)
-        if size:
-            del stack[-size:]
-        stack.append(states[stack[-1]][arg.origin.name][1])
+    return shifts_on(parser_state.parse_conf.parse_table.states, parser_state.state_stack, terminal)
 
 
 # ---- AST construction ------------------------------------------------------

@@ -728,7 +728,7 @@ class Recovery:
         states = ps.parse_conf.parse_table.states
         start = len(ps.state_stack) - 1 if below is None else min(below, len(ps.state_stack) - 1)
         for k in range(start, -1, -1):
-            if _shifts_on(states, ps.state_stack[:k + 1], "LET"):
+            if shifts_on(states, ps.state_stack[:k + 1], "LET"):
                 return k
         return None
 
@@ -758,7 +758,7 @@ def _open_index(values: list[Any], kinds: tuple[str, ...]) -> int | None:
     return None
 
 
-def _shifts_on(states: Any, stack: list[Any], terminal: str) -> bool:
+def shifts_on(states: Any, stack: list[Any], terminal: str) -> bool:
     """Would a parser with this state stack shift `terminal`, after reductions?"""
     stack = list(stack)
     while True:
