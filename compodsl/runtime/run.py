@@ -283,7 +283,7 @@ def _open_state(out: Path, identity: dict[str, Any], resume: bool) -> dict[str, 
         state: dict[str, Any] = json.loads(path.read_text())
         if state.get("identity") != key:
             diff = [k for k in key if state.get("identity", {}).get(k) != key[k]]
-            raise CompoError(Diagnostic("E621", f"{out} holds a run with another {', '.join(diff)}; it cannot be "
+            raise CompoError(Diagnostic("E627", f"{out} holds a run with another {', '.join(diff)}; it cannot be "
                                         "resumed with these options", None,
                                         "pass the same spec, backend, budget and seed, or another --out"))
         state["done"] = [s for s in state["done"] if s != "report"]

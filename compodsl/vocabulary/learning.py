@@ -53,7 +53,7 @@ class DrawerWaypoints(ExpertParams):
     (`offset` metres), then move along the slide axis by the task's distance
     (§3.4.4)."""
 
-    handles = ("drawer",)
+    handles = ("slide",)
     gain: Positive = 8.0
     offset: Positive = 0.05
     speed: Positive = 0.3
