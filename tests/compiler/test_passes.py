@@ -4,7 +4,7 @@ questions answered without enumerating worlds."""
 from __future__ import annotations
 
 import itertools
-import time
+from collections.abc import Iterator
 
 import pytest
 from compiler_helpers import SHIPPED, SPECS
@@ -13,7 +13,8 @@ import compodsl
 from compodsl import passes
 from compodsl.passes.invariants import check_invariants
 from compodsl.passes.state import Compilation
-from compodsl.worlds import World
+from compodsl.synthetic import universe_text
+from compodsl.worlds import World, WorldSpace
 
 
 def rel(path: object) -> str:
@@ -85,40 +86,15 @@ def test_world_graph_uses_the_world_members() -> None:
     assert list(g.edges) == [("task[black]", "robot[arm4]")]
 
 
-def _big_spec(n: int) -> str:
-    robots = "\n".join(f"robot r{i} = planar_arm(links = [{', '.join(['0.3'] * (2 + i % 4))}])" for i in range(n))
-    blocks = "\n".join(f"element b{i} = block(size = 0.1, place = fixed({i % 7 * 0.1}, 0.2, 0))" for i in range(n))
-    return f"""compodsl 1
-{robots}
-{blocks}
-scene s {{ b0 }}
-observation o {{
-  intrinsic qpos = joint_positions()
-  extrinsic ee = fingertip_position()
-  extrinsic goal = target_position()
-}}
-dov robot {{ {' '.join(f'r{i}' for i in range(n))} }}
-dov task {{ {' '.join(f't{i} = reach(target = b{i})' for i in range(n))} }}
-dov obj {{ {' '.join(f'o{i} = b{i}' for i in range(n))} }}
-universe big = robot * task * obj {{
-  scene = s
-  observe = o
-  holdout r1/t2/*, r0/t3/*, r2/*/o7
-}}
-module obj[obj](obs.goal) -> f {{ dense 8 }}
-module task[task](f, obs.ee) -> z {{ concat obs.ee -> dense 16 -> bottleneck 8 }}
-module robot[robot](z, obs.intrinsic) -> action {{ concat obs.intrinsic -> dense 16 -> action }}
-"""
+def test_a_billion_worlds_are_never_materialised(monkeypatch: pytest.MonkeyPatch) -> None:
+    def refuse(self: WorldSpace) -> Iterator[World]:
+        raise AssertionError("a pass iterated every world of the universe")
 
-
-def test_a_billion_worlds_are_never_materialised() -> None:
-    spec = compodsl.parse(_big_spec(1000), "big.compo")
-    t = time.perf_counter()
+    spec = compodsl.parse(universe_text(1000), "big.compo")
+    monkeypatch.setattr(WorldSpace, "__iter__", refuse)
     c = passes.run(spec, check=True)
-    elapsed = time.perf_counter() - t
     w = c.need_worlds()
     assert w.size == 10**9
-    assert elapsed < 20, elapsed
     plan = c.need_splits()
     assert plan.count("holdout") == 1000 + 1000 + 1000  # three disjoint boxes
     assert plan.split(w.space.at(123_456_789)) == "train"
