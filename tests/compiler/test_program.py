@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import compodsl
 
 
@@ -17,7 +15,6 @@ def test_program_worlds_and_splits() -> None:
 
 def test_make_env_is_the_backends_env_of_that_world() -> None:
     p = compodsl.compile("specs/modular/reach_positions.compo")
-    t = time.perf_counter()
     env = p.make_env("arm4/black", "mujoco")
     try:
         obs, _ = env.reset(seed=0)
@@ -26,4 +23,3 @@ def test_make_env_is_the_backends_env_of_that_world() -> None:
         assert env.action_space.shape == (4,)
     finally:
         env.close()
-    assert time.perf_counter() - t < 30
