@@ -96,6 +96,21 @@ class _Plugins:
 _PLUGINS = _Plugins()
 
 
+CRAFTING_KINDS = ("grid_world", "grid_object", "grid_agent")
+
+
+def scene_elements(refused: dict[str, str]) -> dict[str, str | None]:
+    """The element support of a backend that builds `compodsl.scene`'s neutral
+    primitives: every kind the core lowers (None: supported), the crafting
+    kinds (simulated by the `grid` backend), then the backend's own refusals."""
+    from compodsl.scene import LOWERINGS
+
+    out: dict[str, str | None] = dict.fromkeys(LOWERINGS)
+    out.update(dict.fromkeys(CRAFTING_KINDS, "a crafting-world element, simulated by the `grid` backend"))
+    out.update(refused)
+    return out
+
+
 def available() -> list[str]:
     """Names of the installed backend plugins (without importing them)."""
     return sorted({ep.name for ep in entry_points(group=GROUP)})

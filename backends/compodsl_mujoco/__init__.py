@@ -20,7 +20,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from compodsl.backend import Capabilities
+from compodsl.backend import Capabilities, scene_elements
 from compodsl.envs import OBSERVATIONS
 from compodsl.errors import BackendError, Diagnostic
 from compodsl.scene import Body, Camera, Geom, InitialState, Scene, SceneElement
@@ -34,11 +34,8 @@ SHAPES = {"box": mujoco.mjtGeom.mjGEOM_BOX, "sphere": mujoco.mjtGeom.mjGEOM_SPHE
 # Smallest offscreen buffer: enough for the cameras and for `render()` figures.
 MIN_OFFSCREEN = (640, 480)
 
-ELEMENTS: dict[str, str | None] = {
-    "planar_arm": None, "floor": None, "block": None, "cube": None, "ball": None, "target": None,
-    "drawer": None, "peg": None, "hole": None, "box": None, "lid": None, "table": None, "tray": None,
-    "dustpan": None, "camera": None, "light": None,
-    **{k: "a crafting-world element, simulated by the `grid` backend" for k in ("grid_world", "grid_object", "grid_agent")},
+# Kinds this backend refuses, with why; everything the core lowers is supported.
+REFUSED: dict[str, str] = {
     "kuka_iiwa": "the KUKA model ships as pybullet_data SDF/URDF with Bullet-specific tags, which MuJoCo cannot load",
     "mesh_object": "mesh assets from pybullet_data are not lowered to scene primitives yet",
     "urdf_object": "objects defined as pybullet_data URDF files are not translated to MJCF",
@@ -50,12 +47,8 @@ class MujocoBackend:
     name = "mujoco"
 
     def __init__(self) -> None:
-        from compodsl.scene import LOWERINGS
-
-        elements = {k: (v if v is not None or k in LOWERINGS else "no lowering of this kind yet")
-                    for k, v in ELEMENTS.items()}
         self.capabilities = Capabilities(
-            elements=elements, observations=frozenset(OBSERVATIONS),
+            elements=scene_elements(REFUSED), observations=frozenset(OBSERVATIONS),
             features=frozenset({"image", "segmentation", "torque_control", "position_control", "jacobian"}),
         )
 

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import pybullet as p
 
-from compodsl.backend import Capabilities
+from compodsl.backend import Capabilities, scene_elements
 from compodsl.envs import OBSERVATIONS
 from compodsl.errors import BackendError, Diagnostic
 from compodsl.scene import Camera, InitialState, PlanarChain, Scene, SceneElement, wxyz_to_xyzw
@@ -43,11 +43,8 @@ __all__ = ["PybulletBackend", "PybulletSim"]
 # (group, mask) per collision class; a pair collides if (g1 & m2) and (g2 & m1).
 COLLISION_BITS = {"none": (0, 0), "ground": (1, 4), "robot": (2, 4), "object": (4, 7)}
 
-ELEMENTS: dict[str, str | None] = {
-    "planar_arm": None, "floor": None, "block": None, "cube": None, "ball": None, "target": None,
-    "drawer": None, "peg": None, "hole": None, "box": None, "lid": None, "table": None, "tray": None,
-    "dustpan": None, "camera": None, "light": None,
-    **{k: "a crafting-world element, simulated by the `grid` backend" for k in ("grid_world", "grid_object", "grid_agent")},
+# Kinds this backend refuses, with why; everything the core lowers is supported.
+REFUSED: dict[str, str] = {
     "kuka_iiwa": "the KUKA gripper robot and its controllers are not lowered to scene primitives yet",
     "mesh_object": "mesh assets are not lowered to scene primitives yet",
     "urdf_object": "pybullet_data URDF objects are not loaded by this backend yet",
@@ -59,12 +56,8 @@ class PybulletBackend:
     name = "pybullet"
 
     def __init__(self) -> None:
-        from compodsl.scene import LOWERINGS
-
-        elements = {k: (v if v is not None or k in LOWERINGS else "no lowering of this kind yet")
-                    for k, v in ELEMENTS.items()}
         self.capabilities = Capabilities(
-            elements=elements, observations=frozenset(OBSERVATIONS),
+            elements=scene_elements(REFUSED), observations=frozenset(OBSERVATIONS),
             features=frozenset({"image", "segmentation", "torque_control", "position_control", "jacobian"}),
         )
         self._tmp = tempfile.TemporaryDirectory(prefix="compodsl-pybullet-")
