@@ -47,13 +47,19 @@ def main(
 
 
 def spec_files(paths: list[Path]) -> list[Path]:
-    """Expand folders to the .compo files below them, sorted."""
+    """Expand folders to the .compo files below them, sorted; a missing file
+    or an empty selection is a usage error (exit 2)."""
     out: list[Path] = []
     for p in paths:
         if p.is_dir():
             out.extend(sorted(p.rglob("*.compo")))
         else:
             out.append(p)
+    missing = [p for p in out if not p.exists()]
+    if missing:
+        raise _usage(f"no such file: {missing[0]}")
+    if not out:
+        raise _usage("no .compo files found")
     return out
 
 
@@ -75,11 +81,6 @@ def check(
     from compodsl.resolve import Loader, env_lib_paths
 
     paths = spec_files(files)
-    missing = [p for p in paths if not p.exists()]
-    if missing:
-        raise _usage(f"no such file: {missing[0]}")
-    if not paths:
-        raise _usage("no .compo files found")
     diagnostics: list[Diagnostic] = []
     sources = SourceMap()
     seen: set[tuple[object, ...]] = set()
@@ -217,11 +218,6 @@ def fmt(
     if check and write:
         raise _usage("--check and --write exclude each other")
     paths = spec_files(files)
-    missing = [p for p in paths if not p.exists()]
-    if missing:
-        raise _usage(f"no such file: {missing[0]}")
-    if not paths:
-        raise _usage("no .compo files found")
     failed = changed = False
     sources = SourceMap()
     for path in paths:
