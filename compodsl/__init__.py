@@ -58,7 +58,3 @@ def compile(spec: ir.Spec | str | Path, universe: str | None = None, seed: int =
     from compodsl.program import compile as compile_program
 
     return compile_program(spec, universe=universe, seed=seed)
-
-
-def __getattr__(name: str) -> Any:
-    raise AttributeError(f"module 'compodsl' has no attribute {name!r}")
