@@ -101,7 +101,7 @@ class FileResolver:
             assert isinstance(name, str)
             if name in self.symbols or name in self.aliases:
                 prev = self.symbols[name].span if name in self.symbols else self.aliases[name]
-                self.sink.error("E102", f"`{name}` is already defined at line {prev.line}", _name_span(d, name),
+                self.sink.error("E102", f"`{name}` is already defined at line {prev.line}", d.span,
                                 "rename one of the two declarations")
                 continue
             self.symbols[name] = _Symbol(kind, d.span, getattr(d, "role", None), d)
@@ -672,11 +672,12 @@ class FileResolver:
         except _Deferred:
             return tuple(out)
         if partial:
-            fields = kind.schema.model_fields
-            data = {k: v for k, v in data.items()}
+            # A budget overrides some settings of its block: required settings it
+            # leaves out get a stand-in, and only errors in what it sets are reported.
             schema = kind.schema
+            stand_ins = {n: _STAND_IN for n, f in schema.model_fields.items() if f.is_required()}
             try:
-                schema.model_validate({**{n: _placeholder(f) for n, f in fields.items() if f.is_required()}, **data})
+                schema.model_validate({**stand_ins, **data})
             except ValidationError as err:
                 self._report(err, schema, spans, owner.span, f"a `budget` in `{block}`", only=set(data))
             return tuple(out)
@@ -715,12 +716,7 @@ def fold_number(v: Any) -> int | float | None:
     return None
 
 
-def _placeholder(f: Any) -> Any:
-    return _Placeholder()
-
-
-class _Placeholder:
-    pass
+_STAND_IN = object()
 
 
 def _param_diagnostic(schema: type[registry.Params], param: str, errs: list[Any], span: Span, what: str) -> Diagnostic:
@@ -779,10 +775,6 @@ def _a(noun: str) -> str:
 
 def _outputs(spec: ir.Spec) -> set[str]:
     return {d.output for d in spec.decls if isinstance(d, ir.Module)}
-
-
-def _name_span(d: Any, name: str) -> Span:
-    return d.span  # type: ignore[no-any-return]
 
 
 def _pattern(p: ast.WorldPattern) -> ir.WorldPattern:
