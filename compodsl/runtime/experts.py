@@ -222,48 +222,167 @@ def _task_element(scene: Scene, *fields: str) -> str:
 
 @expert_impl("push_waypoints")
 class PushExpert(WaypointExpert):
-    """Push a block to its goal: to a point well behind the block on the
-    goal line (approaching from behind so the arm does not sweep the block
-    away), then close in to `offset` behind it and push along the line from
-    the block's current position to the goal, re-aimed every step."""
+    """Push a block to its goal: around the block on the side the fingertip
+    is on, to a point well behind it on the goal line (so the arm does not
+    sweep the block away), at the approach speed; then close in to `offset`
+    behind it and push along the line from the block's current position to
+    the goal at `push_speed`, re-aimed every step. When the block slips
+    sideways off the fingertip (it is pushed by a round tip) the expert
+    backs off and lines up again rather than shoving it further off the line."""
 
-    def waypoints(self) -> list[Array]:
-        block = self.sim.element_position(_task_element(self.scene, "block", "object"))
-        goal = self.sim.element_position(_task_element(self.scene, "goal", "target"))
+    #: Lateral slip (metres off the block-goal line) that makes the expert line up again.
+    slip = 0.04
+
+    def __init__(self, params: Any, scene: Scene, sim: Any) -> None:
+        super().__init__(params, scene, sim)
+        self.block = _task_element(scene, "block", "object")
+        self.goal = _task_element(scene, "goal", "target")
+        self.approach_speed, self.push_speed = float(params.speed), float(params.push_speed)
+
+    def _line(self) -> tuple[Array, Array, Array]:
+        """Block, goal and the unit direction from the block to the goal in the plane."""
+        block = self.sim.element_position(self.block)
+        goal = self.sim.element_position(self.goal)
         d = goal - block
         d[2] = 0.0
-        d /= max(float(np.linalg.norm(d)), 1e-6)
-        tip_z = self.sim.site_position(self.osc.tip)[2]
+        return block, goal, d / max(float(np.linalg.norm(d)), 1e-6)
+
+    def waypoints(self) -> list[Array]:
+        block, goal, d = self._line()
+        tip = self.sim.site_position(self.osc.tip)
         offset = float(self.params.offset)
+        side_sign = 1.0 if float(np.cross(d, tip - block)[2]) >= 0 else -1.0
+        n = side_sign * np.array([-d[1], d[0], 0.0])
+        side = block + 2.0 * offset * n
         far = block - 2.0 * offset * d
         behind = block - offset * d
-        push = goal - 0.5 * offset * d
-        for point in (far, behind, push):
-            point[2] = tip_z
-        return [far, behind, push]
+        push = goal - offset * d  # the tip `offset` behind the goal leaves the block on it
+        for point in (side, far, behind, push):
+            point[2] = tip[2]
+        return [side, far, behind, push]
 
     def act(self) -> Array:
         points = self.waypoints()
         tip = self.sim.site_position(self.osc.tip)
-        if self.stage < 2 and np.linalg.norm(points[self.stage] - tip) < self.tolerance:
+        block, _, d = self._line()
+        if self.stage == 0 and float((tip - block)[:2] @ d[:2]) < -float(self.params.offset):
+            self.stage = 1  # already behind the block: no need to go round it
+        if self.stage < 3 and np.linalg.norm(points[self.stage] - tip) < self.tolerance:
             self.stage += 1
+        elif self.stage == 3 and self._slipped(tip):
+            self.stage = 0
+        self.osc.max_speed = self.push_speed if self.stage == 3 else self.approach_speed
         return self.osc.torque(points[self.stage])
+
+    def _slipped(self, tip: Array) -> bool:
+        """The tip is off the line through the block towards the goal, or level with the block."""
+        block, goal, d = self._line()
+        if float(np.linalg.norm((goal - block)[:2])) < self.tolerance:
+            return False  # at the goal: nothing left to line up
+        rel = (tip - block)[:2]
+        along, across = float(rel @ d[:2]), float(abs(rel[0] * d[1] - rel[1] * d[0]))
+        return across > self.slip or along > 0.0
 
 
 @expert_impl("drawer_waypoints")
 class DrawerExpert(WaypointExpert):
-    """Slide a drawer: to the handle's far side, then along the slide axis."""
+    """Slide a drawer by the task's distance in the task's direction: come to
+    a point behind the face that motion pushes against (`pull` towards the
+    robot's base pushes the far face, `push` away from it the handle's
+    grip), `offset` metres clear of it plus the link's radius, then move
+    along the slide axis by the distance. The drawer's start position is
+    read on the first step of an episode; the waypoints stay fixed after
+    that (the drawer moves, the goal does not)."""
+
+    #: Distance from the face of the pre-contact point that the approach aims for first.
+    lead = 0.08
+    #: Fraction of the arm's reach that a waypoint is pulled in to (a point at full
+    #: stretch is singular: the controller crawls towards it and never arrives).
+    stretch = 0.92
+    #: How far past the goal the pushing tip aims while travel is left.
+    push_lead = 0.08
+
+    def __init__(self, params: Any, scene: Scene, sim: Any) -> None:
+        super().__init__(params, scene, sim)
+        task = scene.task
+        assert task is not None
+        self.task = task
+        self.drawer = _task_element(scene, "drawer", "object")
+        self.approach_speed, self.push_speed = float(params.speed), float(params.push_speed)
+        robot = scene.robot
+        assert robot is not None
+        self.reach = float(sum(getattr(robot.params, "links", ()))) or np.inf
+        self.radius = float(getattr(robot.params, "link_radius", 0.0))
+        self.points: list[Array] | None = None
+        self.start, self.direction = np.zeros(3), np.zeros(3)
+        self.distance = self.touch = 0.0
+
+    def reset(self) -> None:
+        super().reset()
+        self.points = None
 
     def waypoints(self) -> list[Array]:
-        drawer = self.sim.element_position(_task_element(self.scene, "drawer", "object"))
-        goal = self.sim.element_position(_task_element(self.scene, "goal", "target")) \
-            if self.scene.task is not None and ("goal" in self.scene.task.elements) else drawer
-        d = goal - drawer
-        d[2] = 0.0
-        n = float(np.linalg.norm(d))
-        d = d / n if n > 1e-6 else np.array([1.0, 0.0, 0.0])
+        if self.points is None:
+            self.points = self._plan(self.sim.element_position(self.drawer).copy())
+        return self.points
+
+    def _plan(self, start: Array) -> list[Array]:
+        p: Any = self.scene.element(self.drawer).params
+        axis = 0 if p.slide == "horizontal" else 1
+        # the same direction as `task_distance()` for a slide (compodsl.envs)
+        away = 1.0 if start[axis] >= 0 else -1.0
+        params = self.task.params
+        distance = float(getattr(params, "distance", 0.3))
+        sign = (-1.0 if getattr(params, "direction", "push") == "pull" else 1.0) * away
+        d = np.zeros(3)
+        d[axis] = sign
+        half = float(p.size[axis]) / 2
+        # the handle and its grip sit on the -axis face (towards the base)
+        extent = half + (float(p.handle) + 0.02 if sign > 0 and p.handle > 0 else 0.0)
+        self.start, self.direction, self.distance = start, d, distance
+        self.touch = extent + self.radius  # drawer position to the tip touching its face
+        contact = start - d * (self.touch + float(self.params.offset))
+        pre = contact - d * self.lead
         tip_z = self.sim.site_position(self.osc.tip)[2]
-        start = drawer - float(self.params.offset) * d
-        start[2] = tip_z
-        end = start + float(getattr(self.scene.task.params, "distance", n) if self.scene.task else n) * d
-        return [start, end]
+        points = [self._reachable(pre), self._reachable(contact)]
+        for point in points:
+            point[2] = tip_z
+        return points
+
+    def _push_target(self) -> Array:
+        """Closed loop on the drawer's displacement: the tip touching the face,
+        moved on by twice the travel still left; it comes to rest touching the face
+        when the drawer is at its goal (an open-loop end point overshoots:
+        the drawer coasts on after the tip slows)."""
+        now = self.sim.element_position(self.drawer)
+        d = self.direction
+        left = self.distance - float((now - self.start) @ d)
+        # aiming past the goal by the travel left (at most `push_lead`) keeps the tip's
+        # speed from decaying against the drawer's damping long before the goal, yet
+        # slow enough at the end that the drawer does not coast past it
+        left = max(left, 0.0)
+        target = now - d * self.touch + d * (left + min(left, self.push_lead))
+        target[2] = self.sim.site_position(self.osc.tip)[2]
+        return self._reachable(target)
+
+    def _reachable(self, point: Array) -> Array:
+        """`point`, pulled towards the base along its ray to within `stretch` of the arm's reach."""
+        rel = point - self.osc.base
+        r = float(np.hypot(rel[0], rel[1]))
+        limit = self.stretch * self.reach
+        if r <= limit:
+            return point.copy()
+        out = self.osc.base + rel * (limit / r)
+        out[2] = point[2]
+        return out
+
+    def act(self) -> Array:
+        points = self.waypoints()
+        tip = self.sim.site_position(self.osc.tip)
+        while self.stage < len(points) and np.linalg.norm(points[self.stage] - tip) < self.tolerance:
+            self.stage += 1
+        if self.stage < len(points):
+            self.osc.max_speed = self.approach_speed
+            return self.osc.torque(points[self.stage])
+        self.osc.max_speed = self.push_speed
+        return self.osc.torque(self._push_target())

@@ -26,6 +26,11 @@ from compodsl.worlds import World
 #: episodes to stop on, so a `full` budget cannot overfit silently.
 DEFAULT_VALIDATION = 0.1
 
+#: Metrics the evaluation stage measures: the fingertip's distance to the
+#: task's target (Table 3.1) and the task object's distance to its goal
+#: (Table 3.2, the drawer's remaining travel; compodsl.runtime.evaluate).
+MEASURED_METRICS = ("final_distance", "object_distance")
+
 
 @dataclass(frozen=True)
 class ExpertChoice:
@@ -158,9 +163,10 @@ def make_plan(program: Program, budget: str) -> RunPlan:
     if metric_value is not None:
         first = metric_value[0] if isinstance(metric_value, list) else metric_value
         metric, mp = _call(first, "metric")
-        if metric != "final_distance":
+        if metric not in MEASURED_METRICS:
             raise CompoError(Diagnostic("E617", f"metric `{metric}` is not measured by `compodsl run` yet",
-                                        first.span, "use `metric = final_distance(last = 5)`"))
+                                        first.span, "measured: " + ", ".join(f"{m}(last = 5)"
+                                                                             for m in MEASURED_METRICS)))
         last = int(mp.last)
     baselines = tuple(_baseline(v, program) for v in e_raw.get("baselines", []))
     validation = float(train.validation) or DEFAULT_VALIDATION

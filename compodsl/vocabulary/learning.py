@@ -38,25 +38,28 @@ class ReachOsc(ExpertParams):
 @register("expert", "push_waypoints")
 class PushWaypoints(ExpertParams):
     """Push a block to its goal through waypoints on the reach controller:
-    go `offset` metres behind the block on the goal line, then push along it
-    (§3.4.4, §3.4.5)."""
+    go `offset` metres behind the block on the goal line at up to `speed`
+    m/s, then push along it at up to `push_speed` m/s (§3.4.4, §3.4.5)."""
 
     handles = ("push",)
     gain: Positive = 8.0
     offset: Positive = 0.12
     speed: Positive = 0.3
+    push_speed: Positive = 0.3
 
 
 @register("expert", "drawer_waypoints")
 class DrawerWaypoints(ExpertParams):
-    """Slide a drawer through waypoints: reach the handle's far side
-    (`offset` metres), then move along the slide axis by the task's distance
-    (§3.4.4)."""
+    """Slide a drawer through waypoints: reach the face that the task's
+    direction pushes against, `offset` metres clear of it, at up to `speed`
+    m/s, then move along the slide axis by the task's distance at up to
+    `push_speed` m/s (§3.4.4)."""
 
     handles = ("slide",)
     gain: Positive = 8.0
     offset: Positive = 0.05
     speed: Positive = 0.3
+    push_speed: Positive = 0.3
 
 
 @register("expert", "peg_insertion")
