@@ -30,13 +30,15 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-import pybullet as p
 
 from compodsl.backend import Capabilities, scene_elements
 from compodsl.envs import OBSERVATIONS
 from compodsl.errors import BackendError, Diagnostic
 from compodsl.scene import Camera, InitialState, PlanarChain, Scene, SceneElement, wxyz_to_xyzw
+from compodsl_pybullet.quiet import import_pybullet
 from compodsl_pybullet.urdf import UrdfLinks, element_urdf
+
+p = import_pybullet()  # `import pybullet`, without its banner in the CLI's output
 
 __all__ = ["PybulletBackend", "PybulletSim"]
 

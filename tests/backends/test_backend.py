@@ -119,6 +119,17 @@ def test_exported_mjcf_loads_with_mujoco_alone(tmp_path: Path) -> None:
     assert r.returncode == 0 and "ok 12" in r.stdout, r.stderr
 
 
+def test_pybullet_banner_stays_out_of_the_output(tmp_path: Path) -> None:
+    """PyBullet's C-level "build time" banner reaches neither stdout nor stderr,
+    with both streams pipes (where C buffers a printf until exit)."""
+    r = subprocess.run([sys.executable, "-c", "import compodsl_pybullet, sys; print('ok'); print('e', file=sys.stderr)"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0 and r.stdout == "ok\n" and r.stderr == "e\n", (r.stdout, r.stderr)
+    out = cli("export", REACH_COLORS, "--backend", "pybullet", "--world", "arm3/red", "-o", str(tmp_path))
+    assert out.returncode == 0 and "build time" not in out.stdout + out.stderr, out.stdout + out.stderr
+    assert all(Path(line).exists() for line in out.stdout.splitlines())
+
+
 def test_exported_urdf_loads_with_pybullet_alone(tmp_path: Path) -> None:
     out = cli("export", "specs/modular/visual_manipulation.compo", "--backend", "pybullet", "--world", "arm3/peg",
               "--world", "arm4/push", "-o", str(tmp_path))
