@@ -29,6 +29,7 @@ from pathlib import Path
 import torch
 
 import compodsl
+from compodsl.lower.flat import FlatParameters
 from compodsl.lower.grouped import GroupedPolicy
 from compodsl.passes.infer_shapes import ShapeInference
 from compodsl.program import Program
@@ -52,8 +53,9 @@ def batch_for(p: Program, n: int, seed: int) -> tuple[dict[str, dict[str, torch.
 def make_steps(p: Program, n: int) -> dict[str, Callable[[], float]]:
     torch.manual_seed(0)
     bank = p.new_bank(seed=0).train()
-    # fused Adam for both: the optimiser is a fixed cost per step, the same for either method
-    opt = torch.optim.Adam(bank.parameters(), lr=1e-3, weight_decay=0.005, fused=True)
+    # the same optimiser for both, as the runtime trains: fused Adam over one flat buffer
+    flat = FlatParameters(bank.parameters())
+    opt = flat.adam(lr=1e-3, weight_decay=0.005)
     obs, targets = batch_for(p, n, seed=1)
     worlds = p.train_worlds()
     policies = [p.policy(w, bank=bank) for w in worlds]
@@ -63,7 +65,7 @@ def make_steps(p: Program, n: int) -> dict[str, Callable[[], float]]:
         return torch.stack([torch.nn.functional.mse_loss(out[w], targets[w]) for w in out]).sum()
 
     def loop() -> float:
-        opt.zero_grad(set_to_none=True)
+        flat.zero_grad()
         loss = loss_of({pol.world.name: pol(obs[pol.world.name]) for pol in policies})
         loss.backward()
         opt.step()
@@ -85,7 +87,7 @@ def make_steps(p: Program, n: int) -> dict[str, Callable[[], float]]:
 
     def run(strategy: str) -> Callable[[], float]:
         def step() -> float:
-            opt.zero_grad(set_to_none=True)
+            flat.zero_grad()
             loss = grouped_loss(strategy)
             loss.backward()
             opt.step()
