@@ -2,7 +2,11 @@
 
 Takes the trained bank's checkpoint, the worlds (training and held-out)
 and the plan's evaluate block; returns, per world and method, the metric
-on each seeded test position. Methods: `composed` (the trained modules of
+on each seeded test position, averaged over an episode's last `last`
+steps: `final_distance` is the fingertip's distance to the task's target
+(Table 3.1), `object_distance` the task's own error, the same function as
+the `task_distance()` cost (block to goal, Table 3.2; a drawer's distance
+from its goal position along its slide; peg tip to the hole's bottom). Methods: `composed` (the trained modules of
 the world's DoV values), `random` (the same architecture with untrained
 weights), `wrong:<dov>=<value>` (the world's module of that DoV replaced by
 another value's, e.g. the red task module driving arm4/black; not run on
@@ -16,6 +20,7 @@ position 1..4"); these seeds lie outside the range training episodes use.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -42,6 +47,20 @@ class EvalJob:
     episodes: int
     last: int
     expert: tuple[str, dict[str, Any]]
+    metric: str = "final_distance"
+
+
+def metric_of(metric: str, env: Any, program: Any) -> Callable[[], float]:
+    """The per-step quantity a metric averages, read from the env's simulator."""
+    sim, scene = env.sim, env.scene
+    if metric == "object_distance":
+        from compodsl import ir
+        from compodsl.envs import COSTS, CostCompiler
+
+        cc = CostCompiler(env.ctx, program.spec, dict(env.sources), {}, shaping=False)
+        return COSTS["task_distance"](cc, ir.Call(fn="task_distance"))
+    tip, target = scene.robot.fingertip, scene.task.target
+    return lambda: float(np.linalg.norm(sim.site_position(tip) - sim.element_position(target)))
 
 
 def evaluate_world(job: EvalJob) -> dict[str, Any]:
@@ -56,7 +75,7 @@ def evaluate_world(job: EvalJob) -> dict[str, Any]:
     keys = [(s, p, e) for s in job.seeds for p in range(job.positions) for e in range(job.episodes)]
     envs = [env_of(job.setup, job.world, i) for i in range(len(keys))]
     scene = envs[0].scene
-    tip, target = scene.robot.fingertip, scene.task.target
+    measures = [metric_of(job.metric, e, program) for e in envs]
     values: dict[str, list[float]] = {}
     for label, kind, dov, value in job.methods:
         if kind == "wrong" and dov is not None and world.value(dov) == value:
@@ -79,6 +98,9 @@ def evaluate_world(job: EvalJob) -> dict[str, Any]:
                 with torch.no_grad():
                     return list(pol(stack_obs([obs[i] for i in live])).numpy())
         obs = [e.reset(seed=test_seed(*key))[0] for e, key in zip(envs, keys, strict=True)]
+        if kind == "expert":
+            for ex in experts:
+                ex.reset()  # after the env's reset: an expert may read the episode's start state
         dists: list[list[float]] = [[] for _ in envs]
         live = list(range(len(envs)))
         for _ in range(scene.settings.horizon):
@@ -88,8 +110,7 @@ def evaluate_world(job: EvalJob) -> dict[str, Any]:
             still = []
             for a, i in zip(acts, live, strict=True):
                 obs[i], _, terminated, truncated, _ = envs[i].step(np.asarray(a, dtype=np.float32))
-                sim = envs[i].sim
-                dists[i].append(float(np.linalg.norm(sim.site_position(tip) - sim.element_position(target))))
+                dists[i].append(measures[i]())
                 if not (terminated or truncated):
                     still.append(i)
             live = still

@@ -125,8 +125,10 @@ def _call(value: Any, role: str) -> tuple[str, Any]:
 
 def make_plan(program: Program, budget: str) -> RunPlan:
     spec = program.spec
-    train_block = _one(spec, ir.Train, "train")
-    eval_block = _one(spec, ir.Evaluate, "evaluate")
+    supervised = [b for b in spec.of_kind(ir.Train) if not is_finetune(b)]
+    train_block = supervised[0] if supervised else _one(spec, ir.Train, "train")
+    evaluations = [b for b in spec.of_kind(ir.Evaluate) if _curve_metric(b, spec) is None]
+    eval_block = evaluations[0] if evaluations else _one(spec, ir.Evaluate, "evaluate")
     t_settings = _with_budget(train_block, budget, required=True)
     train = settings_model("train", t_settings, spec)
     evaluate = settings_model("evaluate", _with_budget(eval_block, budget, required=False), spec)
@@ -189,3 +191,117 @@ def _baseline(v: Any, program: Program) -> Baseline:
         return Baseline(f"wrong:{dov}={value}", "wrong", dov, value)
     raise CompoError(Diagnostic("E619", f"baseline `{name}` is not run by `compodsl run` yet",
                                 getattr(v, "span", None), "supported: random, wrong(<dov>.<value>)"))
+
+
+# ---- PPO fine-tuning (Fig 3.7) -----------------------------------------------------
+@dataclass(frozen=True)
+class FinetunePlan:
+    """One `method = ppo(...)` train block at one budget: where its policy
+    starts (`init`: the supervised block's modules `composed` for the world,
+    those modules with one DoV's module swapped (`wrong`, `swap`), or fresh
+    weights: `scratch`), whether the cost's shaping terms count, and PPO's
+    settings. `curve_every` comes from a `learning_curve` evaluate block
+    that lists this block in its `runs` (0: none does)."""
+
+    name: str
+    worlds: tuple[str, ...]
+    init: str
+    swap: tuple[str, str] | None
+    shaping: bool
+    steps: int
+    steps_per_update: int
+    epochs: int
+    minibatch: int
+    clip: float
+    gamma: float
+    lam: float
+    entropy: float
+    std: float
+    lr: float
+    betas: tuple[float, float]
+    after: tuple[str, ...]
+    curve_every: int
+
+
+def is_finetune(block: ir.Train) -> bool:
+    """A train block whose method is `ppo(...)`."""
+    method = next((s.value for s in block.settings if s.name == "method"), None)
+    return isinstance(method, ir.Call) and method.fn == "ppo"
+
+
+def _curve_metric(block: ir.Evaluate, spec: ir.Spec) -> Any:
+    """The block's `learning_curve(...)` metric call, or None."""
+    raw = {s.name: py_value(s.value, spec) for s in block.settings}
+    metric = raw.get("metric")
+    for v in metric if isinstance(metric, list) else [metric]:
+        if isinstance(v, CallValue) and v.fn == "learning_curve":
+            return v
+    return None
+
+
+def finetune_plans(program: Program, budget: str, supervised: str | None) -> tuple[FinetunePlan, ...]:
+    """Every PPO train block of the spec, validated against the program
+    (`supervised` is the name of the block whose modules `composed` and
+    `wrong` start from)."""
+    spec = program.spec
+    curves: dict[str, int] = {}
+    for block in spec.of_kind(ir.Evaluate):
+        call = _curve_metric(block, spec)
+        if call is None:
+            continue
+        _, curve = _call(call, "metric")
+        if curve.of != "cost":
+            raise CompoError(Diagnostic("E615", f"`learning_curve(of = \"{curve.of}\")` is not measured by "
+                                        "`compodsl run` yet", call.span, "use `learning_curve(of = \"cost\")`"))
+        runs = settings_model("evaluate", block.settings, spec).runs  # type: ignore[attr-defined]
+        for name in runs:
+            curves[name] = int(curve.every)
+    plans = []
+    names = [b.name for b in spec.of_kind(ir.Train) if b.name]
+    for block in spec.of_kind(ir.Train):
+        if not is_finetune(block):
+            continue
+        settings = _with_budget(block, budget, required=True)
+        train = settings_model("train", settings, spec)
+        assert isinstance(train, TrainSettings)
+        raw = {s.name: py_value(s.value, spec) for s in settings}
+        _, m = _call(raw["method"], "method")
+        init, swap = m.init.fn, None
+        if init == "random":
+            init = "scratch"  # the same thing: the architecture with fresh weights
+        if init == "wrong":
+            ref = m.init.args[0] if m.init.args else None
+            if not isinstance(ref, DeclRef):
+                raise CompoError(Diagnostic("E613", "expected `wrong(<dov>.<value>)`", m.init.span))
+            b = _baseline(m.init, program)
+            assert b.dov is not None and b.value is not None
+            swap = (b.dov, b.value)
+        if init in ("composed", "wrong") and (supervised is None or supervised not in train.after):
+            raise CompoError(Diagnostic(
+                "E651", f"train block `{block.name}` starts from trained modules (`init = {init}`) but does not "
+                "name the block that trains them in `after`", block.span,
+                f"add `after = [\"{supervised}\"]`" if supervised else "add a supervised train block"))
+        for name in train.after:
+            if name not in names:
+                raise CompoError(Diagnostic("E651", f"`after` names no train block `{name}`", block.span,
+                                            did_you_mean(name, names) or "train blocks: " + ", ".join(names)))
+        if not isinstance(train.worlds, list) or not train.worlds:
+            raise CompoError(Diagnostic("E620", f"PPO block `{block.name}` needs `worlds = [...]` (the worlds "
+                                        "it fine-tunes on, e.g. the held-out one)", block.span,
+                                        "add e.g. `worlds = [\"arm3/horizontal\"]`"))
+        worlds = tuple(program.world(w).name for w in train.worlds)
+        if train.steps is None:
+            raise CompoError(Diagnostic("E652", f"PPO block `{block.name}` has no `steps` at budget `{budget}`",
+                                        block.span, "add e.g. `budget quick { steps = 4096 }`"))
+        lr, betas = 3e-4, (0.9, 0.999)
+        if "optimizer" in raw:
+            kind, o = _call(raw["optimizer"], "optimizer")
+            if kind != "adam":
+                raise CompoError(Diagnostic("E616", f"optimizer `{kind}` is not supported by `compodsl run` yet",
+                                            raw["optimizer"].span, "use `optimizer = adam(lr = 0.0003)`"))
+            lr, betas = float(o.lr), tuple(o.betas)
+        plans.append(FinetunePlan(
+            str(block.name), worlds, init, swap, bool(m.shaping), int(train.steps), int(m.steps_per_update),
+            int(m.epochs), int(m.minibatch), float(m.clip), float(m.gamma), float(m.lam), float(m.entropy),
+            float(m.std), lr, betas, tuple(train.after), curves.get(str(block.name), 0)))
+    return tuple(plans)

@@ -6,7 +6,9 @@ contract), `report.md` (a Table 3.1-shaped table per held-out world with the
 thesis' numbers beside ours, and every world's summary), `metrics.csv` (one
 row per world, method and test episode), `plots/training_loss.png`,
 `plots/evaluation.png` and `manifest.json` (package versions, seeds, the
-spec's hashes). Everything is written atomically.
+spec's hashes); for specs with PPO blocks, `learning_curves` in
+report.json, a Fig 3.7-shaped table in report.md and
+`plots/learning_curves.png`. Everything is written atomically.
 """
 
 from __future__ import annotations
@@ -91,6 +93,76 @@ def write_all(out: Path, report: dict[str, Any], evaluations: Sequence[dict[str,
     files.write_text(out / "metrics.csv", _csv(report, evaluations))
     files.write_text(out / "report.md", markdown(report, evaluations, universe, methods))
     _plots(out / "plots", report, histories, methods)
+    if report.get("learning_curves"):
+        _curve_plot(out / "plots" / "learning_curves.png", report["learning_curves"])
+
+
+#: A run "reaches the cost" when its episode-mean task error falls to this
+#: fraction of the error at the episodes' start (for a drawer: half way).
+THRESHOLD_FRACTION = 0.5
+
+
+def learning_curves(finetunes: Sequence[Any], curves: dict[str, list[dict[str, float]]]) -> list[dict[str, Any]]:
+    """report.json's `learning_curves`: per PPO block its curve (environment
+    steps before each update against the episode-mean task error `cost` and
+    the last-5-steps error `final`) and the first step count at which `cost`
+    is at most `THRESHOLD_FRACTION` of the error at the start."""
+    out = []
+    for ft in finetunes:
+        rows = curves.get(ft.name, [])
+        if not rows:
+            continue
+        start = float(np.mean([r["start"] for r in rows]))
+        threshold = THRESHOLD_FRACTION * start
+        reached = next((int(r["steps"]) for r in rows if r["cost"] <= threshold), None)
+        out.append({"run": ft.name, "world": ft.worlds[0], "init": ft.init if ft.swap is None else
+                    f"wrong:{ft.swap[0]}={ft.swap[1]}", "shaping": ft.shaping,
+                    "steps": [int(r["steps"]) for r in rows], "cost": [round(r["cost"], 6) for r in rows],
+                    "final": [round(r["final"], 6) for r in rows], "start": round(start, 6),
+                    "threshold": round(threshold, 6), "steps_to_threshold": reached,
+                    "steps_run": int(rows[-1]["steps"] + rows[-1]["batch"]),
+                    "first_cost": round(rows[0]["cost"], 6), "best_cost": round(min(r["cost"] for r in rows), 6),
+                    "last_cost": round(float(np.mean([r["cost"] for r in rows[-3:]])), 6)})
+    return out
+
+
+def curves_markdown(curves: Sequence[dict[str, Any]]) -> list[str]:
+    if not curves:
+        return []
+    c0 = curves[0]
+    lines = [f"## PPO learning curves on `{c0['world']}` (Fig 3.7)", "",
+             "Task error (`task_distance()`, metres) averaged over each training episode, whatever "
+             "the run's reward; `steps to threshold`: environment steps until it is at most "
+             f"{THRESHOLD_FRACTION:g} x the error at the start ({c0['threshold']:.3f}). "
+             "Plot: `plots/learning_curves.png`.", "",
+             "| run | init | shaping | first | best | last 3 updates | final error (last 5 steps), last update "
+             "| steps to threshold | steps run |", "|---|---|---|---|---|---|---|---|---|"]
+    for c in curves:
+        reached = "never" if c["steps_to_threshold"] is None else f"{c['steps_to_threshold']:,}"
+        lines.append(f"| {c['run']} | {c['init']} | {'yes' if c['shaping'] else 'no'} | {c['first_cost']:.3f} "
+                     f"| {c['best_cost']:.3f} | {c['last_cost']:.3f} | {c['final'][-1]:.3f} | {reached} "
+                     f"| {c['steps_run']:,} |")
+    return [*lines, ""]
+
+
+def _curve_plot(path: Path, curves: Sequence[dict[str, Any]]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.8))
+    for c in curves:
+        label = f"{c['init']}, {'shaping' if c['shaping'] else 'no shaping'}"
+        ax.plot(c["steps"], c["cost"], label=label)
+    ax.axhline(curves[0]["threshold"], color="grey", lw=0.8, ls="--", label="threshold")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("task error, episode mean (m)")
+    ax.set_title(f"PPO on {curves[0]['world']} (Fig 3.7)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
 
 
 def _csv(report: dict[str, Any], evaluations: Sequence[dict[str, Any]]) -> str:
@@ -143,8 +215,9 @@ def markdown(report: dict[str, Any], evaluations: Sequence[dict[str, Any]], univ
         allidx = list(range(len(ev["keys"])))
         lines.append(f"| {ev['world']} | {report_split(report, ev['world'])} | " +
                      " | ".join(_fmt(ev["values"], m, allidx) for m in cols) + " |")
+    lines += ["", *curves_markdown(report.get("learning_curves", []))]
     wall = report.get("wall_time_s", {})
-    lines += ["", "## Where the wall time went", "", "| stage | seconds |", "|---|---|"]
+    lines += ["## Where the wall time went", "", "| stage | seconds |", "|---|---|"]
     lines += [f"| {k} | {v:.1f} |" for k, v in wall.items()]
     lines += ["", "`wrong:<dov>=<value>` is not run on worlds whose own value it is; `expert` is the "
               "demonstrator on the same test positions (what the metric can reach).", ""]

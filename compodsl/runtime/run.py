@@ -26,15 +26,16 @@ from pathlib import Path
 from typing import Any
 
 from compodsl import checkpoint as ckpt
+from compodsl import ir
 from compodsl.errors import CompoError, Diagnostic
 from compodsl.runtime import files, report
 from compodsl.runtime.collect import Executor, LocalExecutor, Setup, collect, jobs_for, merge
 from compodsl.runtime.evaluate import EvalJob, evaluate_world
-from compodsl.runtime.plan import RunPlan, make_plan
+from compodsl.runtime.plan import FinetunePlan, RunPlan, finetune_plans, is_finetune, make_plan
 from compodsl.runtime.train import Interrupted, TrainConfig, train_round, world_data
 
 STATE = "state.json"
-OWNED = ("data", "train", "checkpoints", "plots", "eval", STATE, "report.json", "report.md", "metrics.csv",
+OWNED = ("data", "train", "ppo", "checkpoints", "plots", "eval", STATE, "report.json", "report.md", "metrics.csv",
          "manifest.json")
 
 
@@ -113,6 +114,10 @@ def _run(opts: RunOptions, executor: Executor | None) -> dict[str, Any]:
     import compodsl
 
     program = compodsl.compile(opts.spec, seed=opts.seed)
+    from compodsl.runtime import sequence_run  # task sequences (Chapter 6) have their own stages
+
+    if sequence_run.handles(program):
+        return sequence_run.run(opts, program)
     plan = make_plan(program, opts.budget)
     if plan.train.worlds != "train":
         raise CompoError(Diagnostic("E620", f"`worlds = {plan.train.worlds}` in a train block is not run by "
@@ -127,6 +132,8 @@ def _run(opts: RunOptions, executor: Executor | None) -> dict[str, Any]:
                 pipeline.stage(f"collect:{r}", "collection", partial(pipeline.collect_round, r))
                 pipeline.stage(f"train:{r}", "training", partial(pipeline.train_round, r))
             pipeline.stage("evaluate", "evaluation", pipeline.evaluate)
+            for ft in pipeline.finetunes:
+                pipeline.stage(f"ppo:{ft.name}", "finetuning", partial(pipeline.finetune, ft))
             return pipeline.write_report()
     finally:
         if executor is None:
@@ -150,6 +157,8 @@ class Pipeline:
         self.experts = {w.name: plan.expert_for(program, w).as_job() for w in program.worlds}
         self.methods = ["composed", *(b.label for b in plan.baselines)]
         self.bank = program.new_bank(opts.seed)
+        supervised = next((b.name for b in program.spec.of_kind(ir.Train) if not is_finetune(b)), None)
+        self.finetunes = finetune_plans(program, opts.budget, supervised)
 
     def stage(self, name: str, kind: str, body: Callable[[], None]) -> None:
         """Run `body` unless a resumed run already completed it; record it and its time."""
@@ -201,6 +210,20 @@ class Pipeline:
         files.write_folder(self.round_dir(r) / "final", lambda tmp: ckpt.save(self.bank, self.program, tmp))
         self.histories.append({"round": r, "rows": hist.rows, "best_epoch": hist.best_epoch})
 
+    def finetune(self, ft: FinetunePlan) -> None:
+        """PPO on the block's world from its initialisation (resumes from the block's last update)."""
+        from compodsl.runtime.ppo import FinetuneJob, finetune, sizes
+
+        stop = None
+        if self.opts.stop_after and self.opts.stop_after.startswith(f"ppo:{ft.name}@"):
+            stop = int(self.opts.stop_after.partition("@")[2])
+        job = FinetuneJob(ft, self.program, self.opts.backend, self.opts.seed,
+                          self.final if ft.init in ("composed", "wrong") else None,
+                          self.out / "ppo" / ft.name.replace("/", "__"), stop)
+        horizon = self.program.make_env(ft.worlds[0], self.opts.backend).scene.settings.horizon
+        tick = self.bars.task(f"PPO {ft.name}", sizes(ft, horizon)[1])
+        finetune(job, lambda row: tick(1, f"task distance {row['cost']:.3f}"))
+
     @property
     def final(self) -> Path:
         return self.round_dir(self.plan.rounds - 1) / "final"
@@ -211,7 +234,8 @@ class Pipeline:
                    *((b.label, b.kind, b.dov, b.value) for b in plan.baselines),
                    ("expert", "expert", None, None))
         jobs = [EvalJob(self.setup, w, str(self.final), self.opts.seed + 1, methods, tuple(ev.seeds), ev.positions,
-                        ev.episodes, plan.metric_last, self.experts[w]) for w in _eval_worlds(self.program, ev)]
+                        ev.episodes, plan.metric_last, self.experts[w], plan.metric)
+                for w in _eval_worlds(self.program, ev)]
         tick = self.bars.task("evaluate worlds", len(jobs))
         results = self.pool.map(evaluate_world, jobs, partial(_tick_world, jobs, tick))
         files.write_json(self.out / "eval" / "results.json", results)
@@ -233,6 +257,10 @@ class Pipeline:
         metric = report.metric_name(plan.metric, plan.metric_last)
         wall["report"] = 0.0
         rep = report.build_report(self.identity, splits, evaluations, metric, self.methods, _totals(wall))
+        if self.finetunes:
+            curves = {ft.name: json.loads((self.out / "ppo" / ft.name.replace("/", "__") / "curve.json").read_text())
+                      for ft in self.finetunes}
+            rep["learning_curves"] = report.learning_curves(self.finetunes, curves)
         report.write_all(out, rep, evaluations, self.histories, manifest, program.universe.name, self.methods)
         wall["report"] = time.perf_counter() - t0
         rep["wall_time_s"] = {k: round(v, 3) for k, v in _totals(wall).items()}

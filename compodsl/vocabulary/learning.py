@@ -151,6 +151,9 @@ class Ppo(Params):
     gamma: float = Field(default=0.99, gt=0, le=1)
     lam: float = Field(default=0.95, ge=0, le=1)
     entropy: float = Field(default=0.0, ge=0)
+    #: The Gaussian head's initial standard deviation, as a fraction of half
+    #: the actuator range (it is learnt from there, one per action dimension).
+    std: float = Field(default=0.3, gt=0)
 
 
 @register("method", "fit_attention")
