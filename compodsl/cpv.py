@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from compodsl_grid import GridModel, GridState, render
+from compodsl_grid import ACTIONS, GridModel, GridState, render
 from compodsl_grid.dynamics import step_batch
 from compodsl_grid.state import reset_state
 from numpy.typing import NDArray
@@ -36,24 +36,40 @@ from torch import Tensor, nn
 from compodsl import ir
 from compodsl.datasets import PairedDataset
 from compodsl.errors import CompoError, Diagnostic
-from compodsl.evaluate import settings_model
+from compodsl.evaluate import params, settings_model
 from compodsl.lower.arith import evaluate
 from compodsl.lower.losses import ConstraintLoss, constraint_losses
-from compodsl.planner import demonstrate, min_counts
-from compodsl.sequences import CompositionSetting, EvalSetting, SequenceSetting, Task
+from compodsl.planner import Expert, demonstrate, min_counts
+from compodsl.sequences import CompositionSetting, EvalSetting, SequenceSetting, Task, progress
 from compodsl.vocabulary.blocks import TrainSettings
+from compodsl.vocabulary.grid import GridImage
 
 Batch = dict[str, Tensor]
 REF = "ref"
+PICKUP = ACTIONS.index("pickup")
 
 
 class CpvError(CompoError):
     stage = "plan vectors"
 
 
-def frames(model: GridModel, states: GridState) -> Tensor:
-    """Images of a batch of states as float (B, H, W, 3) in [0, 1]."""
-    return torch.from_numpy(render(model, states)).float().div_(255.0)
+def frames(model: GridModel, states: GridState, peak: float = 1.0) -> Tensor:
+    """Images of a batch of states as float (B, H, W, 3) in [0, peak]
+    (`grid_image(peak = ...)`: the authors' networks read 0-255)."""
+    return torch.from_numpy(render(model, states)).float().mul_(peak / 255.0)
+
+
+def image_peak(spec: ir.Spec) -> float:
+    """The `peak` of the spec's `grid_image` observation (1.0 when none is declared)."""
+    for owner in [spec, *spec.library.values()]:
+        for obs in owner.of_kind(ir.Observation):
+            for f in obs.fields:
+                v = f.value
+                if isinstance(v, ir.Call) and v.fn == "grid_image":
+                    p = params(v, owner)
+                    assert isinstance(p, GridImage)
+                    return float(p.peak)
+    return 1.0
 
 
 # ---- the policy, read by path ---------------------------------------------------------
@@ -64,9 +80,9 @@ class PlanPolicy(nn.Module):
     `episode.first.image` and `obs.image` would be the same tensor; this runs
     the same bank members but reads each input by its full path.)"""
 
-    def __init__(self, program: Any, world: str | None = None) -> None:
+    def __init__(self, program: Any, world: str | None = None, bank: Any = None) -> None:
         super().__init__()
-        policy = program.policy(world or program.worlds[0])
+        policy = program.policy(world or program.worlds[0], bank)
         self.policy = policy
         self.table = policy.table
         self.program = program
@@ -146,7 +162,7 @@ class _Side:
 
 
 def training_batch(model: GridModel, data: PairedDataset, pairs: NDArray[np.int64], rng: np.random.Generator,
-                   swap: bool = True) -> Batch:
+                   swap: bool = True, peak: float = 1.0) -> Batch:
     """One sample per pair: a random step t of its demonstration. With `swap`,
     each pair is used either way round with equal odds (the reference is
     imitated and the demonstration shown), as the authors' loader does."""
@@ -173,15 +189,18 @@ def training_batch(model: GridModel, data: PairedDataset, pairs: NDArray[np.int6
     def last(side: _Side) -> NDArray[np.int64]:
         return side.offsets[pairs + 1] - 1
 
-    now = frames(model, pick(step, flip))
+    def view(states: GridState) -> Tensor:
+        return frames(model, states, peak)
+
+    now = view(pick(step, flip))
     actions = np.where(flip, ref_side.actions[step(ref_side)], demo_side.actions[step(demo_side)])
     return {
         "obs.image": now,
         "episode.t.image": now,  # the homomorphism loss splits the episode at the observed step
-        "episode.first.image": frames(model, pick(first, flip)),
-        "episode.last.image": frames(model, pick(last, flip)),
-        "ref.first.image": frames(model, pick(first, ~flip)),
-        "ref.last.image": frames(model, pick(last, ~flip)),
+        "episode.first.image": view(pick(first, flip)),
+        "episode.last.image": view(pick(last, flip)),
+        "ref.first.image": view(pick(first, ~flip)),
+        "ref.last.image": view(pick(last, ~flip)),
         "demo.action": torch.from_numpy(actions.astype(np.int64)),
     }
 
@@ -211,39 +230,95 @@ def train_settings(spec: ir.Spec, budget: str | None = None) -> TrainSettings:
     return ts
 
 
-def train(policy: PlanPolicy, model: GridModel, data: PairedDataset, settings: TrainSettings, seed: int = 0,
-          steps: int | None = None, log: Callable[[int, dict[str, float]], None] | None = None) -> TrainResult:
-    """Minimise the sum of the train block's constraints over the dataset's
-    training split: `epochs` passes of one random step per pair (or `steps`
-    batches), Adam with the block's learning rate."""
-    torch.manual_seed(seed)
-    torch.set_num_threads(1)  # small convolutions: threads cost more than they give on shared cores
-    rng = np.random.Generator(np.random.PCG64(seed))
-    wanted = {d.target for d in settings.constraints}
-    losses = [c for c in constraint_losses(policy.program) if c.name in {w.rsplit(".", 1)[-1] for w in wanted}]
+class Trainer:
+    """One model's training: Adam on the sum of the train block's constraints,
+    each batch one random step of `batch` random training pairs. Its whole
+    state (weights, optimiser moments, sampler) goes into `state()` and back
+    through `load_state()`, so a resumed run continues exactly where it stopped."""
+
+    def __init__(self, policy: PlanPolicy, model: GridModel, data: PairedDataset, settings: TrainSettings,
+                 seed: int = 0, steps: int | None = None, peak: float = 1.0) -> None:
+        torch.manual_seed(seed)
+        self.policy, self.model, self.data, self.peak = policy, model, data, peak
+        self.rng = np.random.Generator(np.random.PCG64(seed))
+        self.losses = selected_losses(policy.program, settings)
+        lr = float(settings.optimizer.kwargs.get("lr", 1e-3)) if settings.optimizer else 1e-3
+        self.opt = torch.optim.Adam(policy.parameters(), lr=lr)
+        self.train_idx, self.val_idx = data.split(settings.validation)
+        self.batch = min(settings.batch, len(self.train_idx))
+        per_epoch = max(1, len(self.train_idx) // settings.batch)
+        self.total = steps if steps is not None else settings.epochs * per_epoch
+        self.step = 0
+
+    def run(self, until: int, log: Callable[[int, dict[str, float]], None] | None = None) -> list[dict[str, float]]:
+        """Train up to step `until` (at most `total`); the losses of each step."""
+        out = []
+        self.policy.train()
+        while self.step < min(until, self.total):
+            pairs = self.rng.choice(self.train_idx, size=self.batch, replace=False)
+            batch = training_batch(self.model, self.data, pairs, self.rng, peak=self.peak)
+            self.opt.zero_grad()
+            loss, parts = objective(self.policy, self.losses, batch)
+            loss.backward()
+            self.opt.step()
+            out.append(parts)
+            if log is not None:
+                log(self.step, parts)
+            self.step += 1
+        return out
+
+    def validate(self, batches: int = 4) -> dict[str, float]:
+        """Mean constraint losses on held-out pairs (the same samples every call)."""
+        idx = self.val_idx if len(self.val_idx) else self.train_idx
+        rng = np.random.Generator(np.random.PCG64(12345))
+        rows = []
+        self.policy.eval()
+        with torch.no_grad():
+            for _ in range(batches):
+                pairs = rng.choice(idx, size=min(self.batch, len(idx)), replace=False)
+                rows.append(objective(self.policy, self.losses, training_batch(self.model, self.data, pairs, rng,
+                                                                               peak=self.peak))[1])
+        self.policy.train()
+        return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
+
+    def state(self) -> tuple[dict[str, Tensor], dict[str, Any]]:
+        """The optimiser's tensors and everything else as JSON-able data."""
+        opt = self.opt.state_dict()
+        tensors = {f"{i}.{k}": v.contiguous() for i, st in opt["state"].items() for k, v in st.items()}
+        tensors["torch_rng"] = torch.get_rng_state()
+        meta = {"step": self.step, "rng": self.rng.bit_generator.state, "param_groups": opt["param_groups"],
+                "slots": {str(i): sorted(st) for i, st in opt["state"].items()}}
+        return tensors, meta
+
+    def load_state(self, tensors: dict[str, Tensor], meta: dict[str, Any]) -> None:
+        state = {int(i): {k: tensors[f"{i}.{k}"] for k in keys} for i, keys in meta["slots"].items()}
+        self.opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+        torch.set_rng_state(tensors["torch_rng"])
+        self.rng.bit_generator.state = meta["rng"]
+        self.step = int(meta["step"])
+
+
+def selected_losses(program: Any, settings: TrainSettings) -> list[ConstraintLoss]:
+    """The train block's constraints, lowered."""
+    wanted = {d.target.rsplit(".", 1)[-1] for d in settings.constraints}
+    losses = [c for c in constraint_losses(program) if c.name in wanted]
     if not losses:
         raise CpvError(Diagnostic("E644", "the train block lists no constraints to train", None,
                                   "add `constraints = [imitation, ...]`"))
-    lr = float(settings.optimizer.kwargs.get("lr", 1e-3)) if settings.optimizer else 1e-3
-    opt = torch.optim.Adam(policy.parameters(), lr=lr)
-    train_idx, _ = data.split(settings.validation)
-    per_epoch = max(1, len(train_idx) // settings.batch)
-    total = steps if steps is not None else settings.epochs * per_epoch
-    result = TrainResult(total, 0.0)
+    return losses
+
+
+def train(policy: PlanPolicy, model: GridModel, data: PairedDataset, settings: TrainSettings, seed: int = 0,
+          steps: int | None = None, log: Callable[[int, dict[str, float]], None] | None = None,
+          peak: float = 1.0) -> TrainResult:
+    """Minimise the sum of the train block's constraints over the dataset's
+    training split: `epochs` passes of one random step per pair (or `steps`
+    batches), Adam with the block's learning rate."""
+    torch.set_num_threads(1)  # small convolutions: threads cost more than they give on shared cores
+    trainer = Trainer(policy, model, data, settings, seed, steps, peak)
     t0 = time.perf_counter()
-    policy.train()
-    for step in range(total):
-        pairs = rng.choice(train_idx, size=min(settings.batch, len(train_idx)), replace=False)
-        batch = training_batch(model, data, pairs, rng)
-        opt.zero_grad()
-        loss, parts = objective(policy, losses, batch)
-        loss.backward()
-        opt.step()
-        result.losses.append(parts)
-        if log is not None:
-            log(step, parts)
-    result.seconds = time.perf_counter() - t0
-    return result
+    losses = trainer.run(trainer.total, log)
+    return TrainResult(trainer.total, time.perf_counter() - t0, losses)
 
 
 class _SharedCalls:
@@ -323,14 +398,14 @@ def episodes(model: GridModel, setting: EvalSetting, n: int, seed: int, noise: f
                     GridState.concat(worlds), target)
 
 
-def rollout(model: GridModel, eps: Episodes, act: Actor, horizon: int) -> NDArray[np.bool_]:
+def rollout(model: GridModel, eps: Episodes, act: Actor, horizon: int, peak: float = 1.0) -> NDArray[np.bool_]:
     """Run every episode for up to `horizon` steps; an episode succeeds the
     first time its count changes equal its target (the references' multiset)."""
     s = eps.start.copy()
     start_counts = s.counts.astype(np.int64)
-    first = frames(model, eps.start)
-    refs = {"ref.first.image": torch.stack([frames(model, f) for f in eps.ref_first], dim=1),
-            "ref.last.image": torch.stack([frames(model, f) for f in eps.ref_last], dim=1)}
+    first = frames(model, eps.start, peak)
+    refs = {"ref.first.image": torch.stack([frames(model, f, peak) for f in eps.ref_first], dim=1),
+            "ref.last.image": torch.stack([frames(model, f, peak) for f in eps.ref_last], dim=1)}
     if refs["ref.first.image"].shape[1] == 1:
         refs = {k: v[:, 0] for k, v in refs.items()}
     done = np.zeros(len(s), bool)
@@ -339,7 +414,7 @@ def rollout(model: GridModel, eps: Episodes, act: Actor, horizon: int) -> NDArra
         if not len(live):
             break
         sub = s.take(live)
-        batch = {"obs.image": frames(model, sub), "episode.first.image": first[live],
+        batch = {"obs.image": frames(model, sub, peak), "episode.first.image": first[live],
                  **{k: v[live] for k, v in refs.items()}}
         step_batch(model, sub, act(batch, sub, live))
         s.put(live, sub)
@@ -348,21 +423,51 @@ def rollout(model: GridModel, eps: Episodes, act: Actor, horizon: int) -> NDArra
     return done
 
 
-def policy_actor(policy: PlanPolicy, combine: str = "sum") -> Actor:
-    """The policy's most likely action (argmax at test, App. B.1)."""
+def policy_actor(policy: PlanPolicy, combine: str = "sum", sample: bool = True, seed: int = 0) -> Actor:
+    """Actions from the policy's categorical: sampled, as the authors' test
+    policy does (cdevin/cpv `composite_delta_policy.py`), or its most likely one."""
+    gen = torch.Generator().manual_seed(seed)
+
     def act(batch: Batch, states: GridState, live: NDArray[np.int64]) -> NDArray[np.int64]:
         with torch.no_grad():
-            return policy(batch, combine).argmax(dim=-1).numpy().astype(np.int64)
+            logits = policy(batch, combine)
+            if not sample:
+                return logits.argmax(dim=-1).numpy().astype(np.int64)
+            return torch.multinomial(torch.softmax(logits, dim=-1), 1, generator=gen)[:, 0].numpy().astype(np.int64)
     return act
 
 
+class ExpertActor:
+    """The planner, told each episode's tasks (all references' skills in
+    order): what a policy that read the references perfectly would do."""
+
+    def __init__(self, model: GridModel, eps: Episodes) -> None:
+        self.model = model
+        self.tasks = [sum(t, ()) for t in eps.tasks]
+        self.experts = [Expert(model, t) for t in self.tasks]
+        self.done = [0] * len(self.tasks)
+        self.start = [eps.start.counts[e].copy() for e in range(len(self.tasks))]
+
+    def __call__(self, batch: Batch, states: GridState, live: NDArray[np.int64]) -> NDArray[np.int64]:
+        out = []
+        for j, e in enumerate(live):
+            self.done[e], self.start[e] = progress(self.tasks[e], self.model.kinds, self.done[e], self.start[e],
+                                                   states.counts[j])
+            a = self.experts[e].act(states.take([j]), min(self.done[e], len(self.tasks[e]) - 1))
+            a = PICKUP if a is None else a  # no plan: stand still
+            self.experts[e].executed(a)
+            out.append(a)
+        return np.array(out, np.int64)
+
+
 def success_rate(model: GridModel, setting: EvalSetting, act: Actor, episodes_n: int | None = None,
-                 seed: int = 0) -> float:
+                 seed: int = 0, peak: float = 1.0) -> float:
     """Percentage of successful episodes of one Table 6.1 setting."""
     n = episodes_n or setting.episodes
     eps = episodes(model, setting, n, seed)
-    return 100.0 * float(rollout(model, eps, act, setting.horizon).mean())
+    return 100.0 * float(rollout(model, eps, act, setting.horizon, peak).mean())
 
 
-__all__ = ["CompositionSetting", "PlanPolicy", "SequenceSetting", "episodes", "frames", "objective",
-           "policy_actor", "rollout", "success_rate", "train", "train_settings", "training_batch"]
+__all__ = ["CompositionSetting", "ExpertActor", "PlanPolicy", "SequenceSetting", "Trainer", "episodes", "frames", "image_peak",
+           "objective", "policy_actor", "rollout", "selected_losses", "success_rate", "train", "train_settings",
+           "training_batch"]

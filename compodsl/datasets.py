@@ -7,10 +7,12 @@ each in its own random world, both by the noisy expert and both successful
 images (a state is ~100 bytes, its image 3 kB); `compodsl_grid.render` draws
 any batch of them when training needs pixels.
 
-`load_or_build` keys the cache by the spec's sha256, the family, size, seed
+`load_or_build` keys the cache by the world's sha256 (`world_sha256`), the family, size, seed
 and expert settings; each entry is a folder with `data.npz` (plain arrays,
 loaded without pickle) and `manifest.json`:
-`{"spec_sha256", "family", "seed", "pairs", "attempts", "discarded", ...}`.
+`{"world_sha256", "family", "seed", "pairs", "attempts", "discarded", ...}`
+(`world_sha256`: the world, skills and family the data depend on, so the
+variants under specs/cpv/ share one dataset).
 Both trajectories of a pair are stored whole, so training can use a pair
 either way round.
 """
@@ -35,7 +37,7 @@ from compodsl import ir
 from compodsl.planner import Demo, demonstrate, min_counts
 from compodsl.sequences import TaskFamily, count_changes
 
-FORMAT = 2  # bump when the stored arrays change meaning
+FORMAT = 3  # bump when the stored arrays change meaning
 MAX_WORLD_TRIES = 8  # fresh worlds tried per side of a pair before the task is dropped
 _STATE_FIELDS = ("cells", "agent", "held", "hunger", "counts")
 
@@ -169,7 +171,7 @@ def build_paired(model: GridModel, family: TaskFamily, pairs: int, seed: int, no
     offsets = np.concatenate([[0], np.cumsum([len(s) for s in demos_states])]).astype(np.int64)
     ref_offsets = np.concatenate([[0], np.cumsum([len(s) for s in refs_states])]).astype(np.int64)
     manifest = {
-        "format": FORMAT, "spec_sha256": spec_hash, "family": family.name, "seed": seed, "pairs": pairs,
+        "format": FORMAT, "world_sha256": spec_hash, "family": family.name, "seed": seed, "pairs": pairs,
         "noise": noise, "steps_per_skill": steps_per_skill, "skills": skills, "kinds": list(model.kinds),
         "attempts": attempts, "discarded": discarded, "tasks_dropped": tasks_dropped,
         "task_lengths": {str(k): v for k, v in sorted(lengths.items())},
@@ -185,10 +187,23 @@ def cache_key(spec_hash: str, family: str, pairs: int, seed: int, noise: float, 
     return f"{family}-{pairs}-s{seed}-{hashlib.sha256(blob.encode()).hexdigest()[:12]}"
 
 
+def world_sha256(spec: ir.Spec, family: TaskFamily) -> str:
+    """Hash of what the demonstrations depend on: the file that declares the
+    crafting scene (world, objects, rules, skills; with its imports) and the
+    family's skills and lengths. Variants that differ only in their networks
+    and losses (specs/cpv/*) share one dataset."""
+    from compodsl_grid.world import find_scene
+
+    _, owner = find_scene(spec)
+    fam = [family.name, [(sk.name, [(t.object, t.change) for t in sk.tests]) for sk in family.pool],
+           family.sample, list(family.length), family.replacement]
+    return hashlib.sha256(json.dumps([spec_sha256(owner), fam]).encode()).hexdigest()
+
+
 def load_or_build(spec: ir.Spec, model: GridModel, family: TaskFamily, pairs: int, seed: int, root: Path,
                   noise: float = 0.1, steps_per_skill: int = 80, progress: bool = True) -> PairedDataset:
     """The cached dataset for these settings, built (and saved) on a miss."""
-    h = spec_sha256(spec)
+    h = world_sha256(spec, family)
     folder = root / cache_key(h, family.name, pairs, seed, noise, steps_per_skill)
     if (folder / "manifest.json").is_file() and (folder / "data.npz").is_file():
         return PairedDataset.load(folder)

@@ -15,7 +15,7 @@ from typing import Annotated, Literal
 from pydantic import AfterValidator, Field, model_validator
 
 from compodsl.registry import Params, register
-from compodsl.vocabulary.types import Color, Decl, Interval, PositiveInt, Probability
+from compodsl.vocabulary.types import Color, Decl, Interval, Positive, PositiveInt, Probability
 
 SPRITE_PIXELS = 9  # a cell is drawn as a 3x3 sprite; each kind colours one of its pixels
 
@@ -110,9 +110,12 @@ class Count(Params):
 
 @register("observation", "grid_image", positional=("world",))
 class GridImage(Params):
-    """The top-down RGB image of a crafting grid with its status row."""
+    """The top-down RGB image of a crafting grid with its status row; the
+    networks read pixel values in [0, `peak`] (255: the authors' loader,
+    cdevin/cpv `composite_dataset.py`, feeds the bytes unscaled)."""
 
     world: Decl("element")
+    peak: Positive = 1.0
 
 
 @register("expert", "grid_planner")

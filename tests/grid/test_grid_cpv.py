@@ -10,16 +10,15 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from compodsl_grid import GridModel, GridState, compile_world
+from compodsl_grid import GridModel, compile_world
 from grid_helpers import ROOT
 
 from compodsl import cpv
 from compodsl.datasets import PairedDataset, build_paired
 from compodsl.errors import CompoError
 from compodsl.lower.losses import constraint_losses
-from compodsl.planner import Expert
 from compodsl.program import Program, compile
-from compodsl.sequences import CompositionSetting, SequenceSetting, TaskProgram, progress
+from compodsl.sequences import CompositionSetting, SequenceSetting, TaskProgram
 
 SPECS = sorted(glob.glob(str(ROOT / "specs" / "cpv" / "crafting*.compo")))
 
@@ -163,29 +162,6 @@ def test_budgets_override_the_train_block(full: Program) -> None:
         cpv.train_settings(full.spec, "huge")
 
 
-class ExpertActor:
-    """The planner, told each episode's tasks: what a perfect policy would do."""
-
-    def __init__(self, world: GridModel, eps: cpv.Episodes) -> None:
-        self.world = world
-        self.tasks = [sum(t, ()) for t in eps.tasks]
-        self.experts = [Expert(world, t) for t in self.tasks]
-        self.done = [0] * len(self.tasks)
-        self.start = [eps.start.counts[e].copy() for e in range(len(self.tasks))]
-
-    def __call__(self, batch: cpv.Batch, states: GridState, live: np.ndarray) -> np.ndarray:
-        out = []
-        for j, e in enumerate(live):
-            self.done[e], self.start[e] = progress(self.tasks[e], self.world.kinds, self.done[e], self.start[e],
-                                                   states.counts[j])
-            one = states.take([j])
-            a = self.experts[e].act(one, min(self.done[e], len(self.tasks[e]) - 1))
-            a = 4 if a is None else a
-            self.experts[e].executed(a)
-            out.append(a)
-        return np.array(out, np.int64)
-
-
 @pytest.mark.parametrize("case", ["four_skills", "one_plus_one", "two_two"])
 def test_rollouts_succeed_exactly_when_the_references_changes_are_reproduced(case: str, world: GridModel,
                                                                              tasks: TaskProgram) -> None:
@@ -195,7 +171,7 @@ def test_rollouts_succeed_exactly_when_the_references_changes_are_reproduced(cas
         assert all(len(t) == 2 for t in eps.tasks)
     else:
         assert isinstance(setting, SequenceSetting) and all(len(t[0]) == 4 for t in eps.tasks)
-    expert = cpv.rollout(world, eps, ExpertActor(world, eps), setting.horizon)
+    expert = cpv.rollout(world, eps, cpv.ExpertActor(world, eps), setting.horizon)
     idle = cpv.rollout(world, eps, lambda b, s, live: np.full(len(live), 4, np.int64), setting.horizon)
     assert expert.mean() >= 0.9  # the planner, told the tasks, reproduces them
     assert not idle.any()  # standing still reproduces nothing

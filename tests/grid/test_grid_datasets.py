@@ -45,11 +45,12 @@ def test_pairs_show_one_task_in_two_different_worlds(built: tuple[datasets.Paire
 
 
 def test_the_manifest_records_the_spec_seed_and_counts(built: tuple[datasets.PairedDataset, Path],
-                                                       spec: ir.Spec) -> None:
+                                                       spec: ir.Spec, program: TaskProgram) -> None:
     data, root = built
     (folder,) = list(root.iterdir())
     m = json.loads((folder / "manifest.json").read_text())
-    assert m["spec_sha256"] == datasets.spec_sha256(spec) and len(m["spec_sha256"]) == 64
+    assert m["world_sha256"] == datasets.world_sha256(spec, program.families["training"])
+    assert len(m["world_sha256"]) == 64
     assert m["seed"] == 4 and m["pairs"] == 30 and m["family"] == "training" and m["noise"] == 0.1
     assert m["attempts"] == 60 + m["discarded"]  # every attempt either kept or discarded
     assert sum(m["task_lengths"].values()) == 30

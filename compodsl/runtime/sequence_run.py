@@ -1,0 +1,358 @@
+"""`compodsl run` for task-sequence specs: Chapter 6's plan vectors on the crafting world.
+
+Takes the run options and a compiled crafting spec (a `train` block with a
+`grid_planner` expert and `sequence` / `compose` evaluation cases, e.g.
+`specs/cpv/crafting*.compo`); runs these stages, each recorded in
+`OUT/state.json` when it completes:
+
+    data  train:0  evaluate:0  train:1  evaluate:1  ...  report
+
+- `data`: the paired demonstrations (`compodsl.datasets`, cached under `OUT/data`);
+- `train:k`: one model per evaluation seed (its own initial weights and batch
+  order), checkpointed with its optimiser and sampler every tenth of its steps
+  under `OUT/train/seedS/`, so `--resume` continues mid-training exactly;
+- `evaluate:k`: Table 6.1 per case: the trained policy, the same network
+  untrained (`random`) and the planner told the tasks (`expert`, a reference
+  row) on the same episodes, written to `OUT/eval/seedS.json`;
+- `report`: `report.json` (DESIGN.md rows: `world` = the case, `value` = mean
+  success % over seeds, with `std` and per-seed values), `report.md` (our
+  table beside the thesis' Table 6.1), `metrics.csv` (one row per episode),
+  `checkpoints/seedS/*.safetensors`, `manifest.json`.
+
+Seeds: training seed `1000 * run seed + s`, evaluation episodes from seed
+`10_000 + s`, so every variant (CPV, TE, Naive) meets the same test episodes.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from compodsl_grid import compile_world
+from safetensors.torch import load_file, save_file
+
+from compodsl import checkpoint as ckpt
+from compodsl import cpv, ir
+from compodsl.datasets import PairedDataset, load_or_build
+from compodsl.errors import CompoError, Diagnostic
+from compodsl.evaluate import settings_model
+from compodsl.runtime import files, report
+from compodsl.runtime.run import STATE, Progress, RunOptions, _open_state, default_out
+from compodsl.runtime.train import Interrupted
+from compodsl.sequences import CompositionSetting, EvalSetting, TaskProgram
+from compodsl.vocabulary.blocks import EvaluateSettings, TrainSettings
+
+METRIC = "success_percent"
+CHECKPOINTS_PER_RUN = 10
+BACKEND = "grid"
+
+#: Table 6.1 (success %, mean, std over 3 seeds; REFERENCE.md), by model.
+THESIS_6_1: dict[str, list[tuple[float, float]]] = {
+    "Naive": [(29, 2), (9, 2), (7, 2), (29, 10), (24, 5), (5, 2)],
+    "TECNet": [(49, 11), (17, 7), (7, 6), (59, 11), (43, 11), (29, 23)],
+    "TE-Full": [(61, 8), (28, 8), (13, 2), (60, 1), (47, 7), (23, 7)],
+    "CPV-Hom": [(63, 3), (35, 5), (27, 8), (71, 8), (60, 11), (26, 14)],
+    "CPV-Full": [(73, 2), (40, 3), (28, 6), (76, 3), (64, 6), (30, 10)],
+}
+THESIS_CASES = ("four_skills", "eight_skills", "sixteen_skills", "one_plus_one", "two_two", "four_four")
+THESIS_HEADERS = ("4 skills", "8 skills", "16 skills", "1+1", "2,2", "4,4")
+#: Which Table 6.1 row a spec file reproduces (the variants under specs/cpv/).
+VARIANT_ROWS = {"crafting": "CPV-Full", "crafting_hom": "CPV-Hom", "crafting_te": "TE-Full",
+                "crafting_tecnet": "TECNet", "crafting_naive": "Naive"}
+
+
+def handles(program: Any) -> bool:
+    """Is this a task-sequence spec (a `cpv` train block or Table 6.1 cases)?"""
+    spec = program.spec
+    for tr in spec.of_kind(ir.Train):
+        if any(s.name == "method" and isinstance(s.value, ir.Call) and s.value.fn == "cpv" for s in tr.settings):
+            return True
+    return any(isinstance(c.value, ir.Call) and c.value.fn in ("sequence", "compose")
+               for ev in spec.of_kind(ir.Evaluate) for c in ev.cases)
+
+
+@dataclass(frozen=True)
+class SequencePlan:
+    """Everything the stages read from the spec at one budget."""
+
+    train: TrainSettings
+    evaluate: EvaluateSettings
+    tasks: TaskProgram
+    settings: tuple[EvalSetting, ...]
+    episodes: dict[str, int]  # per case
+    peak: float
+
+
+def make_plan(program: Any, budget: str) -> SequencePlan:
+    spec = program.spec
+    tasks = TaskProgram.from_spec(spec)
+    if tasks.expert is None:
+        raise CompoError(Diagnostic("E645", "a task-sequence run needs an expert to demonstrate its tasks", spec.span,
+                                    "add `expert = grid_planner(noise = 0.1)` and `tasks = <family>` to the train "
+                                    "block"))
+    if not tasks.settings:
+        raise CompoError(Diagnostic("E646", "the spec has no `sequence` or `compose` evaluation case", spec.span,
+                                    "add `case four_skills = sequence(<family>, horizon = 160)` to an evaluate block"))
+    ev, capped = evaluate_settings(spec, budget)
+    episodes = {s.name: min(s.episodes, ev.episodes) if capped else s.episodes for s in tasks.settings}
+    return SequencePlan(cpv.train_settings(spec, budget), ev, tasks, tasks.settings, episodes, cpv.image_peak(spec))
+
+
+def evaluate_settings(spec: ir.Spec, budget: str) -> tuple[EvaluateSettings, bool]:
+    """The evaluate block at a budget, and whether it caps the cases' episodes
+    (an `episodes` setting in the block or the budget)."""
+    blocks = spec.of_kind(ir.Evaluate)
+    block = blocks[0]
+    settings = {s.name: s for s in block.settings}
+    chosen = next((b for b in block.budgets if b.name == budget), None)
+    if chosen is not None:
+        settings.update({s.name: s for s in chosen.settings})
+    ev = settings_model("evaluate", tuple(settings.values()), spec)
+    assert isinstance(ev, EvaluateSettings)
+    return ev, "episodes" in settings
+
+
+def baselines(ev: EvaluateSettings) -> list[str]:
+    """The evaluate block's baselines; a task-sequence run measures `random` (untrained weights)."""
+    out = []
+    for b in ev.baselines:
+        name = getattr(b, "fn", str(b))
+        if name != "random":
+            raise CompoError(Diagnostic("E647", f"baseline `{name}` is not run for task sequences",
+                                        getattr(b, "span", None), "supported: random"))
+        out.append(name)
+    return out
+
+
+def run(opts: RunOptions, program: Any) -> dict[str, Any]:
+    """Run (or resume) the task-sequence pipeline; returns the report (also in OUT/report.json)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # small convolutions on shared cores: one thread is fastest
+    try:
+        with Progress(opts.progress) as bars:
+            return SequencePipeline(opts, program, bars).run()
+    finally:
+        torch.set_num_threads(threads)
+
+
+class SequencePipeline:
+    """The stages of one run folder."""
+
+    def __init__(self, opts: RunOptions, program: Any, bars: Progress) -> None:
+        self.opts, self.program, self.bars = opts, program, bars
+        self.plan = make_plan(program, opts.budget)
+        self.world = compile_world(program.spec)
+        self.out = Path(opts.out or default_out(RunOptions(opts.spec, BACKEND, opts.budget, opts.seed)))
+        self.identity = {"spec": str(opts.spec), "spec_sha256": program.spec_sha256, "backend": BACKEND,
+                         "seed": opts.seed, "budget": opts.budget, "versions": report.versions()}
+        self.state = _open_state(self.out, self.identity, opts.resume)
+        self.wall: dict[str, float] = self.state.setdefault("wall", {})
+        self.histories: list[dict[str, Any]] = self.state.setdefault("histories", [])
+        self.seeds = list(self.plan.evaluate.seeds)
+        self.baselines = baselines(self.plan.evaluate)
+        self._data: PairedDataset | None = None
+
+    def run(self) -> dict[str, Any]:
+        self.stage("data", "data", self.build_data)
+        for k, s in enumerate(self.seeds):
+            self.stage(f"train:{k}", "training", partial(self.train, k, s))
+            self.stage(f"evaluate:{k}", "evaluation", partial(self.evaluate, s))
+        return self.write_report()
+
+    def stage(self, name: str, kind: str, body: Callable[[], None]) -> None:
+        if name in self.state["done"]:
+            return
+        t0 = time.perf_counter()
+        body()
+        self.wall[kind] = self.wall.get(kind, 0.0) + time.perf_counter() - t0
+        self.state["done"].append(name)
+        files.write_json(self.out / STATE, self.state)
+        if self.opts.stop_after == name:
+            raise Interrupted(f"stopped after stage {name}")
+
+    # ---- data -------------------------------------------------------------------------
+    def data(self) -> PairedDataset:
+        if self._data is None:
+            expert = self.plan.tasks.expert
+            assert expert is not None
+            self._data = load_or_build(self.program.spec, self.world, expert.family, self.plan.train.demos,
+                                       self.opts.seed, self.out / "data", expert.noise, expert.steps_per_skill,
+                                       progress=self.opts.progress)
+        return self._data
+
+    def build_data(self) -> None:
+        self.data()
+
+    # ---- training ---------------------------------------------------------------------
+    def seed_dir(self, s: int) -> Path:
+        return self.out / "train" / f"seed{s}"
+
+    def policy(self, s: int, trained: bool = True) -> cpv.PlanPolicy:
+        """The spec's policy with seed s's initial weights (and its trained ones when asked)."""
+        bank = self.program.new_bank(1000 * self.opts.seed + s)
+        if trained:
+            ckpt.load(bank, self.seed_dir(s) / "final")
+        return cpv.PlanPolicy(self.program, bank=bank)
+
+    def train(self, k: int, s: int) -> None:
+        """Train seed s's model, resuming from its last checkpoint."""
+        bank = self.program.new_bank(1000 * self.opts.seed + s)
+        policy = cpv.PlanPolicy(self.program, bank=bank)
+        trainer = cpv.Trainer(policy, self.world, self.data(), self.plan.train, 1000 * self.opts.seed + s,
+                              self.plan.train.steps, self.plan.peak)
+        folder = self.seed_dir(s)
+        history: list[dict[str, float]] = []
+        if (folder / "latest" / "trainer.json").is_file():
+            ckpt.load(bank, folder / "latest")
+            meta = json.loads((folder / "latest" / "trainer.json").read_text())
+            trainer.load_state(load_file(str(folder / "latest" / "trainer.safetensors")), meta["trainer"])
+            history = meta["history"]
+        chunk = max(1, -(-trainer.total // CHECKPOINTS_PER_RUN))
+        tick = self.bars.task(f"train seed {s} ({len(trainer.train_idx)} pairs)", trainer.total)
+        tick(trainer.step, "")
+        stop = None
+        if self.opts.stop_after and self.opts.stop_after.startswith(f"train:{k}@"):
+            stop = int(self.opts.stop_after.partition("@")[2])
+        t0 = time.perf_counter()
+        while trainer.step < trainer.total:
+            rows = trainer.run(trainer.step + chunk, lambda i, parts: tick(1, f"loss {parts['total']:.3f}"))
+            val = trainer.validate()
+            history.append({"step": trainer.step, **{f"train_{n}": float(np.mean([r[n] for r in rows])) for n in rows[0]},
+                            **{f"val_{n}": v for n, v in val.items()}})
+            tensors, meta = trainer.state()
+
+            def fill(tmp: Path, tensors: dict[str, torch.Tensor] = tensors, meta: dict[str, Any] = meta) -> None:
+                ckpt.save(bank, self.program, tmp)
+                save_file(tensors, str(tmp / "trainer.safetensors"))
+                files.write_json(tmp / "trainer.json", {"trainer": meta, "history": history})
+
+            files.write_folder(folder / "latest", fill)
+            if stop is not None and len(history) >= stop:
+                raise Interrupted(f"stopped in train:{k} after {len(history)} checkpoints")
+        files.write_folder(folder / "final", lambda tmp: ckpt.save(bank, self.program, tmp))
+        self.histories.append({"seed": s, "steps": trainer.total, "pairs": len(trainer.train_idx),
+                               "batch": trainer.batch, "seconds_this_session": round(time.perf_counter() - t0, 2),
+                               "history": history})
+
+    # ---- evaluation -------------------------------------------------------------------
+    def evaluate(self, s: int) -> None:
+        """Every case for seed s: the trained policy, the untrained one, the expert, on the same episodes."""
+        trained, untrained = self.policy(s), self.policy(s, trained=False)  # `random`: the same seed's initial weights
+        trained.eval()
+        untrained.eval()
+        results: dict[str, dict[str, list[bool]]] = {}
+        tick = self.bars.task(f"evaluate seed {s}", len(self.plan.settings))
+        for i, setting in enumerate(self.plan.settings):
+            n = self.plan.episodes[setting.name]
+            eps = cpv.episodes(self.world, setting, n, seed=10_000 + s + 100 * i)
+            combine = setting.combine if isinstance(setting, CompositionSetting) else "sum"
+            actors: dict[str, cpv.Actor] = {"composed": cpv.policy_actor(trained, combine, seed=s)}
+            if "random" in self.baselines:
+                actors["random"] = cpv.policy_actor(untrained, combine, seed=s)
+            actors["expert"] = cpv.ExpertActor(self.world, eps)
+            results[setting.name] = {m: cpv.rollout(self.world, eps, a, setting.horizon, self.plan.peak).tolist()
+                                     for m, a in actors.items()}
+            tick(1, setting.name)
+        files.write_json(self.out / "eval" / f"seed{s}.json", {"seed": s, "cases": results})
+
+    # ---- report -----------------------------------------------------------------------
+    def write_report(self) -> dict[str, Any]:
+        t0 = time.perf_counter()
+        evals = [json.loads((self.out / "eval" / f"seed{s}.json").read_text()) for s in self.seeds]
+        rows: list[dict[str, Any]] = []
+        reference: list[dict[str, Any]] = []
+        for setting in self.plan.settings:
+            for method in ("composed", *self.baselines, "expert"):
+                per_seed = [100.0 * float(np.mean(e["cases"][setting.name][method])) for e in evals]
+                row = {"world": setting.name, "split": "test", "method": method, "metric": METRIC,
+                       "value": round(float(np.mean(per_seed)), 3), "std": round(float(np.std(per_seed)), 3),
+                       "per_seed": [round(v, 3) for v in per_seed], "seeds": self.seeds,
+                       "episodes": len(evals[0]["cases"][setting.name][method]), "horizon": setting.horizon}
+                (reference if method == "expert" else rows).append(row)
+        data = self.data()
+        manifest = {"identity": self.identity, "spec_files_sha256": report.file_hashes(self.program.spec),
+                    "seeds": {"run": self.opts.seed, "train": [1000 * self.opts.seed + s for s in self.seeds],
+                              "evaluate_episodes": [10_000 + s for s in self.seeds]},
+                    "plan": {"pairs": self.plan.train.demos, "batch": self.plan.train.batch,
+                             "steps": self.histories[0]["steps"] if self.histories else None,
+                             "validation": self.plan.train.validation, "image_peak": self.plan.peak,
+                             "constraints": [c.target for c in self.plan.train.constraints],
+                             "episodes": self.plan.episodes, "actions": "sampled from the policy's categorical"},
+                    "data": data.manifest, "command": report.command_line(), "stages": self.state["done"]}
+        rep: dict[str, Any] = {**self.identity, "results": rows, "reference": reference,
+                               "training": [{k: v for k, v in h.items() if k != "history"}
+                                            | {"final": h["history"][-1] if h["history"] else {}}
+                                            for h in self.histories]}
+        self.wall["report"] = time.perf_counter() - t0
+        rep["wall_time_s"] = {**{k: round(v, 3) for k, v in self.wall.items()},
+                              "total": round(sum(self.wall.values()), 3)}
+        files.write_json(self.out / "manifest.json", manifest)
+        files.write_text(self.out / "metrics.csv", metrics_csv(self.plan, evals))
+        for s in self.seeds:
+            files.write_folder(self.out / "checkpoints" / f"seed{s}", partial(_copy_files, self.seed_dir(s) / "final"))
+        files.write_json(self.out / "report.json", rep)
+        files.write_text(self.out / "report.md", markdown(rep, Path(self.opts.spec).stem, self.histories))
+        if "report" not in self.state["done"]:
+            self.state["done"].append("report")
+        files.write_json(self.out / STATE, self.state)
+        return rep
+
+
+def _copy_files(src: Path, dst: Path) -> None:
+    for f in src.iterdir():
+        shutil.copy2(f, dst / f.name)
+
+
+def metrics_csv(plan: SequencePlan, evals: list[dict[str, Any]]) -> str:
+    lines = ["case,method,seed,episode,success"]
+    for e in evals:
+        for setting in plan.settings:
+            for method, outcomes in e["cases"][setting.name].items():
+                lines += [f"{setting.name},{method},{e['seed']},{i},{int(v)}" for i, v in enumerate(outcomes)]
+    return "\n".join(lines) + "\n"
+
+
+def markdown(rep: dict[str, Any], variant: str, histories: list[dict[str, Any]]) -> str:
+    """Our Table 6.1 row(s) beside the thesis' table."""
+    by = {(r["world"], r["method"]): r for r in [*rep["results"], *rep["reference"]]}
+    cases = list(dict.fromkeys(r["world"] for r in rep["results"]))
+    head = "| model | " + " | ".join(_header(c) for c in cases) + " |"
+    rule = "|---" * (len(cases) + 1) + "|"
+
+    def cell(case: str, method: str) -> str:
+        r = by.get((case, method))
+        return f"{r['value']:.0f}±{r['std']:.0f}" if r else "–"
+
+    row_name = VARIANT_ROWS.get(variant, variant)
+    lines = [f"# {rep['spec']}: Table 6.1 ({rep['budget']} budget, seeds {rep['results'][0]['seeds']})", "",
+             f"Success % (mean ± std over seeds; {rep['results'][0]['episodes']} episodes per case and seed; "
+             "actions sampled from the policy).", "", "## This run", "", head, rule,
+             f"| **{row_name} (ours)** | " + " | ".join(cell(c, "composed") for c in cases) + " |",
+             "| untrained network | " + " | ".join(cell(c, "random") for c in cases) + " |",
+             "| expert told the tasks | " + " | ".join(cell(c, "expert") for c in cases) + " |", "",
+             "## Thesis Table 6.1 (3 seeds)", "", "| model | " + " | ".join(THESIS_HEADERS) + " |",
+             "|---" * 7 + "|"]
+    for name, vals in THESIS_6_1.items():
+        mark = "**" if name == row_name else ""
+        lines.append(f"| {mark}{name}{mark} | " + " | ".join(f"{m:.0f}±{sd:.0f}" for m, sd in vals) + " |")
+    lines += ["", "## Training", "", "| seed | steps | pairs | batch | train imitation | held-out imitation |",
+              "|---|---|---|---|---|---|"]
+    for h in histories:
+        last = h["history"][-1] if h["history"] else {}
+        lines.append(f"| {h['seed']} | {h['steps']} | {h['pairs']} | {h['batch']} | "
+                     f"{last.get('train_imitation', float('nan')):.3f} | {last.get('val_imitation', float('nan')):.3f} |")
+    wall = rep.get("wall_time_s", {})
+    lines += ["", "Wall time (s): " + ", ".join(f"{k} {v:.1f}" for k, v in wall.items()), ""]
+    return "\n".join(lines)
+
+
+def _header(case: str) -> str:
+    return THESIS_HEADERS[THESIS_CASES.index(case)] if case in THESIS_CASES else case

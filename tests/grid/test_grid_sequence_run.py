@@ -1,0 +1,97 @@
+"""`compodsl run` on a task-sequence spec (Chapter 6): the quick budget end
+to end through the runtime's dispatch, its report contract, and a run
+interrupted mid-training that resumes to the same report."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+from compodsl_grid import compile_world
+from grid_helpers import ROOT
+
+from compodsl import cpv
+from compodsl.datasets import build_paired
+from compodsl.program import compile
+from compodsl.runtime import sequence_run
+from compodsl.runtime.run import RunOptions, run
+from compodsl.runtime.train import Interrupted
+from compodsl.sequences import TaskProgram
+
+SPEC = ROOT / "specs" / "cpv" / "crafting.compo"
+CASES = ["four_skills", "eight_skills", "sixteen_skills", "one_plus_one", "two_two", "four_four"]
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, Any], Path]:
+    out = tmp_path_factory.mktemp("quick")
+    return run(RunOptions(SPEC, budget="quick", out=out, progress=False)), out
+
+
+def test_a_crafting_spec_goes_to_the_task_sequence_pipeline() -> None:
+    assert sequence_run.handles(compile(SPEC))
+    assert not sequence_run.handles(compile(ROOT / "specs" / "modular" / "reach_colors.compo"))
+
+
+def test_the_quick_run_reports_every_table_6_1_case(quick: tuple[dict[str, Any], Path]) -> None:
+    rep, out = quick
+    assert rep["backend"] == "grid" and rep["budget"] == "quick" and len(rep["spec_sha256"]) == 64
+    assert [r["world"] for r in rep["results"]] == CASES  # the quick budget drops the `random` baseline
+    for r in rep["results"]:
+        assert r["method"] == "composed" and r["metric"] == "success_percent" and r["seeds"] == [0]
+        assert r["episodes"] == 4 and 0.0 <= r["value"] <= 100.0
+    # the planner told the tasks solves the same episodes: the episodes are solvable in their horizons
+    assert np.mean([r["value"] for r in rep["reference"]]) >= 75.0
+    assert json.loads((out / "report.json").read_text())["results"] == rep["results"]
+    md = (out / "report.md").read_text()
+    assert "CPV-Full (ours)" in md and "| **CPV-Full** | 73±2 | 40±3 | 28±6 | 76±3 | 64±6 | 30±10 |" in md
+    rows = (out / "metrics.csv").read_text().splitlines()
+    assert rows[0] == "case,method,seed,episode,success" and len(rows) == 1 + len(CASES) * 2 * 4
+    assert sorted(p.name for p in (out / "checkpoints" / "seed0").glob("*.safetensors")) == [
+        "embedding.g.safetensors", "policy.safetensors"]
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["data"]["pairs"] == 200 and manifest["plan"]["image_peak"] == 255.0
+    assert json.loads((out / "state.json").read_text())["done"] == ["data", "train:0", "evaluate:0", "report"]
+
+
+def test_an_interrupted_run_resumes_to_the_same_report(quick: tuple[dict[str, Any], Path], tmp_path: Path) -> None:
+    rep, _ = quick
+    opts = RunOptions(SPEC, budget="quick", out=tmp_path, progress=False, stop_after="train:0@1")
+    with pytest.raises(Interrupted):
+        run(opts)
+    state = json.loads((tmp_path / "state.json").read_text())
+    assert state["done"] == ["data"] and (tmp_path / "train" / "seed0" / "latest" / "trainer.json").is_file()
+    again = run(RunOptions(SPEC, budget="quick", out=tmp_path, progress=False, resume=True))
+    assert again["results"] == rep["results"] and again["reference"] == rep["reference"]
+    assert again["training"][0]["final"] == rep["training"][0]["final"]
+
+
+def test_trainer_state_round_trips_mid_training() -> None:
+    """Six steps straight equal three, a save and load into a fresh trainer, and three more."""
+    torch.set_num_threads(1)
+    program = compile(SPEC)
+    world = compile_world(program.spec)
+    tasks = TaskProgram.from_spec(program.spec)
+    assert tasks.expert is not None
+    data = build_paired(world, tasks.expert.family, pairs=12, seed=1, progress=False)
+    settings = cpv.train_settings(program.spec, "quick").model_copy(update={"batch": 4})
+
+    def trainer() -> cpv.Trainer:
+        return cpv.Trainer(cpv.PlanPolicy(program, bank=program.new_bank(5)), world, data, settings, seed=5,
+                           steps=6, peak=255.0)
+
+    straight = trainer()
+    straight.run(6)
+    first = trainer()
+    first.run(3)
+    tensors, meta = first.state()
+    second = trainer()
+    second.policy.load_state_dict(first.policy.state_dict())
+    second.load_state(tensors, json.loads(json.dumps(meta)))
+    second.run(6)
+    for a, b in zip(straight.policy.parameters(), second.policy.parameters(), strict=True):
+        assert torch.equal(a, b)
