@@ -1,0 +1,70 @@
+"""The manipulation experts and the `object_distance` metric on
+specs/modular/manipulation.compo.
+
+The drawer expert must bring every drawer world's drawer to within a few
+centimetres of its goal (the slide task's own tolerance is 0.05 m; on
+pybullet the 5-link arm's pull overshoots by up to ~0.09 m); the push
+expert must not knock the block away from its goal. `object_distance` is
+the task's own error, the same number as the `task_distance()` cost.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import compodsl
+from compodsl.runtime.evaluate import metric_of
+from compodsl.runtime.experts import build_expert
+from compodsl.runtime.plan import make_plan
+
+SPEC = "specs/modular/manipulation.compo"
+BOUND = {"mujoco": 0.06, "pybullet": 0.1}
+
+
+@pytest.fixture(scope="module")
+def program() -> compodsl.program.Program:
+    return compodsl.compile(SPEC)
+
+
+def _episode(program: compodsl.program.Program, world: str, backend: str, seed: int) -> tuple[list[float], float]:
+    """Task errors of one expert episode (from the env's cost terms) and the metric's own reading at its end."""
+    plan = make_plan(program, "quick")
+    choice = plan.expert_for(program, program.world(world))
+    env = program.make_env(world, backend)
+    try:
+        env.reset(seed=seed)
+        expert = build_expert(choice.kind, choice.params, env.scene, env.sim)
+        expert.reset()
+        measure = metric_of("object_distance", env, program)
+        errors = []
+        for _ in range(env.scene.settings.horizon):
+            _, _, _, _, info = env.step(expert.act().astype(np.float32))
+            errors.append(info["cost"]["task"])
+        return errors, measure()
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("backend", ["mujoco", "pybullet"])
+def test_drawer_expert_solves_every_drawer_world(program: compodsl.program.Program, backend: str) -> None:
+    worlds = [w.name for w in program.worlds if w.value("task") != "block"]
+    assert len(worlds) == 6
+    for world in worlds:
+        for seed in (11, 12):
+            errors, _ = _episode(program, world, backend, seed)
+            assert errors[0] == pytest.approx(0.3, abs=1e-6)  # the drawer starts 0.3 m from its goal
+            assert np.mean(errors[-5:]) <= BOUND[backend], (world, seed, errors[-5:])
+
+
+def test_push_expert_does_not_knock_the_block_away(program: compodsl.program.Program) -> None:
+    for seed in (11, 12, 13):
+        errors, _ = _episode(program, "arm4/block", "mujoco", seed)
+        assert np.mean(errors[-5:]) < errors[0], (seed, errors[0], errors[-5:])
+
+
+def test_object_distance_is_the_task_error(program: compodsl.program.Program) -> None:
+    errors, measured = _episode(program, "arm3/horizontal", "mujoco", 11)
+    assert measured == pytest.approx(errors[-1], abs=1e-9)
+    errors, measured = _episode(program, "arm5/block", "mujoco", 11)
+    assert measured == pytest.approx(errors[-1], abs=1e-9)
