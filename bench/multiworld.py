@@ -6,14 +6,18 @@ backward, Adam) is timed in one run, on the same data and the same bank:
 
 - baseline: the per-world loop, each training world's `WorldPolicy` on its
   own samples, losses summed;
-- candidate: grouped execution (`GroupedPolicy`): each bank module runs once
-  on all samples routed to it (gather/scatter by world); the `stack` variant
-  additionally vmaps structurally identical members over stacked weights.
+- candidates: grouped execution (`GroupedPolicy`) with `strategy="gather"`
+  (each bank module runs once on all samples routed to it, gather/scatter by
+  world) and with the default `strategy="auto"` (families of linear layers
+  run all their members as one padded batched call per layer,
+  `compodsl.lower.batched`; the others gather/scatter).
 
 Steps alternate between the methods so both see the same machine load.
-Prints one JSON line; `ratio` = loop time / grouped time for the state bank at
-25 samples per world (goal >= 2.5), `results` has every configuration
-(goal >= 1.0 for the image bank).
+Both methods step the same optimiser: fused Adam over one flat buffer
+(`FlatParameters`), as the runtime trains. Prints one JSON line; `ratio` =
+loop time / default (`auto`) grouped time for the state bank at 25 samples
+per world (goal >= 2.5), `results` has every configuration (goal >= 1.0 for
+the image bank).
 """
 
 from __future__ import annotations
@@ -50,7 +54,7 @@ def batch_for(p: Program, n: int, seed: int) -> tuple[dict[str, dict[str, torch.
     return obs, targets
 
 
-def make_steps(p: Program, n: int) -> dict[str, Callable[[], float]]:
+def make_steps(p: Program, n: int) -> tuple[dict[str, Callable[[], float]], list[str]]:
     torch.manual_seed(0)
     bank = p.new_bank(seed=0).train()
     # the same optimiser for both, as the runtime trains: fused Adam over one flat buffer
@@ -59,7 +63,7 @@ def make_steps(p: Program, n: int) -> dict[str, Callable[[], float]]:
     obs, targets = batch_for(p, n, seed=1)
     worlds = p.train_worlds()
     policies = [p.policy(w, bank=bank) for w in worlds]
-    grouped = {s: GroupedPolicy(p, worlds, bank, strategy=s) for s in ("gather", "stack")}
+    grouped = {s: GroupedPolicy(p, worlds, bank, strategy=s) for s in ("gather", "auto")}
 
     def loss_of(out: dict[str, torch.Tensor]) -> torch.Tensor:
         return torch.stack([torch.nn.functional.mse_loss(out[w], targets[w]) for w in out]).sum()
@@ -101,7 +105,8 @@ def make_steps(p: Program, n: int) -> dict[str, Callable[[], float]]:
         bank.train()
     assert abs(a - b) <= 1e-5 * max(1.0, abs(a)), (a, b)
 
-    return {"loop": loop, "gather": run("gather"), "stack": run("stack")}
+    batched = sorted(f for f, b in grouped["auto"].batched.items() if b is not None)
+    return {"loop": loop, "gather": run("gather"), "auto": run("auto")}, batched
 
 
 def timed(steps: dict[str, Callable[[], float]], rounds: int, warmup: int = 2) -> dict[str, tuple[float, float]]:
@@ -138,22 +143,24 @@ def main() -> None:
         p = compodsl.compile(spec)
         for n in (25, 256):
             rounds = args.rounds if bank == "state" else args.image_rounds
-            t = timed(make_steps(p, n), rounds)
+            steps, batched = make_steps(p, n)
+            t = timed(steps, rounds)
             results.append({"bank": bank, "samples_per_world": n, "worlds": len(p.train_worlds()),
                             "modules": p.module_count(),
                             **{f"{k}_ms": round(v[0] * 1e3, 3) for k, v in t.items()},
                             **{f"{k}_median_ms": round(v[1] * 1e3, 3) for k, v in t.items()},
                             "ratio_gather": round(t["loop"][0] / t["gather"][0], 3),
-                            "ratio_stack": round(t["loop"][0] / t["stack"][0], 3),
-                            "ratio_gather_median": round(t["loop"][1] / t["gather"][1], 3)})
+                            "ratio_auto": round(t["loop"][0] / t["auto"][0], 3),
+                            "ratio_auto_median": round(t["loop"][1] / t["auto"][1], 3),
+                            "batched_families": batched})
             print(json.dumps(results[-1]), flush=True)
     head = next((r for r in results if r["bank"] == "state" and r["samples_per_world"] == 25), results[0])
-    image_min = min((r["ratio_gather"] for r in results if r["bank"] == "image"), default=None)
+    image_min = min((r["ratio_auto"] for r in results if r["bank"] == "image"), default=None)
     load = os.getloadavg()[0]
     print(json.dumps({
-        "bench": "multiworld", "ratio": head["ratio_gather"],
+        "bench": "multiworld", "ratio": head["ratio_auto"],
         "baseline": "per-world loop of WorldPolicy (forward, backward, Adam), reach_positions, 25 samples/world",
-        "candidate": "GroupedPolicy gather/scatter, same bank, data and optimiser",
+        "candidate": "GroupedPolicy, default strategy auto (batched linear families), same bank, data and optimiser",
         "goal": {"state": 2.5, "image": 1.0},
         "image_ratio_min": image_min,
         "threads": torch.get_num_threads(), "load_avg": round(load, 2), "cores": os.cpu_count(),

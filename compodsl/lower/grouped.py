@@ -1,42 +1,59 @@
-"""Grouped multi-world execution: each bank member runs once per step.
+"""Grouped multi-world execution: each bank module runs once per step.
 
 A training batch holds samples of many worlds (`{world: {field: tensor}}`;
 worlds differ in observation widths, e.g. joint counts, so each world's
-samples stay one block). For each family in DAG order and each member, the
-inputs of every world using that member are gathered (concatenated), the
-member runs once, and its output is scattered (split) back to the worlds.
-Outputs and gradients equal the per-world loop (`WorldPolicy` per world):
-the same ops on the same rows, only batched.
+samples stay one block). For each family in DAG order, the inputs of every
+world are routed to the member that serves it and each member runs once on
+all of its samples. Outputs and gradients equal the per-world loop
+(`WorldPolicy` per world): the same ops on the same rows, only batched.
 
-`strategy="stack"` additionally runs all members of a family whose
-structure is identical as one vmapped call over stacked parameters
-(`torch.func.functional_call` + `vmap`, inputs padded to the largest member
-batch). docs/compiler.md records what bench/multiworld.py measured for both
-and why `gather` is the default.
+Two ways to run a family's members (`strategy`):
+
+- `gather`: per member, its worlds' inputs are concatenated (gathered), the
+  member runs, its output is split (scattered) back to the worlds;
+- `batch`: all members at once (`compodsl.lower.batched`), one call per layer
+  over weights stacked for the step and inputs padded to (members, rows,
+  width); only for families of linear layers and activations;
+- `auto` (the default): `batch` where a family allows it and padding costs
+  less than `batched.MAX_WASTE` times the real work, `gather` elsewhere.
+
+docs/compiler.md records what bench/multiworld.py measured for each and why
+`auto` is the default.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
-from torch.func import functional_call, vmap
 
 from compodsl.lower.bank import BankModule, ModuleBank
+from compodsl.lower.batched import MAX_WASTE, BatchedFamily
 from compodsl.lower.policy import InputPlan, gather_input, input_plans
 from compodsl.worlds import World
 
 if TYPE_CHECKING:
     from compodsl.program import Program
 
-Strategy = Literal["gather", "stack"]
+Strategy = Literal["gather", "batch", "auto"]
+
+
+@dataclass(frozen=True)
+class _Rows:
+    """Where each world's samples sit in a batched family's (members x R) rows."""
+
+    per_member: int  # R: rows of the busiest member; the others are padded to it
+    counts: tuple[int, ...]  # real rows per member
+    start: dict[int, int]  # world index -> its first row
 
 
 class GroupedPolicy(nn.Module):
     def __init__(self, program: Program, worlds: Sequence[World], bank: ModuleBank,
-                 strategy: Strategy = "gather") -> None:
+                 strategy: Strategy = "auto") -> None:
         super().__init__()
         c = program.compilation
         graph = c.need_graph()
@@ -57,7 +74,10 @@ class GroupedPolicy(nn.Module):
                 m = bank.member(n, graph.member_value(n, w))
                 by_member.setdefault(m.name, (m, []))[1].append(i)
             self.groups[n] = list(by_member.values())
-        self.stackable = {n: strategy == "stack" and _identical([m for m, _ in g]) for n, g in self.groups.items()}
+        self.batched: dict[str, BatchedFamily | None] = {
+            n: None if strategy == "gather" else BatchedFamily.build([m for m, _ in g]) for n, g in self.groups.items()}
+        self._rows: dict[tuple[str, tuple[int, ...]], _Rows] = {}
+        self._routes: dict[tuple[str, str, tuple[int, ...]], Tensor] = {}
 
     def forward(self, batch: dict[str, dict[str, Tensor]]) -> dict[str, Tensor]:
         """Each world's actions (B_w, A_w), as the per-world loop returns them."""
@@ -72,33 +92,42 @@ class GroupedPolicy(nn.Module):
         the worlds it served, their sample counts and one concatenated tensor
         (a loss can be computed on it directly, without splitting)."""
         obs = [batch[n] for n in self.names]
-        bsz = [next(iter(o.values())).shape[0] for o in obs]  # every field of a world has its batch size
-        outs: list[dict[str, Tensor]] = [{} for _ in self.worlds]
+        bsz = tuple(next(iter(o.values())).shape[0] for o in obs)  # every field of a world has its batch size
+        outs: list[dict[str, Tensor]] = [{} for _ in self.worlds]  # per world: family -> output rows
+        flat: dict[str, Tensor] = {}  # batched family -> its (members x R, width) output
         result: list[tuple[list[str], list[int], Tensor]] = []
         for fam in self.order:
-            plans = self.plans[fam]
-            gathered = []
-            for member, idx in self.groups[fam]:
-                sizes = [bsz[i] for i in idx]
-                ins = [self._gather(p, idx, obs, outs) for p in plans]
-                gathered.append((member, idx, sizes, ins))
-            if self.stackable[fam] and len(gathered) > 1:
-                results = _run_stacked([g[0] for g in gathered], [g[3] for g in gathered])
-            else:
-                results = [member(ins) for member, _, _, ins in gathered]
-            for (_, idx, sizes, _), y in zip(gathered, results, strict=True):
+            groups = self.groups[fam]
+            bf = self.batched[fam]
+            rows = self._layout(fam, bsz) if bf is not None else None
+            if bf is not None and rows is not None and (self.strategy == "batch" or bf.waste(rows.counts) <= MAX_WASTE):
+                m, r = len(groups), rows.per_member
+                ins = [self._batched_input(fam, j, p, rows, bsz, obs, outs, flat).view(m, r, -1)
+                       for j, p in enumerate(self.plans[fam])]
+                y = bf(ins)
                 if fam == self.root:
-                    result.append(([self.names[i] for i in idx], sizes, y))
+                    for k, (_, idx) in enumerate(groups):
+                        result.append(([self.names[i] for i in idx], [bsz[i] for i in idx],
+                                       y[k, :rows.counts[k], :bf.out[k]]))
+                else:
+                    yf = y.reshape(m * r, -1)
+                    flat[fam] = yf
+                    for k, (_, idx) in enumerate(groups):
+                        for i in idx:
+                            outs[i][fam] = yf[rows.start[i]:rows.start[i] + bsz[i], :bf.out[k]]
+                continue
+            for member, idx in groups:
+                sizes = [bsz[i] for i in idx]
+                out = member([self._gather(p, idx, obs, outs) for p in self.plans[fam]])
+                if fam == self.root:
+                    result.append(([self.names[i] for i in idx], sizes, out))
                     continue
-                parts = (y,) if len(idx) == 1 else torch.split(y, sizes, dim=0)
+                parts = (out,) if len(idx) == 1 else torch.split(out, sizes, dim=0)
                 for i, part in zip(idx, parts, strict=True):
                     outs[i][fam] = part
         return result
 
-    def _per_world(self, p: InputPlan, idx: list[int], obs: list[dict[str, Tensor]],
-                   outs: list[dict[str, Tensor]]) -> list[Tensor]:
-        return [gather_input(p, obs[i], outs[i], self.table, self.bank.embeddings) for i in idx]
-
+    # -- gather/scatter
     def _gather(self, p: InputPlan, idx: list[int], obs: list[dict[str, Tensor]],
                 outs: list[dict[str, Tensor]]) -> Tensor:
         """One input of a member for all the worlds it serves, as one tensor."""
@@ -107,38 +136,67 @@ class GroupedPolicy(nn.Module):
         if p.kind == "side" and len(p.fields) > 1:
             # concatenate each field across worlds, then the fields: 2 copies instead of one per world
             return torch.cat([torch.cat([obs[i][f] for i in idx], dim=0) for f in p.fields], dim=-1)
-        return torch.cat(self._per_world(p, idx, obs, outs), dim=0)
+        return torch.cat([gather_input(p, obs[i], outs[i], self.table, self.bank.embeddings) for i in idx], dim=0)
 
+    # -- batched
+    def _layout(self, fam: str, bsz: tuple[int, ...]) -> _Rows:
+        key = (fam, bsz)
+        if key not in self._rows:
+            counts, start = [], {}
+            for _, idx in self.groups[fam]:
+                counts.append(sum(bsz[i] for i in idx))
+            r = max(counts)
+            for k, (_, idx) in enumerate(self.groups[fam]):
+                at = k * r
+                for i in idx:
+                    start[i] = at
+                    at += bsz[i]
+            self._rows[key] = _Rows(r, tuple(counts), start)
+        return self._rows[key]
 
-def _identical(members: list[BankModule]) -> bool:
-    if len(members) < 2:
-        return False
-    first = members[0]
-    shapes = [(k, tuple(v.shape)) for k, v in first.named_parameters()]
-    return all(m.input_shapes == first.input_shapes and
-               [(k, tuple(v.shape)) for k, v in m.named_parameters()] == shapes for m in members[1:])
+    def _route(self, fam: str, producer: str, bsz: tuple[int, ...]) -> Tensor:
+        """Row index into the producer's batched output, in this family's row order
+        (padding rows read row 0: their results are never used)."""
+        key = (fam, producer, bsz)
+        if key not in self._routes:
+            mine, theirs = self._layout(fam, bsz), self._layout(producer, bsz)
+            index = torch.zeros(len(self.groups[fam]) * mine.per_member, dtype=torch.long)
+            for i, at in mine.start.items():
+                index[at:at + bsz[i]] = torch.arange(theirs.start[i], theirs.start[i] + bsz[i])
+            self._routes[key] = index
+        return self._routes[key]
 
-
-def _run_stacked(members: list[BankModule], inputs: list[list[Tensor]]) -> list[Tensor]:
-    """All members in one vmapped call over stacked weights (differentiable stack)."""
-    base = members[0]
-    names = [k for k, _ in base.named_parameters()]
-    params = {k: torch.stack([dict(m.named_parameters())[k] for m in members]) for k in names}
-    buffers = {k: torch.stack([dict(m.named_buffers())[k] for m in members]) for k, _ in base.named_buffers()}
-    sizes = [ins[0].shape[0] for ins in inputs]
-    n = max(sizes)
-    padded = []
-    for j in range(len(inputs[0])):
-        cols = []
-        for ins, s in zip(inputs, sizes, strict=False):
-            x = ins[j]
-            if s < n:
-                x = torch.cat([x, x.new_zeros((n - s,) + tuple(x.shape[1:]))], dim=0)
-            cols.append(x)
-        padded.append(torch.stack(cols))
-
-    def call(p: dict[str, Tensor], b: dict[str, Tensor], *xs: Tensor) -> Tensor:
-        return functional_call(base, (p, b), (list(xs),))  # type: ignore[no-any-return]
-
-    y = vmap(call, randomness="different")(params, buffers, *padded)
-    return [y[i, :s] for i, s in enumerate(sizes)]
+    def _batched_input(self, fam: str, j: int, p: InputPlan, rows: _Rows, bsz: tuple[int, ...],
+                       obs: list[dict[str, Tensor]], outs: list[dict[str, Tensor]],
+                       flat: dict[str, Tensor]) -> Tensor:
+        """Input j of a batched family as (members x R, padded width)."""
+        bf = self.batched[fam]
+        assert bf is not None
+        width = bf.in_max[j]
+        groups = self.groups[fam]
+        total = len(groups) * rows.per_member
+        if p.kind == "module" and p.name in flat:  # from a batched family: one index_select
+            src = flat[p.name]
+            x = src.index_select(0, self._route(fam, p.name, bsz))
+            return x if x.shape[1] == width else x[:, :width]
+        fields = p.fields if p.kind == "side" else (p.name,)
+        if p.kind in ("field", "side") and not any(obs[i][f].requires_grad for i in rows.start for f in fields):
+            # observations: no gradient, so copy each world's rows into one zero buffer
+            buf = obs[0][fields[0]].new_zeros(total, width)
+            for i, at in rows.start.items():
+                col = 0
+                for f in fields:
+                    t = obs[i][f]
+                    buf[at:at + bsz[i], col:col + t.shape[1]] = t
+                    col += t.shape[1]
+            return buf
+        # anything that carries a gradient: a differentiable concatenation with zero padding
+        parts: list[Tensor] = []
+        for k, (_, idx) in enumerate(groups):
+            for i in idx:
+                t = gather_input(p, obs[i], outs[i], self.table, self.bank.embeddings)
+                parts.append(t if t.shape[1] == width else F.pad(t, (0, width - t.shape[1])))
+            pad = rows.per_member - rows.counts[k]
+            if pad:
+                parts.append(parts[-1].new_zeros(pad, width))
+        return torch.cat(parts, dim=0)

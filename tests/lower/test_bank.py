@@ -57,17 +57,45 @@ def _loop_vs_grouped(path: str, strategy: str, n: int) -> None:
         assert torch.allclose(grads[k], grads_loop[k], atol=1e-6, rtol=1e-5), k
 
 
-@pytest.mark.parametrize("strategy", ["gather", "stack"])
+@pytest.mark.parametrize("strategy", ["gather", "batch", "auto"])
 def test_grouped_equals_loop_state(strategy: str) -> None:
     _loop_vs_grouped("specs/modular/reach_positions.compo", strategy, 5)
 
 
-def test_grouped_equals_loop_image() -> None:
-    _loop_vs_grouped("specs/modular/reach_colors.compo", "gather", 2)
+@pytest.mark.parametrize("strategy", ["gather", "auto"])
+def test_grouped_equals_loop_image(strategy: str) -> None:
+    _loop_vs_grouped("specs/modular/reach_colors.compo", strategy, 2)
 
 
-def test_grouped_equals_loop_with_embedding_arithmetic() -> None:
-    _loop_vs_grouped("specs/cpv/crafting.compo", "gather", 3)
+@pytest.mark.parametrize("strategy", ["gather", "batch"])
+def test_grouped_equals_loop_with_embedding_arithmetic(strategy: str) -> None:
+    _loop_vs_grouped("specs/cpv/crafting.compo", strategy, 3)
+
+
+def test_uneven_batches_pad_rows_and_widths() -> None:
+    """Worlds with different sample counts (members padded to the busiest) and
+    robots with different joint counts (inputs and actions padded) still equal the loop."""
+    p = program("specs/modular/reach_positions.compo")
+    bank = p.bank.eval()
+    worlds = p.train_worlds()
+    gen = torch.Generator().manual_seed(2)
+    batch = {w.name: random_obs(p, w.name, 2 + 3 * i, gen) for i, w in enumerate(worlds)}
+    grouped = GroupedPolicy(p, worlds, bank, strategy="batch")
+    assert grouped.batched["task"] is not None and grouped.batched["robot"] is not None
+    out = grouped(batch)
+    for w in worlds:
+        assert torch.allclose(out[w.name], p.policy(w)(batch[w.name]), atol=1e-6, rtol=0), w.name
+
+
+def test_which_families_batch() -> None:
+    """Linear families batch; convolutional ones fall back to gather/scatter."""
+    q = program("specs/modular/reach_positions.compo")
+    state = GroupedPolicy(q, q.train_worlds(), q.bank)
+    assert {f for f, b in state.batched.items() if b is not None} == {"task", "robot"}
+    p = program("specs/modular/reach_colors.compo")
+    image = GroupedPolicy(p, p.train_worlds(), p.bank)
+    assert image.batched["task"] is None  # convolutions
+    assert GroupedPolicy(p, p.train_worlds(), p.bank, strategy="gather").batched == {"task": None, "robot": None}
 
 
 def test_torch_export_of_one_world() -> None:

@@ -1,0 +1,189 @@
+"""Batched execution of a module family: every member in one call per layer.
+
+The members of a family share one pipeline; they differ in their weights and,
+where a robot DoV sets observation or action widths, in the widths of some
+inputs and of the output. At the batch sizes of multi-world training (tens
+of samples per world) a member's call costs mostly per-operation overhead, so
+running M members as M calls costs about M times one call. `BatchedFamily`
+runs them as one: inputs laid out as (members, rows, width), each linear
+layer one `baddbmm` over the members' weights stacked for the step, each
+activation one call.
+
+Members that differ in width are zero-padded to the widest: a padded input
+column meets a zero weight column, a padded output unit has a zero weight row
+and zero bias, so it stays zero through the activations below (all map 0 to
+0) and every real row's output and every gradient equal the per-member call
+(up to the order of float summation). Padded rows (a member serving fewer
+samples than the busiest) compute values nobody reads.
+
+Supported layers: dense / action (linear), bottleneck, relu / tanh / elu,
+dropout, normalize, and concat of vectors. A family with any other layer
+(convolutions, attention, spatial maps), or whose padding would cost more
+than `MAX_WASTE` times the real work, runs by gather/scatter instead
+(`compodsl.lower.grouped`); docs/compiler.md has the measurements.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from compodsl.lower.bank import BankModule
+from compodsl.lower.layers import Apply, Bottleneck, Join, Normalize
+
+MAX_WASTE = 1.5  # padded work over real work above which a family runs by gather/scatter
+_ZERO_PRESERVING = (nn.ReLU, nn.Tanh, nn.ELU, nn.Dropout)
+
+Layout = tuple[tuple[tuple[int, ...], int], ...]  # segments: (width per member, padded width)
+
+
+@dataclass(frozen=True)
+class _Linear:
+    layers: tuple[nn.Linear, ...]  # one per member
+    layout: Layout  # the input's column segments
+    out: tuple[int, ...]  # output width per member
+    out_max: int
+
+    def padded(self) -> bool:
+        return (any(d != pad for widths, pad in self.layout for d in widths)
+                or any(o != self.out_max for o in self.out))
+
+    def stacked(self) -> tuple[Tensor, Tensor]:
+        """The members' weights (M, out, in) and biases (M, 1, out), zero-padded, for this step."""
+        if not self.padded():
+            ws = torch.stack([lin.weight for lin in self.layers])
+            bs = torch.stack([_bias(lin) for lin in self.layers])
+            return ws, bs.unsqueeze(1)
+        weights, biases = [], []
+        for m, lin in enumerate(self.layers):
+            w, b = lin.weight, _bias(lin)
+            cols = [(widths[m], pad) for widths, pad in self.layout]
+            if all(d == pad for d, pad in cols[:-1]):  # only the last segment is narrow: one pad
+                w = F.pad(w, (0, cols[-1][1] - cols[-1][0], 0, self.out_max - w.shape[0]))
+            else:
+                parts, at = [], 0
+                for d, pad in cols:
+                    parts.append(w[:, at:at + d])
+                    if pad > d:
+                        parts.append(w.new_zeros(w.shape[0], pad - d))
+                    at += d
+                w = F.pad(torch.cat(parts, dim=1), (0, 0, 0, self.out_max - w.shape[0]))
+            weights.append(w)
+            biases.append(F.pad(b, (0, self.out_max - b.shape[0])))
+        return torch.stack(weights), torch.stack(biases).unsqueeze(1)
+
+    def work(self) -> tuple[int, int]:
+        """(real, padded) multiply-adds per row of every member together."""
+        real = sum(lin.in_features * lin.out_features for lin in self.layers)
+        width = sum(pad for _, pad in self.layout)
+        return real, len(self.layers) * width * self.out_max
+
+
+def _bias(lin: nn.Linear) -> Tensor:
+    return lin.bias if lin.bias is not None else lin.weight.new_zeros(lin.out_features)
+
+
+Op = _Linear | nn.Module | int | None  # linear, elementwise module, join input index, normalize (None)
+
+
+class BatchedFamily:
+    """A family's members run as one padded batch (built only where every layer allows it)."""
+
+    def __init__(self, members: Sequence[BankModule], ops: list[Op], in_widths: tuple[tuple[int, ...], ...],
+                 out: tuple[int, ...]) -> None:
+        self.members = list(members)
+        self.ops = ops
+        self.in_widths = in_widths  # per input: width per member
+        self.in_max = tuple(max(w) for w in in_widths)
+        self.out = out
+        self.out_max = max(out)
+        linears = [op for op in ops if isinstance(op, _Linear)]
+        real = sum(lin.work()[0] for lin in linears)
+        self.column_waste = sum(lin.work()[1] for lin in linears) / max(real, 1)
+
+    @classmethod
+    def build(cls, members: Sequence[BankModule]) -> BatchedFamily | None:
+        """The batched form of these members, or None where a layer cannot be batched."""
+        if len(members) < 2:
+            return None
+        first = members[0]
+        if any(len(s) != 1 for s in first.input_shapes) or len(first.out_shape) != 1:
+            return None
+        if any(len(m.layers) != len(first.layers) or len(m.input_names) != len(first.input_names)
+               for m in members):
+            return None
+        in_widths = tuple(tuple(int(m.input_shapes[j][0]) for m in members) for j in range(len(first.input_names)))
+        layout: Layout = ((in_widths[0], max(in_widths[0])),)
+        ops: list[Op] = []
+        for k, layer in enumerate(first.layers):
+            column = [m.layers[k] for m in members]
+            if any(type(x) is not type(layer) for x in column):
+                return None
+            if isinstance(layer, Join):
+                if layer.dim != -1:
+                    return None
+                j = first.input_names.index(layer.other)
+                ops.append(j)
+                layout = (*layout, (in_widths[j], max(in_widths[j])))
+            elif isinstance(layer, Bottleneck):
+                lin = _linear([x.linear for x in column if isinstance(x, Bottleneck)], layout)
+                if lin is None:
+                    return None
+                ops += [lin, nn.ReLU(), layer.dropout]
+                layout = ((lin.out, lin.out_max),)
+            elif isinstance(layer, Apply) and isinstance(layer.inner, nn.Linear):
+                lin = _linear([x.inner for x in column if isinstance(x, Apply) and isinstance(x.inner, nn.Linear)],
+                              layout)
+                if lin is None:
+                    return None
+                ops.append(lin)
+                layout = ((lin.out, lin.out_max),)
+            elif isinstance(layer, Apply) and isinstance(layer.inner, _ZERO_PRESERVING):
+                if any(type(x.inner) is not type(layer.inner) for x in column if isinstance(x, Apply)):
+                    return None
+                if isinstance(layer.inner, nn.Dropout) and any(
+                        isinstance(x, Apply) and isinstance(x.inner, nn.Dropout) and x.inner.p != layer.inner.p
+                        for x in column):
+                    return None
+                ops.append(layer.inner)
+            elif isinstance(layer, Normalize):
+                ops.append(None)
+            else:
+                return None
+        (out, _), = layout
+        if len(layout) != 1 or tuple(int(m.out_shape[0]) for m in members) != out:
+            return None
+        return cls(members, ops, in_widths, out)
+
+    def waste(self, rows: Sequence[int]) -> float:
+        """Padded work over real work for members serving `rows` samples each."""
+        return self.column_waste * len(rows) * max(rows) / max(sum(rows), 1)
+
+    def __call__(self, inputs: list[Tensor]) -> Tensor:
+        """Inputs (M, R, width_j padded), output (M, R, out_max)."""
+        h = inputs[0]
+        for op in self.ops:
+            if isinstance(op, _Linear):
+                w, b = op.stacked()
+                h = torch.baddbmm(b, h, w.transpose(1, 2))
+            elif isinstance(op, int):
+                h = torch.cat([h, inputs[op]], dim=-1)
+            elif op is None:
+                h = F.normalize(h, dim=-1)
+            else:
+                h = op(h)
+        return h
+
+
+def _linear(layers: list[nn.Linear], layout: Layout) -> _Linear | None:
+    """The members' linear layers on an input of this layout (None if the widths disagree)."""
+    if len({len(widths) for widths, _ in layout}) != 1 or len(layers) != len(layout[0][0]):
+        return None
+    if any(lin.in_features != sum(widths[m] for widths, _ in layout) for m, lin in enumerate(layers)):
+        return None
+    out = tuple(lin.out_features for lin in layers)
+    return _Linear(tuple(layers), layout, out, max(out))
