@@ -290,6 +290,10 @@ def finetune_plans(program: Program, budget: str, supervised: str | None) -> tup
                                         "it fine-tunes on, e.g. the held-out one)", block.span,
                                         "add e.g. `worlds = [\"arm3/horizontal\"]`"))
         worlds = tuple(program.world(w).name for w in train.worlds)
+        if len(worlds) != 1:
+            raise CompoError(Diagnostic("E620", f"PPO block `{block.name}` lists {len(worlds)} worlds; PPO "
+                                        "fine-tunes one world's policy", block.span,
+                                        "give one world per PPO block"))
         if train.steps is None:
             raise CompoError(Diagnostic("E652", f"PPO block `{block.name}` has no `steps` at budget `{budget}`",
                                         block.span, "add e.g. `budget quick { steps = 4096 }`"))

@@ -63,6 +63,14 @@ def test_ppo_without_steps_is_a_diagnostic(tmp_path: Path) -> None:
         finetune_plans(compodsl.compile(spec), "quick", "modules")
 
 
+def test_ppo_on_two_worlds_is_a_diagnostic(tmp_path: Path) -> None:
+    spec = _spec_with(tmp_path, '''  worlds = ["arm3/horizontal"]
+  method = ppo(init = scratch''', '''  worlds = ["arm3/horizontal", "arm2/horizontal"]
+  method = ppo(init = scratch''')
+    with pytest.raises(CompoError, match=r"E620.*lists 2 worlds"):
+        finetune_plans(compodsl.compile(spec), "quick", "modules")
+
+
 def test_gae_matches_its_definition() -> None:
     g = torch.Generator().manual_seed(0)
     r, v, last = torch.randn(6, 3, generator=g), torch.randn(6, 3, generator=g), torch.randn(3, generator=g)
