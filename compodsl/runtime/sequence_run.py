@@ -7,7 +7,8 @@ Takes the run options and a compiled crafting spec (a `train` block with a
 
     data  train:0  evaluate:0  train:1  evaluate:1  ...  report
 
-- `data`: the paired demonstrations (`compodsl.datasets`, cached under `OUT/data`);
+- `data`: the paired demonstrations (`compodsl.datasets`, cached under `OUT/data`,
+  or under `$COMPODSL_DATASETS`, shared by runs of the same world);
 - `train:k`: one model per evaluation seed (its own initial weights and batch
   order), checkpointed with its optimiser and sampler every tenth of its steps
   under `OUT/train/seedS/`, so `--resume` continues mid-training exactly;
@@ -26,6 +27,7 @@ Seeds: training seed `1000 * run seed + s`, evaluation episodes from seed
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import time
 from collections.abc import Callable
@@ -53,20 +55,30 @@ from compodsl.vocabulary.blocks import EvaluateSettings, TrainSettings
 METRIC = "success_percent"
 CHECKPOINTS_PER_RUN = 10
 BACKEND = "grid"
+#: A dataset cache shared by runs (default: the run folder's `data/`); the
+#: key is the world, so the variants under specs/cpv/ share one dataset.
+DATASETS_ENV = "COMPODSL_DATASETS"
 
-#: Table 6.1 (success %, mean, std over 3 seeds; REFERENCE.md), by model.
+#: Table 6.1 (success %, mean, std over 3 seeds; thesis §6.5), by model.
+#: "CPV-Plain" is the row the table prints as "CPV-Naive" (imitation only).
 THESIS_6_1: dict[str, list[tuple[float, float]]] = {
     "Naive": [(29, 2), (9, 2), (7, 2), (29, 10), (24, 5), (5, 2)],
     "TECNet": [(49, 11), (17, 7), (7, 6), (59, 11), (43, 11), (29, 23)],
+    "TE": [(53, 4), (28, 2), (25, 20), (32, 1), (44, 25), (18, 12)],
+    "TE-Pair": [(64, 1), (31, 1), (18, 2), (55, 3), (53, 8), (21, 2)],
+    "TE-Hom": [(50, 4), (27, 2), (21, 1), (51, 1), (52, 1), (20, 1)],
     "TE-Full": [(61, 8), (28, 8), (13, 2), (60, 1), (47, 7), (23, 7)],
+    "CPV-Plain": [(51, 8), (19, 5), (9, 2), (31, 16), (30, 15), (5, 2)],
+    "CPV-Pair": [(68, 11), (44, 14), (31, 13), (2, 3), (1, 2), (0, 0)],
     "CPV-Hom": [(63, 3), (35, 5), (27, 8), (71, 8), (60, 11), (26, 14)],
     "CPV-Full": [(73, 2), (40, 3), (28, 6), (76, 3), (64, 6), (30, 10)],
 }
 THESIS_CASES = ("four_skills", "eight_skills", "sixteen_skills", "one_plus_one", "two_two", "four_four")
 THESIS_HEADERS = ("4 skills", "8 skills", "16 skills", "1+1", "2,2", "4,4")
 #: Which Table 6.1 row a spec file reproduces (the variants under specs/cpv/).
-VARIANT_ROWS = {"crafting": "CPV-Full", "crafting_hom": "CPV-Hom", "crafting_te": "TE-Full",
-                "crafting_tecnet": "TECNet", "crafting_naive": "Naive"}
+VARIANT_ROWS = {"crafting": "CPV-Full", "crafting_hom": "CPV-Hom", "crafting_pair": "CPV-Pair",
+                "crafting_plain": "CPV-Plain", "crafting_te": "TE", "crafting_tecnet": "TECNet",
+                "crafting_naive": "Naive"}
 
 
 def handles(program: Any) -> bool:
@@ -183,8 +195,9 @@ class SequencePipeline:
         if self._data is None:
             expert = self.plan.tasks.expert
             assert expert is not None
+            root = Path(os.environ.get(DATASETS_ENV) or self.out / "data")
             self._data = load_or_build(self.program.spec, self.world, expert.family, self.plan.train.demos,
-                                       self.opts.seed, self.out / "data", expert.noise, expert.steps_per_skill,
+                                       self.opts.seed, root, expert.noise, expert.steps_per_skill,
                                        progress=self.opts.progress)
         return self._data
 
