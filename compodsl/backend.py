@@ -78,6 +78,17 @@ class Sim(Protocol):
     def close(self) -> None: ...
 
 
+class LiveState(Protocol):
+    """Optional on a `Sim`: arrays it keeps current itself, so that an env reads
+    state without a call per value. `live(kind, name)` returns an array that
+    holds, after every `step` and `reset`, what `qpos()` (kind
+    `joint_positions`), `qvel()` (`joint_velocities`), `site_position(name)`,
+    `site_velocity(name)` or `element_position(name)` would return, or None
+    where the sim has no such array."""
+
+    def live(self, kind: str, name: str | None = None) -> np.ndarray | None: ...
+
+
 @runtime_checkable
 class Backend(Protocol):
     name: str

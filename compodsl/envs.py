@@ -56,6 +56,15 @@ class Source:
     low: float = -np.inf
     high: float = np.inf
     static: bool = False  # constant within an episode: read once at reset
+    # An array the simulator keeps equal to the value after every step and reset
+    # (`Sim.live`), so the env reads it without a call; None: call `read`.
+    live: Array | None = None
+
+
+def _live(sim: Sim, kind: str, name: str | None = None) -> Array | None:
+    """The sim's live array for a state value, where its backend offers one (see `compodsl.backend.LiveState`)."""
+    live = getattr(sim, "live", None)
+    return live(kind, name) if live is not None else None
 
 
 @dataclass
@@ -66,6 +75,7 @@ class Context:
     sim: Sim
     ctrl: Array  # the last (clipped) control, updated in place each step
     t: int = 0  # control steps since reset
+    ctrl_sq: float = 0.0  # ctrl . ctrl, computed once per step: the action check and `torque_squared` share it
     start: dict[str, Any] = field(default_factory=dict)  # where placed elements started this episode
 
 
@@ -98,26 +108,26 @@ def _n_joints(ctx: Context) -> int:
 
 @observation("joint_positions")
 def _joint_positions(ctx: Context, p: Any) -> Source:
-    return Source("joint_positions", (_n_joints(ctx),), ctx.sim.qpos)
+    return Source("joint_positions", (_n_joints(ctx),), ctx.sim.qpos, live=_live(ctx.sim, "joint_positions"))
 
 
 @observation("joint_velocities")
 def _joint_velocities(ctx: Context, p: Any) -> Source:
-    return Source("joint_velocities", (_n_joints(ctx),), ctx.sim.qvel)
+    return Source("joint_velocities", (_n_joints(ctx),), ctx.sim.qvel, live=_live(ctx.sim, "joint_velocities"))
 
 
 @observation("fingertip_position")
 def _fingertip_position(ctx: Context, p: Any) -> Source:
     tip = _robot_tip(ctx)
     sim = ctx.sim
-    return Source("fingertip_position", (3,), lambda: sim.site_position(tip))
+    return Source("fingertip_position", (3,), lambda: sim.site_position(tip), live=_live(sim, "site_position", tip))
 
 
 @observation("fingertip_velocity")
 def _fingertip_velocity(ctx: Context, p: Any) -> Source:
     tip = _robot_tip(ctx)
     sim = ctx.sim
-    return Source("fingertip_velocity", (3,), lambda: sim.site_velocity(tip))
+    return Source("fingertip_velocity", (3,), lambda: sim.site_velocity(tip), live=_live(sim, "site_velocity", tip))
 
 
 def _element_name(ctx: Context, ref: Any) -> str:
@@ -139,7 +149,8 @@ def _target_position(ctx: Context, p: Any) -> Source:
     if task is None or task.target is None:
         raise CompoError(Diagnostic("E442", f"world `{ctx.scene.world}` has no task with a target to observe", None))
     name, sim = task.target, ctx.sim
-    return Source("target_position", (3,), lambda: sim.element_position(name), static=_static(ctx, [name]))
+    return Source("target_position", (3,), lambda: sim.element_position(name), static=_static(ctx, [name]),
+                  live=_live(sim, "element_position", name))
 
 
 @observation("object_position")
@@ -154,7 +165,8 @@ def _object_position(ctx: Context, p: Any) -> Source:
                                         "name one: `object_position(my_block)`"))
         name = objs[0]
     sim = ctx.sim
-    return Source(f"object_position:{name}", (3,), lambda: sim.element_position(name), static=_static(ctx, [name]))
+    return Source(f"object_position:{name}", (3,), lambda: sim.element_position(name), static=_static(ctx, [name]),
+                  live=_live(sim, "element_position", name))
 
 
 @observation("object_positions")
@@ -256,10 +268,12 @@ class CostCompiler:
                  shaping: bool) -> None:
         self.ctx, self.owner, self.sources, self.shaping = ctx, owner, sources, shaping
         self.values = values  # the env's per-step source values, filled by `CompoEnv._observe`
+        self.keys: list[str] = []  # source keys in the order the expression reads them
 
     def source(self, call: ir.Call) -> Callable[[], Array]:
         s = source_of(self.ctx, call, self.owner)
         self.sources.setdefault(s.key, s)
+        self.keys.append(s.key)
         key, values = s.key, self.values
         return lambda: values[key]
 
@@ -289,19 +303,22 @@ def _arg(call: ir.Call, i: int, name: str) -> Any:
 @cost("distance")
 def _distance(c: CostCompiler, call: ir.Call) -> Scalar:
     a, b = (c.source(x) for x in (_arg(call, 0, "a"), _arg(call, 1, "b")))
+    if all(len(c.sources[k].shape) == 1 for k in c.keys[-2:]):
+        dist = math.dist  # on Python floats: a tenth of the cost of numpy for 3-vectors
+        return lambda: dist(a().tolist(), b().tolist())
     sqrt = math.sqrt
 
     def distance() -> float:
         v = a() - b()
-        return sqrt(float(v @ v))
+        return sqrt(float(np.vdot(v, v)))
 
     return distance
 
 
 @cost("torque_squared")
 def _torque_squared(c: CostCompiler, call: ir.Call) -> Scalar:
-    ctrl = c.ctx.ctrl
-    return lambda: float(ctrl @ ctrl)
+    ctx = c.ctx
+    return lambda: ctx.ctrl_sq
 
 
 @cost("task_distance")
@@ -397,9 +414,29 @@ class CompoEnv(gym.Env[dict[str, Array], Array]):
         for t in scene.costs:
             cc = CostCompiler(self.ctx, t.owner, self.sources, self._values, shaping)
             self.costs.append((t.name, t.side, cc.compile(t.expr)))
-        self._read = [(s.key, s.read) for s in self.sources.values() if not s.static]
-        self._read_static = [(s.key, s.read) for s in self.sources.values() if s.static]
-        self._dtypes = {k: s.dtype for k, s in self.sources.items()}
+        self._cost_fns = [(name, side == "intrinsic", fn) for name, side, fn in self.costs]
+        dynamic = [src for src in self.sources.values() if not src.static]
+        for src in dynamic:
+            if src.live is not None:
+                self._values[src.key] = src.live  # current after every step: never read again
+        self._read = [(src.key, src.read) for src in dynamic if src.live is None]
+        self._read_static = [(src.key, src.read) for src in self.sources.values() if src.static]
+        self._dtypes = {k: src.dtype for k, src in self.sources.items()}
+        # Vector float32 fields are packed into one fresh array per step (one
+        # numpy call) and handed out as views of it; other fields are copied one by one.
+        self._packed: list[str] = []  # source keys, in field order
+        self._fields: list[tuple[str, slice | None, str]] = []  # (field name, slice of the packed array, key)
+        offset = 0
+        for name, key in self.fields:
+            src = self.sources[key]
+            if np.dtype(src.dtype) == np.float32 and len(src.shape) == 1:
+                self._packed.append(key)
+                self._fields.append((name, slice(offset, offset + src.shape[0]), key))
+                offset += src.shape[0]
+            else:
+                self._fields.append((name, None, key))
+        self._per_step = {key for key, _ in self._read}
+        self._parts: list[Array] | None = None  # the packed values, when none of them is re-read per step
         self.t = 0
         self._horizon = scene.settings.horizon
         self._render_camera = _figure_camera(scene)
@@ -412,43 +449,50 @@ class CompoEnv(gym.Env[dict[str, Array], Array]):
         self.ctx.start = state.positions
         self.t = self.ctx.t = 0
         self.ctx.ctrl[:] = 0
+        self.ctx.ctrl_sq = 0.0
         for key, read in self._read_static:
             self._values[key] = read()
         self._observe()
+        values = self._values
+        self._parts = None if self._per_step & set(self._packed) else [values[k] for k in self._packed]
         return self._obs(), {"positions": state.positions}
 
     def step(self, action: Array) -> tuple[dict[str, Array], float, bool, bool, dict[str, Any]]:
-        ctrl = self.ctx.ctrl
+        ctx = self.ctx
+        ctrl = ctx.ctrl
         np.minimum(np.maximum(action, self._low, out=ctrl), self._high, out=ctrl)
-        info: dict[str, Any] = {}
-        if not math.isfinite(float(ctrl @ ctrl)):
+        sq = math.hypot(*ctrl.tolist()) ** 2  # ctrl . ctrl on Python floats: a third of a numpy dot here
+        action_fault = not math.isfinite(sq)
+        if action_fault:
             ctrl[~np.isfinite(ctrl)] = 0.0
-            info["action_fault"] = "the action had NaN or Inf entries; they were replaced by 0"
+            sq = float(ctrl @ ctrl)
+        ctx.ctrl_sq = sq
         self.sim.step(ctrl)
-        self.t += 1
-        self.ctx.t = self.t
+        t = self.t = ctx.t = self.t + 1
         fault = self.sim.faulted()
-        self._observe()
+        if self._read:
+            self._observe()
         obs = self._obs(sanitize=fault is not None)
         terms = {}
         intrinsic = extrinsic = 0.0
-        for name, side, fn in self.costs:
+        for name, intrinsic_side, fn in self._cost_fns:
             v = terms[name] = fn()
-            if side == "intrinsic":
+            if intrinsic_side:
                 intrinsic += v
             else:
                 extrinsic += v
         total = intrinsic + extrinsic
-        truncated = self.t >= self._horizon
+        info: dict[str, Any] = {"cost": terms, "cost_intrinsic": intrinsic, "cost_extrinsic": extrinsic}
+        truncated = t >= self._horizon
+        if action_fault:
+            info["action_fault"] = "the action had NaN or Inf entries; they were replaced by 0"
         if fault is not None or not math.isfinite(total):
             fault = fault or "the cost is NaN or Inf"
-            warnings.warn(f"world {self.scene.world} ({self.backend}), step {self.t}: {fault}; "
+            warnings.warn(f"world {self.scene.world} ({self.backend}), step {t}: {fault}; "
                           "episode truncated", RuntimeWarning, stacklevel=2)
             info["sim_fault"] = fault
             truncated = True
             total = 0.0 if not math.isfinite(total) else total
-        info["cost"] = terms
-        info["cost_intrinsic"], info["cost_extrinsic"] = intrinsic, extrinsic
         return obs, -total, False, truncated, info
 
     def render(self) -> Array:  # type: ignore[override]
@@ -464,14 +508,24 @@ class CompoEnv(gym.Env[dict[str, Array], Array]):
             values[key] = read()
 
     def _obs(self, sanitize: bool = False) -> dict[str, Array]:
-        """Fresh arrays of the fields; after a fault, NaN and Inf become 0 so the
-        observation stays inside its space."""
+        """Fresh arrays of the fields (vector fields are views of one fresh packed
+        array, so an observation kept by the caller is never overwritten); after a
+        fault, NaN and Inf become 0 so the observation stays inside its space."""
         values, dtypes = self._values, self._dtypes
-        out = {name: np.array(values[key], dtype=dtypes[key]) for name, key in self.fields}
-        if sanitize:
-            for name, v in out.items():
-                if v.dtype.kind == "f":
-                    out[name] = np.nan_to_num(v, nan=0.0, posinf=0.0, neginf=0.0)
+        flat: Array | None = None
+        if self._packed:
+            parts = self._parts if self._parts is not None else [values[k] for k in self._packed]
+            flat = np.concatenate(parts, dtype=F32)
+            if sanitize:
+                np.nan_to_num(flat, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
+        out = {}
+        for name, sl, key in self._fields:
+            if sl is not None:
+                out[name] = flat[sl]  # type: ignore[index]
+            else:
+                v = out[name] = np.array(values[key], dtype=dtypes[key])
+                if sanitize and v.dtype.kind == "f":
+                    np.nan_to_num(v, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
         return out
 
 
@@ -508,38 +562,24 @@ def make_env(spec: ir.Spec | str | Path, world: World | str, backend: str | Back
     return CompoEnv(scene, sim, b.name, render_mode=render_mode, shaping=shaping)
 
 
-# Observation kinds a backend's batch stepper may gather for a whole group at once.
+# Observation kinds a backend's batch stepper may gather for all its worlds at once.
 BATCH_KINDS = ("joint_positions", "joint_velocities", "fingertip_position", "fingertip_velocity")
 
 
 class _Group:
-    """Worlds with the same observation shapes and action size, stepped as one
-    batch. Buffers are per source (observed fields and the sources costs read)."""
+    """Worlds with the same observation shapes and action size: a contiguous
+    range of rows of the multi-world env's batch arrays. `buffers` are views of
+    those rows cut to the group's shapes, so every observation is a view."""
 
-    def __init__(self, envs: list[CompoEnv], index: list[int]) -> None:
-        self.envs, self.index = envs, np.array(index)
-        self.order = list(index)
+    def __init__(self, envs: list[CompoEnv], index: list[int], rows: slice, storage: dict[str, Array]) -> None:
+        self.envs, self.index, self.rows = envs, np.array(index), rows
         e0 = envs[0]
-        k = len(envs)
         self.keys = list(e0.sources)  # same order in every env of the group (same spec, same kinds)
-        self.buffers = {key: np.zeros((k, *src.shape), dtype=src.dtype) for key, src in e0.sources.items()}
+        self.buffers = {key: storage[key][(rows, *(slice(0, n) for n in src.shape))]
+                        for key, src in e0.sources.items()}
         self.field_keys = dict(e0.fields)  # field name -> source key
-        self.ctrl = np.zeros((k, len(e0._low)))
-        self.low = np.array([e._low for e in envs])
-        self.high = np.array([e._high for e in envs])
-        kinds = {key: key.partition(":")[0] for key in self.keys}
-        static = {key for key, src in e0.sources.items() if src.static}
-        gathered = [key for key in self.keys if kinds[key] in BATCH_KINDS and key not in static]
-        self.batch: Any = None
-        make_batch = getattr(e0.sim, "batch", None)
-        if make_batch is not None:
-            # the backend writes the robot state straight into these batch arrays
-            self.batch = make_batch([e.sim for e in envs], {kinds[key]: self.buffers[key] for key in gathered})
-        done = set(gathered) if self.batch is not None else set()
-        self.per_world = [[(self.buffers[key], j, e.sources[key].read) for key in self.keys
-                           if key not in static and key not in done]
-                          for j, e in enumerate(envs)]
-        self.any_per_world = any(self.per_world)
+        self.static = {key for key, src in e0.sources.items() if src.static}
+        self.n_ctrl = len(e0._low)
         self.cost_plan = _plan_costs(e0)
 
     def after_reset(self, j: int) -> None:
@@ -547,46 +587,48 @@ class _Group:
         for key in self.keys:
             self.buffers[key][j] = values[key]
 
-    def step(self, actions: Sequence[Array]) -> tuple[Array, dict[int, str]]:
-        ctrl = self.ctrl
-        np.minimum(np.maximum([actions[i] for i in self.order], self.low, out=ctrl), self.high, out=ctrl)
-        faults: dict[int, str] = {}
-        if self.batch is not None:
-            self.batch.step(ctrl)
-            if self.any_per_world:
-                for reads in self.per_world:
-                    for buf, row, read in reads:
-                        buf[row] = read()
-            faults = self.batch.faults()
-        else:
-            for j, e in enumerate(self.envs):
-                e.ctx.ctrl[:] = ctrl[j]
-                e.sim.step(e.ctx.ctrl)
-                for buf, row, read in self.per_world[j]:
-                    buf[row] = read()
-                f = e.sim.faulted()
-                if f is not None:
-                    faults[j] = f
-        return self.costs(), faults
+    def closure_cost(self, j: int, ctrl: Array) -> float:
+        """World j's cost from its env's own cost closures, fed the batch's values
+        for this step (general cost expressions); the env's values are restored after."""
+        e = self.envs[j]
+        values = e._values
+        saved = {key: values[key] for key in self.keys if key in values}
+        for key in self.keys:
+            values[key] = self.buffers[key][j]
+        e.ctx.ctrl[:] = ctrl
+        e.ctx.ctrl_sq = float(ctrl @ ctrl)
+        try:
+            return float(sum(fn() for _, _, fn in e.costs))
+        finally:
+            values.update(saved)
 
-    def costs(self) -> Array:
-        buf = self.buffers
-        total = np.zeros(len(self.envs))
-        if self.cost_plan is None:  # general cost expressions: each world's own closures
-            for j, e in enumerate(self.envs):
-                e.ctx.ctrl[:] = self.ctrl[j]
-                for key in self.keys:
-                    e._values[key] = buf[key][j]
-                total[j] = sum(fn() for _, _, fn in e.costs)
-            return total
-        for w, a, b in self.cost_plan:
-            if a:
-                d = buf[a] - buf[b]
-                dist = np.sqrt(np.einsum("ij,ij->i", d, d))
-                total += dist if w == 1.0 else dist * w
-            else:
-                total += np.einsum("ij,ij->i", self.ctrl, self.ctrl) * w
-        return total
+
+class _Segment:
+    """The rows of one backend: stepped by the backend's batch stepper
+    (`Sim.batch`) where it has one, which writes the robot state straight into
+    the batch arrays, else world by world."""
+
+    def __init__(self, envs: list[CompoEnv], start: int, ctrl: Array, outputs: dict[str, Array]) -> None:
+        self.envs, self.start, self.ctrl = envs, start, ctrl
+        self.n_ctrl = [len(e._low) for e in envs]
+        make_batch = getattr(envs[0].sim, "batch", None)
+        self.batch: Any = make_batch([e.sim for e in envs], outputs) if make_batch is not None else None
+        self.gathered = set(outputs) if self.batch is not None else set()
+
+    def step(self) -> dict[int, str]:
+        """Step the rows; faults by row of the batch arrays."""
+        if self.batch is not None:
+            self.batch.step(self.ctrl)
+            faults = self.batch.faults()
+            return {self.start + j: why for j, why in faults.items()} if faults else {}
+        out = {}
+        for j, (e, nu) in enumerate(zip(self.envs, self.n_ctrl, strict=True)):
+            e.ctx.ctrl[:] = self.ctrl[j, :nu]
+            e.sim.step(e.ctx.ctrl)
+            f = e.sim.faulted()
+            if f is not None:
+                out[self.start + j] = f
+        return out
 
 
 def _plan_costs(env: CompoEnv) -> list[tuple[float, str, str]] | None:
@@ -614,17 +656,35 @@ def _plan_costs(env: CompoEnv) -> list[tuple[float, str, str]] | None:
     return plan
 
 
+def _planned_costs(plan: list[tuple[float, str, str]], arrays: dict[str, Array], ctrl: Array) -> Array:
+    """The cost of every row at once: `w * |a - b|` and `w * ctrl . ctrl` terms, summed."""
+    total = np.zeros(len(ctrl))
+    for w, a, b in plan:
+        if a:
+            d = arrays[a] - arrays[b]
+            v = np.sqrt(np.einsum("ij,ij->i", d, d))
+        else:
+            v = np.einsum("ij,ij->i", ctrl, ctrl)
+        if w != 1.0:
+            v *= w
+        total += v
+    return total
+
+
 class MultiWorldEnv:
     """Many worlds stepped together, for data collection.
 
-    Worlds with equal observation shapes and action sizes form a group with
-    one preallocated batch array per field. Per step, a group's controls are
-    clipped in one operation, its robot state is written by the backend's
-    batch stepper (`Sim.batch`) straight into the batch arrays, and costs of
+    All worlds share one set of batch arrays, one row per world, padded to the
+    largest shape of each source (3- and 4-joint arms side by side, zeros in
+    the padding); worlds with equal observation shapes and action sizes form a
+    group, a contiguous range of rows. Per step, all controls are clipped in
+    one operation, each backend's batch stepper (`Sim.batch`) steps its rows
+    and writes their robot state straight into the batch arrays, and costs of
     the form `w * distance(a, b)` / `w * torque_squared()` are computed once
-    for the whole group. `step` returns one observation dict per world whose
-    arrays are views into the batch arrays, valid until the next step (copy
-    them to keep them); `groups` gives the batch arrays themselves."""
+    for all rows (padding adds nothing to a distance or a squared torque).
+    `step` returns one observation dict per world whose arrays are views into
+    the batch arrays, valid until the next step (copy them to keep them);
+    `groups` gives each group's arrays (`buffers`)."""
 
     def __init__(self, envs: Sequence[CompoEnv]) -> None:
         self.envs = list(envs)
@@ -636,10 +696,57 @@ class MultiWorldEnv:
             sig = (tuple((n, e.sources[k].shape, np.dtype(e.sources[k].dtype).str) for n, k in e.fields),
                    e.action_space.shape, e.backend)
             by_signature.setdefault(sig, []).append(i)
-        self.groups = [_Group([self.envs[i] for i in idx], idx) for idx in by_signature.values()]
+        backends = list(dict.fromkeys(e.backend for e in self.envs))
+        # groups of one backend are adjacent, so each backend's rows are one range
+        signatures = sorted(by_signature, key=lambda sig: backends.index(sig[-1]))
+        self.order = [i for sig in signatures for i in by_signature[sig]]  # row -> world
+        self.row = np.empty(self.n, dtype=np.intp)  # world -> row
+        self.row[self.order] = np.arange(self.n)
+        shapes: dict[str, tuple[tuple[int, ...], Any]] = {}
+        for e in self.envs:
+            for key, src in e.sources.items():
+                shape, dtype = shapes.get(key, (src.shape, src.dtype))
+                if len(shape) != len(src.shape) or np.dtype(dtype) != np.dtype(src.dtype):
+                    raise ValueError(f"source `{key}` has shape {src.shape} {np.dtype(src.dtype)} in world "
+                                     f"{e.scene.world} but {shape} {np.dtype(dtype)} in another")
+                shapes[key] = (tuple(max(a, b) for a, b in zip(shape, src.shape, strict=True)), dtype)
+        self.storage = {key: np.zeros((self.n, *shape), dtype=dtype) for key, (shape, dtype) in shapes.items()}
+        self.groups: list[_Group] = []
+        start = 0
+        for sig in signatures:
+            idx = by_signature[sig]
+            self.groups.append(_Group([self.envs[i] for i in idx], idx, slice(start, start + len(idx)), self.storage))
+            start += len(idx)
         self._where = {int(i): (g, j) for g in self.groups for j, i in enumerate(g.index)}
         self.obs = [{name: g.buffers[key][j] for name, key in g.field_keys.items()} for g, j in
                     (self._where[i] for i in range(self.n))]
+        # controls: the worlds' actions concatenated in row order, clipped in one operation
+        sizes = [len(self.envs[i]._low) for i in self.order]
+        width = max(sizes, default=0)
+        self.ctrl = np.zeros((self.n, width))
+        self._in = np.zeros(sum(sizes))
+        self._low = np.concatenate([self.envs[i]._low for i in self.order]) if sizes else self._in.copy()
+        self._high = np.concatenate([self.envs[i]._high for i in self.order]) if sizes else self._in.copy()
+        if all(n == width for n in sizes):
+            self._clipped, self._scatter = self.ctrl.reshape(-1), None
+        else:
+            self._clipped = np.zeros(sum(sizes))
+            self._scatter = np.concatenate([r * width + np.arange(n) for r, n in enumerate(sizes)])
+        self._identity = self.order == list(range(self.n))
+        self.segments: list[_Segment] = []
+        for b in backends:
+            rows = [r for r, i in enumerate(self.order) if self.envs[i].backend == b]
+            a, z = rows[0], rows[-1] + 1
+            kinds = {key for g in self.groups for key in g.keys if g.envs[0].backend == b and key in BATCH_KINDS
+                     and key not in g.static}
+            self.segments.append(_Segment([self.envs[i] for i in self.order[a:z]], a, self.ctrl[a:z],
+                                          {key: self.storage[key][a:z] for key in kinds}))
+        gathered = {id(g): seg.gathered for seg in self.segments for g in self.groups if g.rows.start >= seg.start
+                    and g.rows.stop <= seg.start + len(seg.envs)}
+        self._reads = [(g.buffers[key], j, e.sources[key].read) for g in self.groups for j, e in enumerate(g.envs)
+                       for key in g.keys if key not in g.static and key not in gathered[id(g)]]
+        plans = [g.cost_plan for g in self.groups]
+        self._plan = plans[0] if plans and all(p is not None and p == plans[0] for p in plans) else None
 
     def reset(self, seed: int | None = None) -> list[dict[str, Array]]:
         """Reset every world (world i with seed + i)."""
@@ -657,14 +764,22 @@ class MultiWorldEnv:
     def step(self, actions: Sequence[Array]) -> tuple[list[dict[str, Array]], Array, Array, Array, dict[str, Any]]:
         """Step every world once with its action; returns (observations, rewards,
         terminated, truncated, info) with `info["faults"]` mapping world -> fault."""
-        reward = np.empty(self.n)
+        if len(actions) != self.n:
+            raise ValueError(f"{len(actions)} actions for {self.n} worlds")
+        np.concatenate(actions if self._identity else [actions[i] for i in self.order], out=self._in)
+        clipped = self._clipped
+        np.minimum(np.maximum(self._in, self._low, out=clipped), self._high, out=clipped)
+        if self._scatter is not None:
+            self.ctrl.reshape(-1)[self._scatter] = clipped
         faults: dict[int, str] = {}
-        for g in self.groups:
-            c, f = g.step(actions)
-            reward[g.index] = c
+        for seg in self.segments:
+            f = seg.step()
             if f:
-                faults.update({int(g.index[j]): why for j, why in f.items()})
-        np.negative(reward, out=reward)
+                faults.update({self.order[r]: why for r, why in f.items()})
+        for buf, j, read in self._reads:
+            buf[j] = read()
+        cost = self._costs()
+        reward = np.negative(cost[self.row], out=cost)
         self.t += 1
         truncated = self.t >= self.horizon
         if faults or not math.isfinite(float(reward.sum())):
@@ -677,6 +792,21 @@ class MultiWorldEnv:
                               stacklevel=2)
                 truncated[i] = True
         return self.obs, reward, np.zeros(self.n, dtype=bool), truncated, {"faults": faults}
+
+    def _costs(self) -> Array:
+        """Every row's cost: one set of batch operations for all rows when every
+        group has the same planned costs, else group by group."""
+        if self._plan is not None:
+            return _planned_costs(self._plan, self.storage, self.ctrl)
+        total = np.zeros(self.n)
+        for g in self.groups:
+            ctrl = self.ctrl[g.rows, :g.n_ctrl]
+            if g.cost_plan is not None:
+                total[g.rows] = _planned_costs(g.cost_plan, g.buffers, ctrl)
+            else:
+                for j in range(len(g.envs)):
+                    total[g.rows.start + j] = g.closure_cost(j, ctrl[j])
+        return total
 
     def close(self) -> None:
         for e in self.envs:

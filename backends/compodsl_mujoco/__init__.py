@@ -220,6 +220,23 @@ class MujocoSim:
         mujoco.mj_step1(self.model, self.data)
         self._fresh = True
 
+    def live(self, kind: str, name: str | None = None) -> np.ndarray | None:
+        """Views of MjData's own arrays that hold the value after every `step`
+        and `reset` (`compodsl.backend.LiveState`); read them, never write them.
+        A batch step (`MujocoBatch`) leaves them stale until this sim's next step."""
+        if kind == "joint_positions" and isinstance(self._qpos_sl, slice):
+            return self._qpos_view[self._qpos_sl]
+        if kind == "joint_velocities" and isinstance(self._qvel_sl, slice):
+            return self._qvel_view[self._qvel_sl]
+        if kind == "site_position" and name in self.site_ids:
+            return self._site_xpos[self.site_ids[name]]
+        if kind == "site_velocity" and name in self.site_vel_adr:
+            a = self.site_vel_adr[name]
+            return self._sensordata[a:a + 3]
+        if kind == "element_position" and name in self.body_ids:
+            return self._xpos[self.body_ids[name]]
+        return None
+
     # -- control
     def reset(self, state: InitialState) -> None:
         m, d = self.model, self.data
@@ -368,90 +385,111 @@ class MujocoSim:
 
 
 class MujocoBatch:
-    """Several MujocoSims with the same robot layout stepped together.
+    """Several MujocoSims stepped together, their robot state written into the
+    caller's batch arrays.
 
-    Robots that are planar chains (`compodsl.scene.PlanarChain`) are stepped
-    with the very call a raw loop makes, `mj_step(m, d, substeps)`, their joint
-    state copied into the batch arrays, and fingertip positions and velocities
-    computed for all worlds at once by planar kinematics (equal to MuJoCo's);
-    each world's kinematics stage is brought up to date only when something
-    reads it. Other robots take the split step and MuJoCo's sites.
-
-    `outputs` maps robot-state kinds (`compodsl.envs.BATCH_KINDS`) to the
-    caller's (worlds, ...) arrays, which the batch writes in place."""
+    `outputs` maps robot-state kinds (`compodsl.envs.BATCH_KINDS`) to
+    C-contiguous (worlds, ...) arrays that the batch writes in place; robots
+    may have different joint counts, the joint arrays are then as wide as the
+    widest and the padding stays zero. Robots that are planar chains
+    (`compodsl.scene.PlanarChain`) are stepped with the very call a raw loop
+    makes, `mj_step(m, d, substeps)`, after one copy of the control row; their
+    joint states are gathered after the loop in one call per array, and
+    fingertip positions and velocities come from planar kinematics for all
+    worlds at once (equal to MuJoCo's); each world's own kinematics stage is
+    brought up to date only when something reads it. Other robots take the
+    split step and MuJoCo's sites."""
 
     def __init__(self, sims: Sequence[MujocoSim], outputs: dict[str, np.ndarray]) -> None:
         from compodsl.scene import planar_chain
 
         self.sims = list(sims)
-        self.n = sims[0].substeps
-        k, nj = len(sims), len(sims[0].dof_adr)
-        self.q = outputs.get("joint_positions", np.zeros((k, nj)))
-        self.qd = outputs.get("joint_velocities", np.zeros((k, nj)))
+        k = len(sims)
+        nj = [len(s.dof_adr) for s in sims]
+        width = max([*nj, *(outputs[key].shape[1] for key in ("joint_positions", "joint_velocities")
+                            if key in outputs)])
+        for a in outputs.values():
+            if not a.flags.c_contiguous:
+                raise ValueError("a MujocoBatch writes C-contiguous arrays in place")
+        self.q = outputs.get("joint_positions", np.zeros((k, width)))
+        self.qd = outputs.get("joint_velocities", np.zeros((k, width)))
         self.tp = outputs.get("fingertip_position", np.zeros((k, 3)))
         self.tv = outputs.get("fingertip_velocity", np.zeros((k, 3)))
-        chains = [planar_chain(s.scene.robot) for s in sims]
-        self.planar = all(c is not None for c in chains)
-        if self.planar:
-            # offsets as complex numbers x + iy: rotating by theta is multiplying by e^{i theta}
-            self.base = np.array([c.base for c in chains if c is not None])
-            off = np.array([c.offsets for c in chains if c is not None])
-            self.offsets = off[:, :, 0] + 1j * off[:, :, 1]
-            self.height = off[:, :, 2].sum(1) + self.base[:, 2]
-        self._rows: tuple[np.ndarray, list[np.ndarray]] | None = None
-        self._fast: list[tuple[Any, ...]] | None = None
-        self.plan = []
+        self.n_ctrl = [s.n_ctrl for s in sims]
+        self.tips = []
         for s in sims:
             tip = s.scene.robot.fingertip if s.scene.robot is not None else None
             if tip is None:
                 raise ValueError("a MujocoBatch steps robots with a fingertip")
-            a = s.site_vel_adr[tip]
-            self.plan.append((s, s.model, s.data, s._ctrl_view, s._qpos_view, s._qpos_sl, s._qvel_view, s._qvel_sl,
-                              s._site_xpos, s.site_ids[tip], s._sensordata, slice(a, a + 3)))
+            self.tips.append(tip)
+        q_views = [s.live("joint_positions") for s in sims]
+        qd_views = [s.live("joint_velocities") for s in sims]
+        chains = [planar_chain(s.scene.robot) for s in sims]
+        self.planar = all(c is not None for c in chains) and all(v is not None for v in q_views + qd_views)
+        if self.planar:
+            self._q_views = [v for v in q_views if v is not None]
+            self._qd_views = [v for v in qd_views if v is not None]
+            # gathered joint states land in the (padded) output rows through one index
+            self._scatter = (None if all(n == width for n in nj) else
+                             np.concatenate([j * width + np.arange(n) for j, n in enumerate(nj)]))
+            self._qflat, self._qdflat = np.zeros(sum(nj)), np.zeros(sum(nj))
+            base = np.array([c.base for c in chains if c is not None])
+            # offsets as complex numbers x + iy: rotating by theta is multiplying by e^{i theta}; padding is 0
+            self.offsets = np.zeros((k, width), dtype=complex)
+            for j, c in enumerate(chains):
+                assert c is not None
+                self.offsets[j, :len(c.offsets)] = c.offsets[:, 0] + 1j * c.offsets[:, 1]
+                self.tp[j, 2] = c.offsets[:, 2].sum() + c.base[2]
+            self.base_xy = base[:, :2].copy()
+            self.tv[:, 2] = 0.0
+        self._ctrl: np.ndarray | None = None
+        self._loop: list[tuple[Any, ...]] = []
 
     def step(self, ctrl: np.ndarray) -> None:
-        """Step every world, writing the robot state into the output arrays."""
-        q, qd, n = self.q, self.qd, self.n
-        if self.planar:
-            if self._rows is None or self._rows[0] is not ctrl:
-                self._bind(ctrl)
-            step = mujoco.mj_step
-            for s, m, d, c, row, qsrc, qdst, vsrc, vdst in self._fast:  # type: ignore[union-attr]
-                c[:] = row
-                step(m, d, n)
-                s._fresh = False
-                qdst[:] = qsrc
-                vdst[:] = vsrc
-            z = np.exp(1j * np.cumsum(q, axis=1)) * self.offsets  # each link's vector, rotated
-            tip = z.sum(1)
-            vel = (1j * np.cumsum(qd, axis=1) * z).sum(1)  # d/dt of r e^{i theta} = i omega r e^{i theta}
-            tp, tv = self.tp, self.tv
-            tp[:, 0] = tip.real + self.base[:, 0]
-            tp[:, 1] = tip.imag + self.base[:, 1]
-            tp[:, 2] = self.height
-            tv[:, 0] = vel.real
-            tv[:, 1] = vel.imag
-            tv[:, 2] = 0.0
+        """Step every world with its row of `ctrl` (its first `n_ctrl` entries),
+        writing the robot state into the output arrays."""
+        if ctrl is not self._ctrl:
+            self._bind(ctrl)
+        if not self.planar:
+            for j, (s, row, tip) in enumerate(self._loop):
+                s.step(row)
+                n = len(s.dof_adr)
+                self.q[j, :n] = s.qpos()
+                self.qd[j, :n] = s.qvel()
+                self.tp[j] = s.site_position(tip)
+                self.tv[j] = s.site_velocity(tip)
             return
-        for j, (s, _, _, _, qv, qs, vv, vs, xp, k, sd, ss) in enumerate(self.plan):
-            s.step(ctrl[j])
-            q[j] = qv[qs]
-            qd[j] = vv[vs]
-            self.tp[j] = xp[k]
-            self.tv[j] = sd[ss]
+        step = mujoco.mj_step
+        for s, m, d, c, row, n in self._loop:
+            c[:] = row
+            step(m, d, n)
+            s._fresh = False
+        q, qd = self.q, self.qd
+        if self._scatter is None:
+            np.concatenate(self._q_views, out=q.reshape(-1))
+            np.concatenate(self._qd_views, out=qd.reshape(-1))
+        else:
+            q.reshape(-1)[self._scatter] = np.concatenate(self._q_views, out=self._qflat)
+            qd.reshape(-1)[self._scatter] = np.concatenate(self._qd_views, out=self._qdflat)
+        z = np.exp(np.cumsum(q, axis=1) * 1j) * self.offsets  # each link's vector, rotated
+        np.add(z.sum(1).view(np.float64).reshape(-1, 2), self.base_xy, out=self.tp[:, :2])
+        u = (np.cumsum(qd, axis=1) * z).sum(1)  # d/dt of r e^{i theta} = i omega r e^{i theta}
+        np.negative(u.imag, out=self.tv[:, 0])
+        self.tv[:, 1] = u.real
 
     def _bind(self, ctrl: np.ndarray) -> None:
-        """Views fixed for the loop: each world's control row, its MjData's joint
-        state and its rows of the output arrays (no indexing in the hot loop)."""
-        rows = [ctrl[j] for j in range(len(self.sims))]
-        self._rows = (ctrl, rows)
-        self._fast = [(s, m, d, c, rows[j], qv[qs], self.q[j], vv[vs], self.qd[j])
-                      for j, (s, m, d, c, qv, qs, vv, vs, *_) in enumerate(self.plan)]
+        """Views fixed for the loop: each world's control row and MjData (no indexing in the hot loop)."""
+        self._ctrl = ctrl
+        if self.planar:
+            self._loop = [(s, s.model, s.data, s._ctrl_view, ctrl[j, :nu], s.substeps)
+                          for j, (s, nu) in enumerate(zip(self.sims, self.n_ctrl, strict=True))]
+        else:
+            self._loop = [(s, ctrl[j, :nu], tip)
+                          for j, (s, nu, tip) in enumerate(zip(self.sims, self.n_ctrl, self.tips, strict=True))]
 
     def faults(self) -> dict[int, str]:
         """One check over the batch's velocities; the worlds are looked at one by one only when it fails."""
-        qd = self.qd.ravel()
-        if float(qd @ qd) < 1e8:
+        if float(np.vdot(self.qd, self.qd)) < 1e8:
             return {}
         return {j: f for j, s in enumerate(self.sims) if (f := s.faulted()) is not None}
 

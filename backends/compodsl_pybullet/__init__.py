@@ -34,7 +34,7 @@ import numpy as np
 from compodsl.backend import Capabilities, scene_elements
 from compodsl.envs import OBSERVATIONS
 from compodsl.errors import BackendError, Diagnostic
-from compodsl.scene import Camera, InitialState, PlanarChain, Scene, SceneElement, wxyz_to_xyzw
+from compodsl.scene import Camera, InitialState, Scene, SceneElement, planar_chain, wxyz_to_xyzw
 from compodsl_pybullet.quiet import import_pybullet
 from compodsl_pybullet.urdf import UrdfLinks, element_urdf
 
@@ -161,6 +161,22 @@ class PybulletSim:
         self.root_link = {el.name: el.body.name for el in scene.elements if el.body is not None}
         self.static_pos: dict[str, tuple[float, float, float]] = {}
         self._fault: str | None = None
+        # Live state (`compodsl.backend.LiveState`): after every step and reset the
+        # robot's joints are read with one call into `_state` (q, qd, then the
+        # fingertip's position and velocity once an env asks for them), which the
+        # live arrays are views of. Planar arms get the fingertip from planar
+        # kinematics on those joint values, in Python floats (no link read).
+        n = len(self.robot_joints)
+        self.fingertip = robot.fingertip if robot is not None else None
+        self._state = np.zeros(2 * n + 6)
+        self._live_q, self._live_qd = self._state[:n], self._state[n:2 * n]
+        self._live_tip, self._live_tip_vel = self._state[2 * n:2 * n + 3], self._state[2 * n + 3:]
+        self._want_tip = False
+        chain = planar_chain(robot)
+        self._chain = None if chain is None else (
+            float(chain.base[0]), float(chain.base[1]), float(chain.base[2] + chain.offsets[:, 2].sum()),
+            [(float(x), float(y)) for x, y, _ in chain.offsets])
+        self._norms = (0.0, 0.0)  # |q|, |qd| of the last read, for the fault check
 
     def _normalise(self, uid: int, el: SceneElement) -> None:
         """Bullet's defaults off: damping, velocity motors; friction and collision classes from the scene."""
@@ -206,8 +222,8 @@ class PybulletSim:
             uid, j = self.joints[jname]
             p.resetJointState(uid, j, q, 0.0, physicsClientId=c)
         self.tip_cache.clear()
-        self.joint_cache = None
         self._fault = None
+        self._refresh()
 
     def step(self, ctrl: np.ndarray) -> None:
         c, uid = self.client, self.robot_uid
@@ -225,14 +241,66 @@ class PybulletSim:
                                             physicsClientId=c)
             p.stepSimulation(physicsClientId=c)
         self.tip_cache.clear()
-        self.joint_cache = None
+        self._refresh()
+
+    def _refresh(self) -> None:
+        """Read the robot's joints (one call) into the live arrays; the fingertip too when asked for."""
+        if self.robot_uid < 0:
+            self.joint_cache = (self._live_q, self._live_qd)
+            return
+        states = p.getJointStates(self.robot_uid, self.robot_joints, physicsClientId=self.client)
+        q = [st[0] for st in states]
+        qd = [st[1] for st in states]
+        self._norms = (math.hypot(*q), math.hypot(*qd))
+        if self._want_tip:
+            self._state[:] = q + qd + self._tip(q, qd)
+        else:
+            self._state[:len(q) + len(qd)] = q + qd
+        self.joint_cache = (self._live_q, self._live_qd)
+
+    def _tip(self, q: list[float], qd: list[float]) -> list[float]:
+        """Fingertip position and velocity: planar kinematics where the arm is planar, else a link read."""
+        if self._chain is None:
+            assert self.fingertip is not None
+            uid, li = self.links[self.fingertip]
+            st = p.getLinkState(uid, li, computeLinkVelocity=1, computeForwardKinematics=1,
+                                physicsClientId=self.client)
+            return [*st[4], *st[6]]
+        x, y, z, offsets = self._chain
+        theta = omega = vx = vy = 0.0
+        cos, sin = math.cos, math.sin
+        for qi, wi, (ox, oy) in zip(q, qd, offsets, strict=True):
+            theta += qi
+            omega += wi
+            c, s = cos(theta), sin(theta)
+            dx, dy = c * ox - s * oy, s * ox + c * oy
+            x += dx
+            y += dy
+            vx -= omega * dy
+            vy += omega * dx
+        return [x, y, z, vx, vy, 0.0]
+
+    def live(self, kind: str, name: str | None = None) -> np.ndarray | None:
+        """Arrays refreshed after every `step` and `reset` (`compodsl.backend.LiveState`);
+        a batch step (`PybulletBatch`) leaves them stale until this sim's next step."""
+        if kind == "joint_positions":
+            return self._live_q
+        if kind == "joint_velocities":
+            return self._live_qd
+        if kind in ("site_position", "site_velocity") and name is not None and name == self.fingertip:
+            if not self._want_tip:
+                self._want_tip = True
+                self._refresh()
+            return self._live_tip if kind == "site_position" else self._live_tip_vel
+        return None
 
     def faulted(self) -> str | None:
         if self.robot_uid < 0:
             return None
-        q, qd = self._robot_state()
-        if float(qd @ qd) < 1e8 and math.isfinite(float(q @ q)):
+        qn, qdn = self._norms
+        if qdn < 1e4 and math.isfinite(qn):
             return None
+        q, qd = self._robot_state()
         if not (np.isfinite(q).all() and np.isfinite(qd).all()):
             return "the state has NaN or Inf"
         if np.abs(qd).max(initial=0.0) > 1e4:
@@ -263,7 +331,7 @@ class PybulletSim:
         for j, v in zip(self.robot_joints, q, strict=True):
             p.resetJointState(self.robot_uid, j, float(v), 0.0, physicsClientId=self.client)
         self.tip_cache.clear()
-        self.joint_cache = None
+        self._refresh()
 
     def _link(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         hit = self.tip_cache.get(name)
@@ -373,84 +441,92 @@ class PybulletSim:
 
 
 class PybulletBatch:
-    """Several PybulletSims with the same robot layout stepped together. Each world
-    costs the fewest binding calls PyBullet allows (set torques, step, one joint
-    state read, one fingertip link read); the robot state lands in batch arrays
-    that every requested field is copied from in one operation."""
+    """Several PybulletSims stepped together, their robot state written into the
+    caller's batch arrays (`outputs`: robot-state kind -> C-contiguous
+    (worlds, ...) array; joint arrays as wide as the widest robot, padding left
+    zero). Each world costs the fewest binding calls PyBullet allows (set
+    torques, step, one joint-state read); the values of all worlds become the
+    batch arrays in one conversion, and planar arms get their fingertips from
+    the core's planar kinematics for all worlds at once."""
 
     def __init__(self, sims: Sequence[PybulletSim], outputs: dict[str, np.ndarray]) -> None:
         self.sims = list(sims)
-        self.outputs = outputs  # robot-state kind -> the caller's (worlds, ...) array, written in place
-        k, nj = len(sims), len(sims[0].robot_joints)
-        self.q, self.qd = np.zeros((k, nj)), np.zeros((k, nj))
-        from compodsl.scene import planar_chain
-
+        self.outputs = outputs
+        k = len(sims)
+        nj = [len(s.robot_joints) for s in sims]
+        width = max([*nj, *(outputs[key].shape[1] for key in ("joint_positions", "joint_velocities")
+                            if key in outputs)])
+        self.q, self.qd = np.zeros((k, width)), np.zeros((k, width))
+        # one flat list of every world's joint values -> the padded arrays, through one index
+        self._scatter = np.concatenate([j * width + np.arange(n) for j, n in enumerate(nj)])
         chains = [planar_chain(s.scene.robot) for s in sims]
-        # planar arms: the fingertip from the core's planar kinematics, saving a link read per world
         self.chains = [c for c in chains if c is not None] if all(c is not None for c in chains) else None
+        self.tips = ("fingertip_position" in outputs or "fingertip_velocity" in outputs)
+        if self.chains is not None:
+            self.offsets = np.zeros((k, width), dtype=complex)
+            for j, c in enumerate(self.chains):
+                self.offsets[j, :len(c.offsets)] = c.offsets[:, 0] + 1j * c.offsets[:, 1]
+            self.base_xy = np.array([c.base[:2] for c in self.chains])
+            self.height = np.array([c.base[2] + c.offsets[:, 2].sum() for c in self.chains])
         self.plan = []
         for s in sims:
             tip = s.scene.robot.fingertip if s.scene.robot is not None else None
-            uid, link = s.links[tip] if tip is not None and self.chains is None else (-1, -1)
-            self.plan.append((s.client, s.robot_uid, s.act_joints, s.robot_joints, uid, link, s.servo))
+            uid, link = s.links[tip] if tip is not None and self.chains is None and self.tips else (-1, -1)
+            self.plan.append((s, s.client, s.robot_uid, s.act_joints, s.robot_joints, uid, link, s.servo))
 
     def step(self, ctrl: np.ndarray) -> None:
-        """Step every world, collecting the engine's raw state tuples; they become
-        the batch arrays in one conversion per field for all worlds."""
+        """Step every world with its row of `ctrl`, collecting the engine's raw
+        state tuples; they become the batch arrays in one conversion per field."""
         setm, stepsim, states, link_state = (p.setJointMotorControlArray, p.stepSimulation, p.getJointStates,
                                              p.getLinkState)
         torque = p.TORQUE_CONTROL
-        joint_rows, tips = [], []
-        for j, (c, uid, acts, joints, tuid, tlink, servo) in enumerate(self.plan):
-            s = self.sims[j]
+        q: list[float] = []
+        qd: list[float] = []
+        tips = []
+        for j, (s, c, uid, acts, joints, tuid, tlink, servo) in enumerate(self.plan):
             if servo:
-                s.step(ctrl[j])
+                s.step(ctrl[j, :len(acts)])
             else:
-                setm(uid, acts, torque, forces=ctrl[j].tolist(), physicsClientId=c)
+                setm(uid, acts, torque, forces=ctrl[j, :len(acts)].tolist(), physicsClientId=c)
                 stepsim(physicsClientId=c)
             s.tip_cache.clear()
             s.joint_cache = None
-            joint_rows.append(states(uid, joints, physicsClientId=c))
+            for st in states(uid, joints, physicsClientId=c):
+                q.append(st[0])
+                qd.append(st[1])
             if tlink >= 0:
                 ls = link_state(tuid, tlink, computeLinkVelocity=1, computeForwardKinematics=1, physicsClientId=c)
                 tips.append(ls[4] + ls[6])
-        qq = np.array([[x[:2] for x in row] for row in joint_rows])  # (worlds, joints, 2)
-        self.q, self.qd = qq[:, :, 0], qq[:, :, 1]
+        self.q.reshape(-1)[self._scatter] = q
+        self.qd.reshape(-1)[self._scatter] = qd
         out = self.outputs
         if "joint_positions" in out:
-            out["joint_positions"][:] = self.q
+            out["joint_positions"][:, :self.q.shape[1]] = self.q
         if "joint_velocities" in out:
-            out["joint_velocities"][:] = self.qd
+            out["joint_velocities"][:, :self.qd.shape[1]] = self.qd
+        if not self.tips:
+            return
         if tips:
             t = np.array(tips)
-            if "fingertip_position" in out:
-                out["fingertip_position"][:] = t[:, :3]
-            if "fingertip_velocity" in out:
-                out["fingertip_velocity"][:] = t[:, 3:]
-        elif self.chains is not None and ("fingertip_position" in out or "fingertip_velocity" in out):
-            pos, vel = planar_tips(self.chains, self.q, self.qd)
-            if "fingertip_position" in out:
-                out["fingertip_position"][:] = pos
-            if "fingertip_velocity" in out:
-                out["fingertip_velocity"][:] = vel
+            pos, vel = t[:, :3], t[:, 3:]
+        else:
+            z = np.exp(np.cumsum(self.q, axis=1) * 1j) * self.offsets
+            tip = z.sum(1)
+            u = (np.cumsum(self.qd, axis=1) * z).sum(1)
+            pos = np.stack([tip.real + self.base_xy[:, 0], tip.imag + self.base_xy[:, 1], self.height], axis=1)
+            vel = np.stack([-u.imag, u.real, np.zeros(len(u))], axis=1)
+        if "fingertip_position" in out:
+            out["fingertip_position"][:] = pos
+        if "fingertip_velocity" in out:
+            out["fingertip_velocity"][:] = vel
 
     def faults(self) -> dict[int, str]:
-        if float(np.einsum("ij,ij->", self.qd, self.qd)) < 1e8 and math.isfinite(float(self.q.sum())):
+        if float(np.vdot(self.qd, self.qd)) < 1e8 and math.isfinite(float(self.q.sum())):
             return {}
         out = {}
         for j, s in enumerate(self.sims):
-            s.joint_cache = None
+            s._refresh()
             f = s.faulted()
             if f is not None:
                 out[j] = f
         return out
-
-
-def planar_tips(chains: Sequence[PlanarChain], q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Fingertip positions and velocities of worlds whose robots are planar chains of one length."""
-    base = np.array([c.base for c in chains])
-    off = np.array([c.offsets for c in chains])
-    z = np.exp(1j * np.cumsum(q, axis=1)) * (off[:, :, 0] + 1j * off[:, :, 1])
-    tip, vel = z.sum(1), (1j * np.cumsum(qd, axis=1) * z).sum(1)
-    pos = np.stack([tip.real, tip.imag, off[:, :, 2].sum(1)], axis=1) + base
-    return pos, np.stack([vel.real, vel.imag, np.zeros(len(q))], axis=1)
