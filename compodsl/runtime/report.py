@@ -105,8 +105,12 @@ THRESHOLD_FRACTION = 0.5
 def learning_curves(finetunes: Sequence[Any], curves: dict[str, list[dict[str, float]]]) -> list[dict[str, Any]]:
     """report.json's `learning_curves`: per PPO block its curve (environment
     steps before each update against the episode-mean task error `cost` and
-    the last-5-steps error `final`) and the first step count at which `cost`
-    is at most `THRESHOLD_FRACTION` of the error at the start."""
+    the last-5-steps error `final`) and the first step counts at which each
+    is at most `THRESHOLD_FRACTION` of the error at the start
+    (`steps_to_threshold`, `steps_to_threshold_final`). The episode mean
+    counts the approach, when nothing has moved yet, so even the expert's is
+    near half the start error (0.14 of 0.30 on manipulation's held-out
+    drawer); the final error says where the object ended up."""
     out = []
     for ft in finetunes:
         rows = curves.get(ft.name, [])
@@ -115,11 +119,13 @@ def learning_curves(finetunes: Sequence[Any], curves: dict[str, list[dict[str, f
         start = float(np.mean([r["start"] for r in rows]))
         threshold = THRESHOLD_FRACTION * start
         reached = next((int(r["steps"]) for r in rows if r["cost"] <= threshold), None)
+        reached_final = next((int(r["steps"]) for r in rows if r["final"] <= threshold), None)
         out.append({"run": ft.name, "world": ft.worlds[0], "init": ft.init if ft.swap is None else
                     f"wrong:{ft.swap[0]}={ft.swap[1]}", "shaping": ft.shaping,
                     "steps": [int(r["steps"]) for r in rows], "cost": [round(r["cost"], 6) for r in rows],
                     "final": [round(r["final"], 6) for r in rows], "start": round(start, 6),
                     "threshold": round(threshold, 6), "steps_to_threshold": reached,
+                    "steps_to_threshold_final": reached_final,
                     "steps_run": int(rows[-1]["steps"] + rows[-1]["batch"]),
                     "first_cost": round(rows[0]["cost"], 6), "best_cost": round(min(r["cost"] for r in rows), 6),
                     "last_cost": round(float(np.mean([r["cost"] for r in rows[-3:]])), 6)})
@@ -131,18 +137,22 @@ def curves_markdown(curves: Sequence[dict[str, Any]]) -> list[str]:
         return []
     c0 = curves[0]
     lines = [f"## PPO learning curves on `{c0['world']}` (Fig 3.7)", "",
-             "Task error (`task_distance()`, metres) averaged over each training episode, whatever "
-             "the run's reward; `steps to threshold`: environment steps until it is at most "
-             f"{THRESHOLD_FRACTION:g} x the error at the start ({c0['threshold']:.3f}). "
-             "Plot: `plots/learning_curves.png`.", "",
-             "| run | init | shaping | first | best | last 3 updates | final error (last 5 steps), last update "
-             "| steps to threshold | steps run |", "|---|---|---|---|---|---|---|---|---|"]
+             "Task error (`task_distance()`, metres) of the training episodes, whatever the run's reward: "
+             "averaged over each episode (`cost`) and over its last 5 steps (`final`). Steps to threshold: "
+             f"environment steps until it is at most {THRESHOLD_FRACTION:g} x the error at the start "
+             f"({c0['threshold']:.3f} m). Plot: `plots/learning_curves.png`.", "",
+             "| run | init | shaping | cost: first | best | last 3 updates | final: first | last 3 updates "
+             "| steps to threshold: cost | final | steps run |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for c in curves:
-        reached = "never" if c["steps_to_threshold"] is None else f"{c['steps_to_threshold']:,}"
         lines.append(f"| {c['run']} | {c['init']} | {'yes' if c['shaping'] else 'no'} | {c['first_cost']:.3f} "
-                     f"| {c['best_cost']:.3f} | {c['last_cost']:.3f} | {c['final'][-1]:.3f} | {reached} "
-                     f"| {c['steps_run']:,} |")
+                     f"| {c['best_cost']:.3f} | {c['last_cost']:.3f} | {c['final'][0]:.3f} "
+                     f"| {float(np.mean(c['final'][-3:])):.3f} | {_steps(c['steps_to_threshold'])} "
+                     f"| {_steps(c.get('steps_to_threshold_final'))} | {c['steps_run']:,} |")
     return [*lines, ""]
+
+
+def _steps(n: int | None) -> str:
+    return "never" if n is None else f"{n:,}"
 
 
 def _curve_plot(path: Path, curves: Sequence[dict[str, Any]]) -> None:
@@ -151,15 +161,17 @@ def _curve_plot(path: Path, curves: Sequence[dict[str, Any]]) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 3.8))
-    for c in curves:
-        label = f"{c['init']}, {'shaping' if c['shaping'] else 'no shaping'}"
-        ax.plot(c["steps"], c["cost"], label=label)
-    ax.axhline(curves[0]["threshold"], color="grey", lw=0.8, ls="--", label="threshold")
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel("task error, episode mean (m)")
-    ax.set_title(f"PPO on {curves[0]['world']} (Fig 3.7)")
-    ax.legend(fontsize=8)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), sharey=True)
+    for ax, key, what in ((axes[0], "cost", "episode mean"), (axes[1], "final", "last 5 steps")):
+        for c in curves:
+            label = f"{c['init']}, {'shaping' if c['shaping'] else 'no shaping'}"
+            ax.plot(c["steps"], c[key], label=label)
+        ax.axhline(curves[0]["threshold"], color="grey", lw=0.8, ls="--", label="threshold")
+        ax.set_xlabel("environment steps")
+        ax.set_title(f"task error, {what}")
+    axes[0].set_ylabel("metres")
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"PPO on {curves[0]['world']} (Fig 3.7)")
     fig.tight_layout()
     _save(fig, path)
     plt.close(fig)

@@ -107,6 +107,9 @@ def test_run_reports_learning_curves_and_resumes_inside_ppo(tmp_path: Path) -> N
         assert c["world"] == "arm3/horizontal" and c["steps"] == [0, 80] and c["steps_run"] == 160
         assert len(c["cost"]) == len(c["final"]) == 2 and c["start"] == pytest.approx(0.3)
         assert c["threshold"] == pytest.approx(0.15)
+        for key, measure in (("steps_to_threshold", "cost"), ("steps_to_threshold_final", "final")):
+            reached = [s for s, v in zip(c["steps"], c[measure], strict=True) if v <= c["threshold"]]
+            assert c[key] == (reached[0] if reached else None)
     assert (curves[0]["init"], curves[0]["shaping"], curves[1]["shaping"]) == ("composed", False, True)
     assert {r["metric"] for r in a["results"]} == {"object_distance(last=5)"}
     assert (tmp_path / "a" / "plots" / "learning_curves.png").stat().st_size > 0
