@@ -17,10 +17,13 @@ curve, one row per update.
 - **Rollouts**: `ceil(steps_per_update / horizon)` copies of the world
   stepped in lockstep, one whole episode each per update, one batched
   policy call per step. Episodes end only by the horizon (truncation), so
-  GAE bootstraps from the critic at the last state. (Not `MultiWorldEnv`:
-  after `reset_world` its batch arrays still hold the previous episode's
-  last robot state until the next step, which would make the first
-  observation of every episode after the first wrong.)
+  GAE bootstraps from the critic at the last state. The envs are plain
+  `CompoEnv`s, not a `MultiWorldEnv`: the run needs each step's cost terms
+  apart (the curve ignores shaping), which only `CompoEnv.step` reports,
+  and until 2a650ab `MultiWorldEnv.reset_world` left the previous episode's
+  robot state in its batch arrays (the first observation of every later
+  episode was wrong; the figures in docs/results/manipulation.md were
+  measured with these envs).
 - **Update**: GAE(`gamma`, `lam`), clipped surrogate (`clip`), value loss,
   optional entropy bonus, `epochs` passes over shuffled minibatches,
   advantages normalised per minibatch, gradient norm clipped at 0.5.
