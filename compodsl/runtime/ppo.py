@@ -18,12 +18,11 @@ curve, one row per update.
   stepped in lockstep, one whole episode each per update, one batched
   policy call per step. Episodes end only by the horizon (truncation), so
   GAE bootstraps from the critic at the last state. The envs are plain
-  `CompoEnv`s, not a `MultiWorldEnv`: the run needs each step's cost terms
-  apart (the curve ignores shaping), which only `CompoEnv.step` reports,
-  and until 2a650ab `MultiWorldEnv.reset_world` left the previous episode's
-  robot state in its batch arrays (the first observation of every later
-  episode was wrong; the figures in docs/results/manipulation.md were
-  measured with these envs).
+  `CompoEnv`s stepped in a loop, not a `MultiWorldEnv`: until 2a650ab
+  `MultiWorldEnv.reset_world` left the previous episode's robot state in
+  its batch arrays, so the first observation of every later episode was
+  wrong (the figures in docs/results/manipulation.md were measured with
+  these envs; moving to `MultiWorldEnv` now is a measured change to make).
 - **Update**: GAE(`gamma`, `lam`), clipped surrogate (`clip`), value loss,
   optional entropy bonus, `epochs` passes over shuffled minibatches,
   advantages normalised per minibatch, gradient norm clipped at 0.5.
