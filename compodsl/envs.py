@@ -658,17 +658,21 @@ def _plan_costs(env: CompoEnv) -> list[tuple[float, str, str]] | None:
 
 def _planned_costs(plan: list[tuple[float, str, str]], arrays: dict[str, Array], ctrl: Array) -> Array:
     """The cost of every row at once: `w * |a - b|` and `w * ctrl . ctrl` terms, summed."""
-    total = np.zeros(len(ctrl))
+    total: Array | None = None
     for w, a, b in plan:
         if a:
             d = arrays[a] - arrays[b]
-            v = np.sqrt(np.einsum("ij,ij->i", d, d))
+            v = np.einsum("ij,ij->i", d, d)
+            np.sqrt(v, out=v)
         else:
             v = np.einsum("ij,ij->i", ctrl, ctrl)
         if w != 1.0:
             v *= w
-        total += v
-    return total
+        if total is None:
+            total = v
+        else:
+            total += v
+    return total if total is not None else np.zeros(len(ctrl))
 
 
 class MultiWorldEnv:

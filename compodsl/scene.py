@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -928,6 +928,36 @@ class PlanarChain:
         pos = np.stack([vx.sum(1), vy.sum(1), np.full(len(q), oz.sum())], axis=1) + self.base
         vel = np.stack([-(omega * vy).sum(1), (omega * vx).sum(1), np.zeros(len(q))], axis=1)
         return pos, vel
+
+
+class PlanarBatch:
+    """The fingertips of many planar chains (possibly of different lengths)
+    from their padded joint arrays, written in place: the batch steppers' one
+    kinematics computation for all their worlds, a fixed dozen numpy calls
+    however many worlds there are. Link vectors are complex numbers x + iy, so
+    rotating by theta is multiplying by e^{i theta}; padding columns have zero
+    offsets and add nothing."""
+
+    def __init__(self, chains: Sequence[PlanarChain], width: int) -> None:
+        self.offsets = np.zeros((len(chains), width), dtype=complex)
+        for j, c in enumerate(chains):
+            self.offsets[j, :len(c.offsets)] = c.offsets[:, 0] + 1j * c.offsets[:, 1]
+        self.base_xy = np.array([c.base[:2] for c in chains], dtype=float).reshape(len(chains), 2)
+        self.height = np.array([c.base[2] + c.offsets[:, 2].sum() for c in chains], dtype=float)
+
+    def start(self, pos: np.ndarray, vel: np.ndarray) -> None:
+        """Set the columns that never change (the tip's height, its vertical velocity); `write` leaves them."""
+        pos[:, 2] = self.height
+        vel[:, 2] = 0.0
+
+    def write(self, q: np.ndarray, qd: np.ndarray, pos: np.ndarray, vel: np.ndarray) -> None:
+        """pos, vel (k, 3) <- fingertip positions and velocities in the plane for
+        joint angles and velocities q, qd (k, width)."""
+        z = np.exp(np.cumsum(q, axis=1) * 1j) * self.offsets  # each link's vector, rotated
+        np.add(z.sum(1).view(np.float64).reshape(-1, 2), self.base_xy, out=pos[:, :2])
+        u = np.einsum("ij,ij->i", np.cumsum(qd, axis=1), z)  # the tip velocity is i u: d/dt e^{i theta} = i omega e^{i theta}
+        np.negative(u.imag, out=vel[:, 0])
+        vel[:, 1] = u.real
 
 
 def planar_chain(robot: SceneElement | None) -> PlanarChain | None:

@@ -401,7 +401,7 @@ class MujocoBatch:
     split step and MuJoCo's sites."""
 
     def __init__(self, sims: Sequence[MujocoSim], outputs: dict[str, np.ndarray]) -> None:
-        from compodsl.scene import planar_chain
+        from compodsl.scene import PlanarBatch, planar_chain
 
         self.sims = list(sims)
         k = len(sims)
@@ -433,15 +433,8 @@ class MujocoBatch:
             self._scatter = (None if all(n == width for n in nj) else
                              np.concatenate([j * width + np.arange(n) for j, n in enumerate(nj)]))
             self._qflat, self._qdflat = np.zeros(sum(nj)), np.zeros(sum(nj))
-            base = np.array([c.base for c in chains if c is not None])
-            # offsets as complex numbers x + iy: rotating by theta is multiplying by e^{i theta}; padding is 0
-            self.offsets = np.zeros((k, width), dtype=complex)
-            for j, c in enumerate(chains):
-                assert c is not None
-                self.offsets[j, :len(c.offsets)] = c.offsets[:, 0] + 1j * c.offsets[:, 1]
-                self.tp[j, 2] = c.offsets[:, 2].sum() + c.base[2]
-            self.base_xy = base[:, :2].copy()
-            self.tv[:, 2] = 0.0
+            self.kinematics = PlanarBatch([c for c in chains if c is not None], width)
+            self.kinematics.start(self.tp, self.tv)
         self._ctrl: np.ndarray | None = None
         self._loop: list[tuple[Any, ...]] = []
 
@@ -471,11 +464,7 @@ class MujocoBatch:
         else:
             q.reshape(-1)[self._scatter] = np.concatenate(self._q_views, out=self._qflat)
             qd.reshape(-1)[self._scatter] = np.concatenate(self._qd_views, out=self._qdflat)
-        z = np.exp(np.cumsum(q, axis=1) * 1j) * self.offsets  # each link's vector, rotated
-        np.add(z.sum(1).view(np.float64).reshape(-1, 2), self.base_xy, out=self.tp[:, :2])
-        u = (np.cumsum(qd, axis=1) * z).sum(1)  # d/dt of r e^{i theta} = i omega r e^{i theta}
-        np.negative(u.imag, out=self.tv[:, 0])
-        self.tv[:, 1] = u.real
+        self.kinematics.write(q, qd, self.tp, self.tv)
 
     def _bind(self, ctrl: np.ndarray) -> None:
         """Views fixed for the loop: each world's control row and MjData (no indexing in the hot loop)."""

@@ -28,13 +28,14 @@ import math
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from compodsl.backend import Capabilities, scene_elements
 from compodsl.envs import OBSERVATIONS
 from compodsl.errors import BackendError, Diagnostic
-from compodsl.scene import Camera, InitialState, Scene, SceneElement, planar_chain, wxyz_to_xyzw
+from compodsl.scene import Camera, InitialState, PlanarBatch, Scene, SceneElement, planar_chain, wxyz_to_xyzw
 from compodsl_pybullet.quiet import import_pybullet
 from compodsl_pybullet.urdf import UrdfLinks, element_urdf
 
@@ -446,79 +447,79 @@ class PybulletBatch:
     (worlds, ...) array; joint arrays as wide as the widest robot, padding left
     zero). Each world costs the fewest binding calls PyBullet allows (set
     torques, step, one joint-state read); the values of all worlds become the
-    batch arrays in one conversion, and planar arms get their fingertips from
-    the core's planar kinematics for all worlds at once."""
+    batch arrays in one conversion per array, and planar arms get their
+    fingertips from the core's planar kinematics for all worlds at once."""
 
     def __init__(self, sims: Sequence[PybulletSim], outputs: dict[str, np.ndarray]) -> None:
         self.sims = list(sims)
-        self.outputs = outputs
         k = len(sims)
         nj = [len(s.robot_joints) for s in sims]
         width = max([*nj, *(outputs[key].shape[1] for key in ("joint_positions", "joint_velocities")
                             if key in outputs)])
-        self.q, self.qd = np.zeros((k, width)), np.zeros((k, width))
-        # one flat list of every world's joint values -> the padded arrays, through one index
-        self._scatter = np.concatenate([j * width + np.arange(n) for j, n in enumerate(nj)])
+        for a in outputs.values():
+            if not a.flags.c_contiguous:
+                raise ValueError("a PybulletBatch writes C-contiguous arrays in place")
+        self.q = outputs.get("joint_positions", np.zeros((k, width)))
+        self.qd = outputs.get("joint_velocities", np.zeros((k, width)))
+        self.tp = outputs.get("fingertip_position")
+        self.tv = outputs.get("fingertip_velocity")
+        # every world's joint values, one flat list -> the padded arrays through one index
+        self._scatter = (None if all(n == width for n in nj) else
+                         np.concatenate([j * width + np.arange(n) for j, n in enumerate(nj)]))
         chains = [planar_chain(s.scene.robot) for s in sims]
-        self.chains = [c for c in chains if c is not None] if all(c is not None for c in chains) else None
-        self.tips = ("fingertip_position" in outputs or "fingertip_velocity" in outputs)
-        if self.chains is not None:
-            self.offsets = np.zeros((k, width), dtype=complex)
-            for j, c in enumerate(self.chains):
-                self.offsets[j, :len(c.offsets)] = c.offsets[:, 0] + 1j * c.offsets[:, 1]
-            self.base_xy = np.array([c.base[:2] for c in self.chains])
-            self.height = np.array([c.base[2] + c.offsets[:, 2].sum() for c in self.chains])
-        self.plan = []
-        for s in sims:
-            tip = s.scene.robot.fingertip if s.scene.robot is not None else None
-            uid, link = s.links[tip] if tip is not None and self.chains is None and self.tips else (-1, -1)
-            self.plan.append((s, s.client, s.robot_uid, s.act_joints, s.robot_joints, uid, link, s.servo))
+        want_tips = self.tp is not None or self.tv is not None
+        planar = all(c is not None for c in chains)
+        self.kinematics = PlanarBatch([c for c in chains if c is not None], width) if want_tips and planar else None
+        if want_tips:
+            self.tp = self.tp if self.tp is not None else np.zeros((k, 3))
+            self.tv = self.tv if self.tv is not None else np.zeros((k, 3))
+            if self.kinematics is not None:
+                self.kinematics.start(self.tp, self.tv)
+        self.link_tips = want_tips and not planar  # other robots: one link read per world
+        self.n_ctrl = [s.n_ctrl for s in sims]
+        self._ctrl: np.ndarray | None = None
+        self._loop: list[tuple[Any, ...]] = []
 
     def step(self, ctrl: np.ndarray) -> None:
-        """Step every world with its row of `ctrl`, collecting the engine's raw
-        state tuples; they become the batch arrays in one conversion per field."""
-        setm, stepsim, states, link_state = (p.setJointMotorControlArray, p.stepSimulation, p.getJointStates,
-                                             p.getLinkState)
+        """Step every world with its row of `ctrl` (its first `n_ctrl` entries),
+        collecting the engine's raw state tuples; they become the batch arrays
+        in one conversion per array."""
+        if ctrl is not self._ctrl:
+            self._bind(ctrl)
+        setm, stepsim, states = p.setJointMotorControlArray, p.stepSimulation, p.getJointStates
         torque = p.TORQUE_CONTROL
-        q: list[float] = []
-        qd: list[float] = []
-        tips = []
-        for j, (s, c, uid, acts, joints, tuid, tlink, servo) in enumerate(self.plan):
+        rows = []
+        for s, c, uid, acts, joints, row, servo in self._loop:
             if servo:
-                s.step(ctrl[j, :len(acts)])
+                s.step(row)
             else:
-                setm(uid, acts, torque, forces=ctrl[j, :len(acts)].tolist(), physicsClientId=c)
+                setm(uid, acts, torque, forces=row.tolist(), physicsClientId=c)
                 stepsim(physicsClientId=c)
             s.tip_cache.clear()
             s.joint_cache = None
-            for st in states(uid, joints, physicsClientId=c):
-                q.append(st[0])
-                qd.append(st[1])
-            if tlink >= 0:
-                ls = link_state(tuid, tlink, computeLinkVelocity=1, computeForwardKinematics=1, physicsClientId=c)
-                tips.append(ls[4] + ls[6])
-        self.q.reshape(-1)[self._scatter] = q
-        self.qd.reshape(-1)[self._scatter] = qd
-        out = self.outputs
-        if "joint_positions" in out:
-            out["joint_positions"][:, :self.q.shape[1]] = self.q
-        if "joint_velocities" in out:
-            out["joint_velocities"][:, :self.qd.shape[1]] = self.qd
-        if not self.tips:
-            return
-        if tips:
-            t = np.array(tips)
-            pos, vel = t[:, :3], t[:, 3:]
+            rows.append(states(uid, joints, physicsClientId=c))
+        q = [st[0] for r in rows for st in r]
+        qd = [st[1] for r in rows for st in r]
+        if self._scatter is None:
+            self.q.reshape(-1)[:] = q
+            self.qd.reshape(-1)[:] = qd
         else:
-            z = np.exp(np.cumsum(self.q, axis=1) * 1j) * self.offsets
-            tip = z.sum(1)
-            u = (np.cumsum(self.qd, axis=1) * z).sum(1)
-            pos = np.stack([tip.real + self.base_xy[:, 0], tip.imag + self.base_xy[:, 1], self.height], axis=1)
-            vel = np.stack([-u.imag, u.real, np.zeros(len(u))], axis=1)
-        if "fingertip_position" in out:
-            out["fingertip_position"][:] = pos
-        if "fingertip_velocity" in out:
-            out["fingertip_velocity"][:] = vel
+            self.q.reshape(-1)[self._scatter] = q
+            self.qd.reshape(-1)[self._scatter] = qd
+        if self.kinematics is not None:
+            self.kinematics.write(self.q, self.qd, self.tp, self.tv)  # type: ignore[arg-type]
+        elif self.link_tips:
+            assert self.tp is not None and self.tv is not None
+            for j, s in enumerate(self.sims):
+                assert s.fingertip is not None
+                self.tp[j] = s.site_position(s.fingertip)
+                self.tv[j] = s.site_velocity(s.fingertip)
+
+    def _bind(self, ctrl: np.ndarray) -> None:
+        """Each world's client, ids and control row, fixed for the loop."""
+        self._ctrl = ctrl
+        self._loop = [(s, s.client, s.robot_uid, s.act_joints, s.robot_joints, ctrl[j, :nu], s.servo)
+                      for j, (s, nu) in enumerate(zip(self.sims, self.n_ctrl, strict=True))]
 
     def faults(self) -> dict[int, str]:
         if float(np.vdot(self.qd, self.qd)) < 1e8 and math.isfinite(float(self.q.sum())):

@@ -129,3 +129,53 @@ def test_multi_world_fault_truncates_only_that_world(backend: str) -> None:
     _, _, _, truncated, info = multi.step([np.zeros(3, dtype=np.float32)] * 3)
     assert not truncated.any() and not info["faults"]
     multi.close()
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_observations_are_fresh_arrays_and_live_state_is_current(backend: str) -> None:
+    """A kept observation is never overwritten by later steps (collection stores
+    them), and the sim's live arrays equal its queries after every step."""
+    env = env_for("specs/modular/reach_positions.compo", "arm4/green", backend)
+    obs, _ = env.reset(seed=1)
+    kept = {k: v.copy() for k, v in obs.items()}
+    rng = np.random.default_rng(1)
+    tip = env.scene.robot.fingertip  # type: ignore[union-attr]
+    for _ in range(4):
+        new, *_ = env.step(rng.uniform(-2, 2, 4).astype(np.float32))
+        for kind, read in (("joint_positions", env.sim.qpos), ("joint_velocities", env.sim.qvel),
+                           ("site_position", lambda: env.sim.site_position(tip)),
+                           ("site_velocity", lambda: env.sim.site_velocity(tip))):
+            live = env.sim.live(kind, tip)  # type: ignore[attr-defined]
+            assert live is not None
+            # 1e-6: PyBullet's link reads are float32-precise, the live fingertip is planar kinematics in float64
+            np.testing.assert_allclose(live, read(), rtol=0, atol=1e-6, err_msg=kind)
+        np.testing.assert_allclose(new["ee"], env.sim.site_position(tip), atol=1e-6)
+    for k in obs:
+        assert np.array_equal(obs[k], kept[k]), k
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_multi_world_general_costs_equal_single_envs(backend: str) -> None:
+    """Costs that are not plain distances (`task_distance`) go through each
+    world's own closures on the batch's values; the single env is unaffected."""
+    spec = load("specs/modular/visual_manipulation.compo")
+    worlds = ["arm3/peg", "arm4/push"]
+    multi = make_multi_env(spec, worlds, backend)
+    singles = [make_multi_env(spec, [w], backend).envs[0] for w in worlds]
+    multi.reset(seed=2)
+    for i, e in enumerate(singles):
+        e.reset(seed=2 + i)
+    rng = np.random.default_rng(3)
+    for _ in range(4):
+        acts = [rng.uniform(-1, 1, e.action_space.shape).astype(np.float32) for e in singles]
+        obs, rew, _, _, _ = multi.step(acts)
+        for i, e in enumerate(singles):
+            o, r, *_ = e.step(acts[i])
+            assert rew[i] == pytest.approx(r, rel=1e-5, abs=1e-6)
+            for k in o:
+                if o[k].dtype != np.uint8:
+                    np.testing.assert_allclose(obs[i][k], o[k], rtol=1e-6, atol=1e-6, err_msg=k)
+    own = multi.envs[0]
+    o, r, *_ = own.step(np.zeros(own.action_space.shape, dtype=np.float32))
+    assert np.isfinite(r)
+    multi.close()

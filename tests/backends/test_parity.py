@@ -184,3 +184,35 @@ def test_core_planar_kinematics_equal_both_engines(spec_file: str, world: str) -
             env.sim.set_joint_positions(q)
             np.testing.assert_allclose(pos[0], env.sim.site_position(tip), atol=1e-6)
         np.testing.assert_allclose(vel[0], mj.sim.site_jacobian(tip) @ qd, atol=1e-9)
+
+
+def test_padded_planar_batch_equals_each_chain() -> None:
+    """One PlanarBatch over arms of 3, 4 and 5 links (padded to 5 columns) gives
+    each arm's own planar kinematics, and the engines' fingertips."""
+    from compodsl.scene import PlanarBatch, planar_chain
+
+    envs = [pair(f, w)[0] for f, w in ROBOT_WORLDS]
+    chains = [planar_chain(e.scene.robot) for e in envs]
+    assert all(c is not None for c in chains)
+    width = max(len(c.offsets) for c in chains if c is not None)
+    batch = PlanarBatch([c for c in chains if c is not None], width)
+    rng = np.random.default_rng(5)
+    q, qd = np.zeros((len(envs), width)), np.zeros((len(envs), width))
+    for j, c in enumerate(chains):
+        assert c is not None
+        q[j, :len(c.offsets)] = rng.uniform(-3, 3, len(c.offsets))
+        qd[j, :len(c.offsets)] = rng.uniform(-2, 2, len(c.offsets))
+    pos, vel = np.full((len(envs), 3), np.nan), np.full((len(envs), 3), np.nan)
+    batch.start(pos, vel)
+    batch.write(q, qd, pos, vel)
+    for j, (c, env) in enumerate(zip(chains, envs, strict=True)):
+        assert c is not None
+        n = len(c.offsets)
+        p_ref, v_ref = c.tip(q[j:j + 1, :n], qd[j:j + 1, :n])
+        np.testing.assert_allclose(pos[j], p_ref[0], atol=1e-12)
+        np.testing.assert_allclose(vel[j], v_ref[0], atol=1e-12)
+        env.reset(seed=0)
+        env.sim.set_joint_positions(q[j, :n])
+        tip = env.scene.robot.fingertip  # type: ignore[union-attr]
+        np.testing.assert_allclose(pos[j], env.sim.site_position(tip), atol=1e-6)
+        np.testing.assert_allclose(vel[j], env.sim.site_jacobian(tip) @ qd[j, :n], atol=1e-9)
