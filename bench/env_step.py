@@ -19,7 +19,10 @@ World: `reach_positions` (state observations: joint angles and velocities,
 fingertip position and velocity, four block positions; cost = distance + 0.1
 torque squared). ratio = candidate rate / raw rate (> 1: candidate faster), the median over
 alternating short rounds of candidate and baseline.
-Goals: (a) >= 0.6, (b) >= 0.8.
+Goals: (a) >= 0.6, (b) >= 0.8. For PyBullet the bench also measures the
+API floor: the fewest binding calls any env needs per world and step (set
+torques, step, read the joints) against the raw step, once for one world and
+once for the 16; no env over PyBullet's Python API can beat it.
 
     python bench/env_step.py [--steps N] [--repeats R]
 """
@@ -132,13 +135,29 @@ def bench_backend(spec: compodsl.ir.Spec, backend: str, steps: int, repeats: int
 
     multi_loop(20)
     vec_env, vec_raw, vec_ratio = paired_rates(multi_loop, raw16_loop, max(1, steps // 16), repeats)
+    vec_floor_ratio = float("nan")
+    if backend == "pybullet":
+        # The same fewest calls for each of the 16 worlds: what bounds any batch over PyBullet's Python API.
+        import pybullet as p
+
+        plan = [(e.sim.client, e.sim.robot_uid, e.sim.act_joints, e.sim.robot_joints,  # type: ignore[attr-defined]
+                 [TORQUE[backend]] * len(e.sim.act_joints)) for e in envs]  # type: ignore[attr-defined]
+
+        def floor16_loop(n: int) -> None:
+            for _ in range(n):
+                for c, uid, acts, joints, forces in plan:
+                    p.setJointMotorControlArray(uid, acts, p.TORQUE_CONTROL, forces=forces, physicsClientId=c)
+                    p.stepSimulation(physicsClientId=c)
+                    p.getJointStates(uid, joints, physicsClientId=c)
+
+        _, _, vec_floor_ratio = paired_rates(floor16_loop, raw16_loop, max(1, steps // 16), repeats)
     multi.close()
     env.close()
     return {"single_env_steps_per_s": single_env, "single_raw_steps_per_s": single_raw,
             "single_ratio": single_ratio,
             "vec16_env_steps_per_s": 16 * vec_env, "vec16_raw_steps_per_s": 16 * vec_raw,
             "vec16_ratio": vec_ratio, "substeps": float(env.scene.settings.substeps),
-            "vec16_groups": float(groups), "api_floor_ratio": floor_ratio}
+            "vec16_groups": float(groups), "api_floor_ratio": floor_ratio, "vec16_api_floor_ratio": vec_floor_ratio}
 
 
 def main() -> None:
@@ -157,7 +176,8 @@ def main() -> None:
               f"  ratio {r['single_ratio']:.2f} (goal 0.6) | 16 worlds {r['vec16_env_steps_per_s']:10.0f} vs raw "
               f"{r['vec16_raw_steps_per_s']:10.0f}  ratio {r['vec16_ratio']:.2f} (goal 0.8)"
               f"  [{int(r['substeps'])} substeps]"
-              + (f" | API floor (torques + step + joint read) {r['api_floor_ratio']:.2f}"
+              + (f" | API floor (torques + step + joint read) single {r['api_floor_ratio']:.2f}"
+                 f" 16 worlds {r['vec16_api_floor_ratio']:.2f}"
                  if r["api_floor_ratio"] == r["api_floor_ratio"] else ""))
     ratio = min(min(r["single_ratio"] / 0.6, r["vec16_ratio"] / 0.8) for r in results.values())
     print(json.dumps({
