@@ -162,6 +162,14 @@ def _shifts(parser_state: Any, terminal: str) -> bool:
 _VALUE_TOKENS = frozenset({"NAME", "NUMBER", "STRING", "SIZE", "INT"})
 
 
+@dataclass(frozen=True)
+class Braced:
+    """A `{ ... }` body on its way to its declaration, with the closing brace's token."""
+
+    node: Any
+    close: Token
+
+
 class BuildAst(Transformer[Token, Any]):
     """Parse tree -> AST, run inline with the LALR parser (one callback per rule).
 
@@ -257,8 +265,8 @@ class BuildAst(Transformer[Token, Any]):
     def atom(self, c: list[Any]) -> Any:
         return c[1]  # "(" expr ")": the only atom that keeps its brackets
 
-    def module_body(self, c: list[Any]) -> Any:
-        return c[1]  # "{" pipeline "}"
+    def module_body(self, c: list[Any]) -> Braced:
+        return Braced(c[1], c[2])  # "{" pipeline "}": keep the brace, where the declaration's span ends
 
     def neg(self, c: list[Any]) -> ast.Neg:
         return ast.Neg(self._span(c), c[1])
@@ -377,17 +385,19 @@ class BuildAst(Transformer[Token, Any]):
         rpar = max(i for i, x in enumerate(c) if isinstance(x, Token) and x.type == "RPAR" and i > lpar
                    and isinstance(c[i + 1], Token) and str(c[i + 1]) == "->")
         inputs: tuple[Any, ...] = tuple(x for x in c[lpar + 1:rpar] if isinstance(x, ast.Node))
-        body = c[-1]
-        if isinstance(body, Token):  # "{" pipeline "}" arrives as three children
-            body = c[-2]
         output = c[rpar + 2]
-        return ast.Module(self._span(c), str(c[1]), c[2], inputs, str(output), body)
+        span, body = self._body(c)
+        return ast.Module(span, str(c[1]), c[2], inputs, str(output), body)
 
-    def _body(self, c: list[Any]) -> Any:
-        return c[-2] if isinstance(c[-1], Token) else c[-1]
+    def _body(self, c: list[Any]) -> tuple[Span, Any]:
+        """The declaration's span (to the closing brace of a `{ ... }` body) and its body."""
+        if isinstance(c[-1], Braced):
+            return self._span([*c[:-1], c[-1].close]), c[-1].node
+        return self._span(c), c[-1]  # `= arch(...)`
 
     def embedding_decl(self, c: list[Any]) -> ast.Embedding:
-        return ast.Embedding(self._span(c), str(c[1]), c[2], self._body(c))
+        span, body = self._body(c)
+        return ast.Embedding(span, str(c[1]), c[2], body)
 
     def attention_decl(self, c: list[Any]) -> ast.Attention:
         return ast.Attention(self._span(c), str(c[1]), c[2], tuple(x for x in c[3:] if isinstance(x, ast.Setting)))
