@@ -436,7 +436,10 @@ class FileResolver:
         if isinstance(e, ast.BinOp):
             return ir.BinOp.make(kind="binop", op=e.op, left=self.expr(e.left), right=self.expr(e.right), span=e.span)
         if isinstance(e, ast.Neg):
-            return ir.Neg.make(kind="neg", operand=self.expr(e.operand), span=e.span)
+            operand = self.expr(e.operand)
+            if isinstance(operand, ir.Number):  # `-1` is the number -1, as `ir.Number(value=-1)` writes it
+                return ir.Number.make(kind="number", value=-operand.value, span=e.span)
+            return ir.Neg.make(kind="neg", operand=operand, span=e.span)
         raise TypeError(type(e))
 
     def call(self, e: ast.Call) -> ir.Call:

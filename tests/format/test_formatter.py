@@ -168,7 +168,7 @@ def test_python_built_ir_prints_and_reads_back_equal() -> None:
             ir.DovValue(name="big", value=ir.Ref(target="arms.arm4")),
         )),
         ir.Dov(name="task", values=(ir.DovValue(name="red", value=ir.Call(fn="reach", args=(ir.Ref(target="blk"),))),)),
-        ir.Let(name="k", value=ir.BinOp(op="*", left=ir.Neg(operand=ir.Number(value=2)),
+        ir.Let(name="k", value=ir.BinOp(op="*", left=ir.Number(value=-2),
                                         right=ir.BinOp(op="-", left=ir.Number(value=1), right=ir.Number(value=3)))),
         ir.Arch(name="head", params=("z",), pipeline=ir.Pipeline(layers=(
             ir.Layer(name="dense", args=(ir.Number(value=80),)), ir.Layer(name="action")))),
@@ -180,6 +180,16 @@ def test_python_built_ir_prints_and_reads_back_equal() -> None:
     assert "dov robot {\n  arms.arm3\n  big = arms.arm4\n}" in text
     assert "dov task { red = reach(blk) }" in text
     assert "let k = -2 * (1 - 3)" in text
+    assert compodsl.parse(text) == spec
+
+
+def test_negative_numbers_read_back_as_numbers() -> None:
+    """`-1` resolves to the number -1 (not a negation of 1), so a negative
+    `ir.Number` built in Python reads back equal; a negated name stays a negation."""
+    spec = ir.Spec(decls=(ir.Let(name="a", value=ir.Number(value=-1)), ir.Let(name="b", value=ir.Number(value=-0.5)),
+                          ir.Let(name="c", value=ir.Neg(operand=ir.Ref(target="a")))))
+    text = compodsl.format(spec)
+    assert "let a = -1" in text and "let c = -a" in text
     assert compodsl.parse(text) == spec
 
 

@@ -519,11 +519,13 @@ def test_generated_specs_round_trip(data: st.DataObject) -> None:
 
 # ---- IR built in Python ------------------------------------------------------------
 def ir_values(depth: int = 3) -> st.SearchStrategy[compodsl.ir.Node]:
-    """Plain-data IR values as `parse` builds them (negatives are `Neg`)."""
+    """Plain-data IR values as `parse` builds them (a negative literal is a
+    negative `Number`; `Neg` negates anything else)."""
     ir = compodsl.ir
     unsigned = st.one_of(st.integers(0, 10**30), st.floats(0, allow_nan=False, allow_infinity=False))
+    signed = st.one_of(st.integers(-10**30, 10**30), st.floats(allow_nan=False, allow_infinity=False))
     leaf = st.one_of(
-        unsigned.map(lambda v: ir.Number(value=v)),
+        signed.map(lambda v: ir.Number(value=v)),
         st.text(st.characters(exclude_categories=[]), max_size=12).map(lambda s: ir.String(value=s)),
         st.booleans().map(lambda b: ir.Bool(value=b)),
         st.tuples(st.integers(0, 99), st.integers(0, 99)).map(lambda t: ir.Size(rows=t[0], cols=t[1])),
@@ -535,7 +537,7 @@ def ir_values(depth: int = 3) -> st.SearchStrategy[compodsl.ir.Node]:
     return st.one_of(
         leaf,
         st.lists(sub, max_size=4).map(lambda xs: ir.List(items=tuple(xs))),
-        sub.map(lambda x: ir.Neg(operand=x)),
+        sub.filter(lambda x: not isinstance(x, ir.Number)).map(lambda x: ir.Neg(operand=x)),
         st.tuples(st.sampled_from("+-*/"), sub, sub).map(lambda t: ir.BinOp(op=t[0], left=t[1], right=t[2])),
     )
 
