@@ -122,16 +122,13 @@ class WorldSpace:
             return "holdout"
         rule = self.rule
         if rule is not None and world.value(rule.dov) == rule.value:
-            # keep the first `keep` worlds with this value for training
+            # keep the first `keep` worlds with this value for training: the world's
+            # rank among them is its position in the product of the other DoVs
             i = self.dovs.index(rule.dov)
-            others = [vals for j, vals in enumerate(self.values) if j != i]
             rank = 0
-            for combo in itertools.product(*others):
-                w = list(combo)
-                w.insert(i, rule.value)
-                if tuple(w) == world.values:
-                    break
-                rank += 1
+            for j, (idx, v) in enumerate(zip(self._index, world.values, strict=True)):
+                if j != i:
+                    rank = rank * len(idx) + idx[v]
             return "train" if rank < rule.keep else "holdout"
         return "train"
 
