@@ -10,12 +10,16 @@ worlds), and returns the loss history.
 Each step draws `batch` samples from every world (the thesis' batch of 25
 per world); the loss is the mean over worlds of each world's mean over
 samples of the squared action error summed over action dimensions (GPS's
-Euclidean policy loss with unit precision; the spec's weight decay is
-calibrated against that scale: with a per-dimension mean instead, Adam's
-L2 term of 0.005 dominates and the fit stalls, validation MSE 0.30 against
-0.22 after 1000 steps on reach_positions' expert data). Adam with the
-spec's learning rate and weight decay (L2 added to the gradient); the
-modules' own dropout and bottlenecks are the spec's regularisers. Whole
+Euclidean policy loss with unit precision). Adam with the spec's learning
+rate, and its weight decay applied decoupled from the gradient (AdamW):
+GPS adds its L2 term to a loss scaled by the local controllers' precision,
+so the term's strength depends on the units of the labels. Added to our
+unit-precision loss as a coupled L2 gradient, 0.005 capped the fit of
+reach_positions' expert data at a train loss of 0.60 whatever the amount of
+data (40 or 120 demos per world; 0.19 without it); a decoupled decay
+shrinks the weights by `lr * weight_decay` per step whatever the loss's
+scale. The modules' own dropout and bottlenecks are the spec's
+regularisers. Whole
 episodes are held out for validation; the epoch with the lowest validation
 loss is kept, and a round stops after `patience` epochs without
 improvement.
@@ -24,6 +28,8 @@ Resumable to the epoch: every epoch's shuffling and dropout are seeded from
 (seed, round, epoch), and the weights, Adam's moments and the
 early-stopping state are checkpointed after each epoch, so a run resumed
 from the checkpoint computes exactly what the uninterrupted run would have.
+The bank's parameters live in one buffer while training (`FlatParameters`),
+so the optimiser steps one tensor with the fused kernel instead of ~40.
 """
 
 from __future__ import annotations
@@ -42,6 +48,7 @@ from safetensors.torch import load_file, save_file
 from torch import Tensor
 
 from compodsl import checkpoint as ckpt
+from compodsl.lower.flat import FlatParameters
 from compodsl.runtime import files
 from compodsl.runtime.collect import episode_seed
 
@@ -113,8 +120,9 @@ def train_round(program: Any, bank: Any, data: dict[str, WorldData], cfg: TrainC
     last epoch); leaves the best epoch's weights in `bank`."""
     worlds = list(data)
     policy = program.grouped(worlds, bank)
-    params = [p for p in bank.parameters() if p.requires_grad]
-    opt = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay, betas=cfg.betas)
+    flat = FlatParameters(p for p in bank.parameters() if p.requires_grad)
+    params: list[Tensor] = [flat.flat]
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, betas=cfg.betas, fused=True)
     history = History()
     start = 0
     if (state_dir / "last" / "state.json").exists():
@@ -133,7 +141,7 @@ def train_round(program: Any, bank: Any, data: dict[str, WorldData], cfg: TrainC
         for s in range(steps):
             rows = {w: _cycle(orders[w], s * cfg.batch, cfg.batch) for w in worlds}
             loss = _loss(policy, data, rows)
-            opt.zero_grad(set_to_none=True)
+            flat.zero_grad()
             loss.backward()
             opt.step()
             total += float(loss.detach())
