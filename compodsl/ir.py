@@ -165,6 +165,24 @@ Value = Annotated[
 ]
 
 
+def calls(v: Node) -> Iterator[Call]:
+    """Every call in an expression, outermost first (through arguments, operands and lists)."""
+    if isinstance(v, Call):
+        yield v
+        for a in v.args:
+            yield from calls(a)
+        for k in v.kwargs:
+            yield from calls(k.value)
+    elif isinstance(v, BinOp):
+        yield from calls(v.left)
+        yield from calls(v.right)
+    elif isinstance(v, Neg):
+        yield from calls(v.operand)
+    elif isinstance(v, List):
+        for x in v.items:
+            yield from calls(x)
+
+
 # ---- block parts ---------------------------------------------------------------
 class Setting(Node):
     kind: Literal["setting"] = "setting"

@@ -79,16 +79,8 @@ def expr_text(v: ir.Value) -> str:
 
 
 def embedding_calls(v: ir.Value) -> Iterator[ir.Call]:
-    if isinstance(v, ir.Call):
-        if v.declared:
-            yield v
-        for a in v.args:
-            yield from embedding_calls(a)
-    elif isinstance(v, ir.BinOp):
-        yield from embedding_calls(v.left)
-        yield from embedding_calls(v.right)
-    elif isinstance(v, ir.Neg):
-        yield from embedding_calls(v.operand)
+    """Calls of declared embeddings (`phi(x)`) in a module input expression."""
+    return (c for c in ir.calls(v) if c.declared)
 
 
 def build_dags(c: Compilation) -> Compilation:
