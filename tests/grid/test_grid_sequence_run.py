@@ -95,3 +95,11 @@ def test_trainer_state_round_trips_mid_training() -> None:
     second.run(6)
     for a, b in zip(straight.policy.parameters(), second.policy.parameters(), strict=True):
         assert torch.equal(a, b)
+
+
+def test_the_naive_variant_runs_from_its_spec_the_same_way(tmp_path: Path) -> None:
+    """No plan vector: compositions average the references' frames (`combine = "mean"`)."""
+    rep = run(RunOptions(ROOT / "specs" / "cpv" / "crafting_naive.compo", budget="quick", out=tmp_path,
+                         progress=False))
+    assert [r["world"] for r in rep["results"]] == CASES
+    assert "| **Naive (ours)** |" in (tmp_path / "report.md").read_text()
