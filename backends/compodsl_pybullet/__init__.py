@@ -23,6 +23,7 @@ Every place where Bullet's defaults differ from the core's conventions
 
 from __future__ import annotations
 
+import cmath
 import json
 import math
 import tempfile
@@ -175,8 +176,8 @@ class PybulletSim:
         self._want_tip = False
         chain = planar_chain(robot)
         self._chain = None if chain is None else (
-            float(chain.base[0]), float(chain.base[1]), float(chain.base[2] + chain.offsets[:, 2].sum()),
-            [(float(x), float(y)) for x, y, _ in chain.offsets])
+            complex(chain.base[0], chain.base[1]), float(chain.base[2] + chain.offsets[:, 2].sum()),
+            [complex(x, y) for x, y, _ in chain.offsets])
         self._norms = (0.0, 0.0)  # |q|, |qd| of the last read, for the fault check
 
     def _normalise(self, uid: int, el: SceneElement) -> None:
@@ -267,19 +268,16 @@ class PybulletSim:
             st = p.getLinkState(uid, li, computeLinkVelocity=1, computeForwardKinematics=1,
                                 physicsClientId=self.client)
             return [*st[4], *st[6]]
-        x, y, z, offsets = self._chain
-        theta = omega = vx = vy = 0.0
-        cos, sin = math.cos, math.sin
-        for qi, wi, (ox, oy) in zip(q, qd, offsets, strict=True):
+        base, z, offsets = self._chain
+        tip, u, theta, omega = base, 0j, 0.0, 0.0
+        exp = cmath.exp
+        for qi, wi, o in zip(q, qd, offsets):  # link vectors as complex numbers, as in PlanarBatch
             theta += qi
             omega += wi
-            c, s = cos(theta), sin(theta)
-            dx, dy = c * ox - s * oy, s * ox + c * oy
-            x += dx
-            y += dy
-            vx -= omega * dy
-            vy += omega * dx
-        return [x, y, z, vx, vy, 0.0]
+            d = o * exp(1j * theta)
+            tip += d
+            u += omega * d  # the tip velocity is i u
+        return [tip.real, tip.imag, z, -u.imag, u.real, 0.0]
 
     def live(self, kind: str, name: str | None = None) -> np.ndarray | None:
         """Arrays refreshed after every `step` and `reset` (`compodsl.backend.LiveState`);
