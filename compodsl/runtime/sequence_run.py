@@ -104,6 +104,7 @@ class SequencePlan:
 
 
 def make_plan(program: Any, budget: str) -> SequencePlan:
+    """Read and check, before any data is built, what the run needs from the spec."""
     spec = program.spec
     tasks = TaskProgram.from_spec(spec)
     if tasks.expert is None:
