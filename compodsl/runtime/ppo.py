@@ -127,7 +127,7 @@ def finetune(job: FinetuneJob, on_update: Callable[[dict[str, float]], None] | N
         acting = World(world.dovs, tuple(values))
     mean = program.policy(acting, bank)
     mean.eval()  # no dropout: rollouts and updates must see one distribution
-    horizon = _horizon(program, world)
+    horizon = horizon_of(program, world)
     n_envs, updates = sizes(plan, horizon)
     envs = [program.make_env(world, job.backend, shaping=plan.shaping) for _ in range(n_envs)]
     space = envs[0].observation_space.spaces
@@ -163,7 +163,8 @@ def finetune(job: FinetuneJob, on_update: Callable[[dict[str, float]], None] | N
     return rows
 
 
-def _horizon(program: Any, world: Any) -> int:
+def horizon_of(program: Any, world: Any) -> int:
+    """The world's episode length in control steps (from its lowered scene; no simulator is built)."""
     from compodsl.scene import lower
 
     return int(lower(program.spec, world, program.universe.name).settings.horizon)

@@ -212,7 +212,7 @@ class Pipeline:
 
     def finetune(self, ft: FinetunePlan) -> None:
         """PPO on the block's world from its initialisation (resumes from the block's last update)."""
-        from compodsl.runtime.ppo import FinetuneJob, finetune, sizes
+        from compodsl.runtime.ppo import FinetuneJob, finetune, horizon_of, sizes
 
         stop = None
         if self.opts.stop_after and self.opts.stop_after.startswith(f"ppo:{ft.name}@"):
@@ -220,7 +220,7 @@ class Pipeline:
         job = FinetuneJob(ft, self.program, self.opts.backend, self.opts.seed,
                           self.final if ft.init in ("composed", "wrong") else None,
                           self.out / "ppo" / ft.name.replace("/", "__"), stop)
-        horizon = self.program.make_env(ft.worlds[0], self.opts.backend).scene.settings.horizon
+        horizon = horizon_of(self.program, self.program.world(ft.worlds[0]))
         tick = self.bars.task(f"PPO {ft.name}", sizes(ft, horizon)[1])
         finetune(job, lambda row: tick(1, f"task distance {row['cost']:.3f}"))
 
