@@ -737,18 +737,18 @@ class MultiWorldEnv:
             self._clipped = np.zeros(sum(sizes))
             self._scatter = np.concatenate([r * width + np.arange(n) for r, n in enumerate(sizes)])
         self._identity = self.order == list(range(self.n))
-        self.segments: list[_Segment] = []
+        segment: dict[str, _Segment] = {}  # backend -> its rows
         for b in backends:
             rows = [r for r, i in enumerate(self.order) if self.envs[i].backend == b]
             a, z = rows[0], rows[-1] + 1
             kinds = {key for g in self.groups for key in g.keys if g.envs[0].backend == b and key in BATCH_KINDS
                      and key not in g.static}
-            self.segments.append(_Segment([self.envs[i] for i in self.order[a:z]], a, self.ctrl[a:z],
-                                          {key: self.storage[key][a:z] for key in kinds}))
-        gathered = {id(g): seg.gathered for seg in self.segments for g in self.groups if g.rows.start >= seg.start
-                    and g.rows.stop <= seg.start + len(seg.envs)}
+            segment[b] = _Segment([self.envs[i] for i in self.order[a:z]], a, self.ctrl[a:z],
+                                  {key: self.storage[key][a:z] for key in kinds})
+        self.segments = list(segment.values())
+        # what no batch stepper gathers is read world by world
         self._reads = [(g.buffers[key], j, e.sources[key].read) for g in self.groups for j, e in enumerate(g.envs)
-                       for key in g.keys if key not in g.static and key not in gathered[id(g)]]
+                       for key in g.keys if key not in g.static and key not in segment[e.backend].gathered]
         plans = [g.cost_plan for g in self.groups]
         self._plan = plans[0] if plans and all(p is not None and p == plans[0] for p in plans) else None
 

@@ -179,3 +179,30 @@ def test_multi_world_general_costs_equal_single_envs(backend: str) -> None:
     o, r, *_ = own.step(np.zeros(own.action_space.shape, dtype=np.float32))
     assert np.isfinite(r)
     multi.close()
+
+
+def test_multi_world_env_over_both_backends_equals_single_envs() -> None:
+    """Worlds of both backends in one MultiWorldEnv: each backend's rows are one
+    range stepped by its own batch stepper, and every world still equals its single env."""
+    from compodsl.envs import MultiWorldEnv, make_env
+
+    spec = load("specs/modular/reach_positions.compo")
+    cases = [("arm3/red", "pybullet"), ("arm4/green", "mujoco"), ("arm3s/black", "mujoco"), ("arm4/red", "pybullet")]
+    multi = MultiWorldEnv([make_env(spec, w, b) for w, b in cases])
+    assert len(multi.segments) == 2 and {len(s.envs) for s in multi.segments} == {2}
+    singles = [make_env(spec, w, b) for w, b in cases]
+    multi.reset(seed=4)
+    for i, e in enumerate(singles):
+        e.reset(seed=4 + i)
+    rng = np.random.default_rng(4)
+    for _ in range(4):
+        acts = [rng.uniform(-3, 3, e.action_space.shape).astype(np.float32) for e in singles]
+        obs, rew, *_ = multi.step(acts)
+        for i, e in enumerate(singles):
+            o, r, *_ = e.step(acts[i])
+            for k in o:
+                np.testing.assert_allclose(obs[i][k], o[k], rtol=1e-6, atol=1e-6, err_msg=f"{cases[i]} {k}")
+            assert rew[i] == pytest.approx(r, rel=1e-5, abs=1e-6)
+    multi.close()
+    for e in singles:
+        e.close()
