@@ -386,3 +386,68 @@ class DrawerExpert(WaypointExpert):
             return self.osc.torque(points[self.stage])
         self.osc.max_speed = self.push_speed
         return self.osc.torque(self._push_target())
+
+
+@expert_impl("peg_insertion")
+class PegExpert:
+    """Insert the peg at the arm's tip into the slot (§3.4.5): the slot runs
+    along +y from its opening, so the expert controls the peg tip's position
+    *and* the last link's heading (a planar arm's heading is the sum of its
+    joint angles), first to `hover` metres in front of the opening with the
+    peg pointing along +y, then along the slot's axis at up to `speed` m/s to
+    the task's depth. Operational space on three rows, position and heading:
+    the same damped least-squares, inertia and bias terms as `reach_osc`."""
+
+    heading = np.pi / 2  # +y: into the slot
+    tolerance = 0.02
+
+    def __init__(self, params: Any, scene: Scene, sim: Any) -> None:
+        self.osc = controller(scene, sim, float(params.gain), 0.05)
+        self.sim, self.scene, self.params = sim, scene, params
+        task = scene.task
+        assert task is not None
+        peg = scene.element(_task_element(scene, "peg"))
+        self.tip = f"{peg.path}/tip" if peg.kind == "peg" else self.osc.tip
+        self.hole = _task_element(scene, "hole")
+        self.depth = float(getattr(task.params, "depth", 0.05))
+        self.stage = 0
+
+    def reset(self) -> None:
+        self.stage = 0
+
+    def act(self) -> Array:
+        h = self.sim.element_position(self.hole)
+        hover = np.array([h[0], h[1] - float(self.params.hover), 0.0])
+        inside = np.array([h[0], h[1] + self.depth, 0.0])
+        tip = self.sim.site_position(self.tip)
+        hover[2] = inside[2] = tip[2]
+        aligned = abs(self._heading_error()) < 0.1
+        if self.stage == 0 and np.linalg.norm(hover - tip) < self.tolerance and aligned:
+            self.stage = 1
+        if self.stage == 0:
+            return self._torque(hover, max_speed=1.0)
+        return self._torque(inside, max_speed=float(self.params.speed))
+
+    def _heading_error(self) -> float:
+        err = self.heading - float(np.sum(self.sim.qpos()))
+        return float((err + np.pi) % (2 * np.pi) - np.pi)
+
+    def _torque(self, goal: Array, max_speed: float) -> Array:
+        osc, sim = self.osc, self.sim
+        x, qd = sim.site_position(self.tip), sim.qvel()
+        jac = sim.site_jacobian(self.tip)
+        v = jac @ qd  # backends report site velocities for fingertips only
+        kp = osc.gain
+        kv = 2.0 * np.sqrt(kp)
+        speed = min(max_speed, (kp / kv) * float(np.linalg.norm(goal - x)))
+        d = goal - x
+        n = float(np.linalg.norm(d))
+        v_goal = d * (speed / n) if n > 1e-9 else np.zeros(3)
+        rows = np.abs(jac).sum(axis=1) > 1e-9
+        j = np.vstack([jac[rows], np.ones((1, len(qd)))])  # heading = sum of joint angles
+        accel = np.concatenate([kv * (v_goal - v)[rows],
+                                [kp * self._heading_error() - kv * float(np.sum(qd))]])
+        pinv = j.T @ np.linalg.inv(j @ j.T + osc.damping**2 * np.eye(len(j)))
+        qdd = pinv @ accel - (np.eye(len(qd)) - pinv @ j) @ (kv * qd)
+        tau = sim.mass_matrix() @ qdd + sim.bias_torques() if isinstance(sim, DynamicsSim) else qdd
+        return _scale_into(tau, osc.low, osc.high)

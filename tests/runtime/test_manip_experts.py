@@ -5,10 +5,13 @@ The drawer expert must bring every drawer world's drawer to within a few
 centimetres of its goal (the slide task's own tolerance is 0.05 m; on
 pybullet the 5-link arm's pull overshoots by up to ~0.09 m); the push
 expert must not knock the block away from its goal. `object_distance` is
-the task's own error, the same number as the `task_distance()` cost.
+the task's own error, the same number as the `task_distance()` cost. The peg expert (a first
+version) ends near the slot's bottom on visual_manipulation's arm4.
 """
 
 from __future__ import annotations
+
+import os
 
 import numpy as np
 import pytest
@@ -17,6 +20,8 @@ import compodsl
 from compodsl.runtime.evaluate import metric_of
 from compodsl.runtime.experts import build_expert
 from compodsl.runtime.plan import make_plan
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # visual_manipulation renders its camera every step
 
 SPEC = "specs/modular/manipulation.compo"
 BOUND = {"mujoco": 0.06, "pybullet": 0.1}
@@ -68,3 +73,24 @@ def test_object_distance_is_the_task_error(program: compodsl.program.Program) ->
     assert measured == pytest.approx(errors[-1], abs=1e-9)
     errors, measured = _episode(program, "arm5/block", "mujoco", 11)
     assert measured == pytest.approx(errors[-1], abs=1e-9)
+
+
+def test_peg_expert_brings_the_peg_to_the_slot() -> None:
+    """A first version (docs/results/manipulation.md): on arm4 it inserts on about half the
+    seeds; here only that it ends far nearer the slot's bottom than it starts, with the
+    peg's tip, not the fingertip, measured."""
+    program = compodsl.compile("specs/modular/visual_manipulation.compo")
+    plan = make_plan(program, "quick")
+    choice = plan.expert_for(program, program.world("arm4/peg"))
+    assert choice.kind == "peg_insertion"
+    env = program.make_env("arm4/peg", "mujoco")
+    try:
+        for seed in (1000, 1001):
+            env.reset(seed=seed)
+            expert = build_expert(choice.kind, choice.params, env.scene, env.sim)
+            expert.reset()
+            assert expert.tip.endswith("/tip") and expert.tip != env.scene.robot.fingertip
+            errors = [env.step(expert.act().astype(np.float32))[4]["cost"]["task"] for _ in range(100)]
+            assert np.mean(errors[-5:]) < 0.1 < 1.0 < errors[0], (seed, errors[0], errors[-5:])
+    finally:
+        env.close()
