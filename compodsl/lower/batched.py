@@ -20,7 +20,10 @@ Supported layers: dense / action (linear), bottleneck, relu / tanh / elu,
 dropout, normalize, and concat of vectors. A family with any other layer
 (convolutions, attention, spatial maps), or whose padding would cost more
 than `MAX_WASTE` times the real work, runs by gather/scatter instead
-(`compodsl.lower.grouped`); docs/compiler.md has the measurements.
+(`compodsl.lower.grouped`), and so does a family whose members serve more
+than `MAX_ROWS` samples each: there a member's call is compute-bound, and
+one matrix product per member beats the batched product and its padding.
+docs/compiler.md has the measurements.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ from compodsl.lower.bank import BankModule
 from compodsl.lower.layers import Apply, Bottleneck, Join, Normalize
 
 MAX_WASTE = 1.5  # padded work over real work above which a family runs by gather/scatter
+MAX_ROWS = 128  # rows per member above which a member's call is compute-bound and one mm each is faster
 _ZERO_PRESERVING = (nn.ReLU, nn.Tanh, nn.ELU, nn.Dropout)
 
 Layout = tuple[tuple[tuple[int, ...], int], ...]  # segments: (width per member, padded width)
@@ -159,9 +163,11 @@ class BatchedFamily:
             return None
         return cls(members, ops, in_widths, out)
 
-    def waste(self, rows: Sequence[int]) -> float:
-        """Padded work over real work for members serving `rows` samples each."""
-        return self.column_waste * len(rows) * max(rows) / max(sum(rows), 1)
+    def pays(self, rows: Sequence[int]) -> bool:
+        """Whether batching beats one call per member for members serving `rows` samples each:
+        small batches (per-call overhead dominates) and little padding (bench/multiworld.py)."""
+        waste = self.column_waste * len(rows) * max(rows) / max(sum(rows), 1)
+        return max(rows) <= MAX_ROWS and waste <= MAX_WASTE
 
     def __call__(self, inputs: list[Tensor]) -> Tensor:
         """Inputs (M, R, width_j padded), output (M, R, out_max)."""

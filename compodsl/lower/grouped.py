@@ -14,8 +14,8 @@ Two ways to run a family's members (`strategy`):
 - `batch`: all members at once (`compodsl.lower.batched`), one call per layer
   over weights stacked for the step and inputs padded to (members, rows,
   width); only for families of linear layers and activations;
-- `auto` (the default): `batch` where a family allows it and padding costs
-  less than `batched.MAX_WASTE` times the real work, `gather` elsewhere.
+- `auto` (the default): `batch` where a family allows it and it pays (small
+  batches, little padding: `BatchedFamily.pays`), `gather` elsewhere.
 
 docs/compiler.md records what bench/multiworld.py measured for each and why
 `auto` is the default.
@@ -25,14 +25,14 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from compodsl.lower.bank import BankModule, ModuleBank
-from compodsl.lower.batched import MAX_WASTE, BatchedFamily
+from compodsl.lower.batched import BatchedFamily
 from compodsl.lower.policy import InputPlan, gather_input, input_plans
 from compodsl.worlds import World
 
@@ -49,6 +49,23 @@ class _Rows:
     per_member: int  # R: rows of the busiest member; the others are padded to it
     counts: tuple[int, ...]  # real rows per member
     start: dict[int, int]  # world index -> its first row
+
+
+class Route(torch.autograd.Function):
+    """Rows of a batched output in another family's order: a gather forward and,
+    since every real row is read exactly once, a gather backward too (by the
+    inverse permutation) instead of index_select's scatter-add."""
+
+    @staticmethod
+    def forward(ctx: Any, src: Tensor, index: Tensor, inverse: Tensor) -> Tensor:
+        ctx.save_for_backward(inverse)
+        return src.index_select(0, index)
+
+    @staticmethod
+    def backward(ctx: Any, *grads: Tensor) -> tuple[Tensor, None, None]:
+        (inverse,) = ctx.saved_tensors
+        grad = torch.cat([grads[0], grads[0].new_zeros(1, grads[0].shape[1])])
+        return grad.index_select(0, inverse), None, None
 
 
 class GroupedPolicy(nn.Module):
@@ -77,7 +94,7 @@ class GroupedPolicy(nn.Module):
         self.batched: dict[str, BatchedFamily | None] = {
             n: None if strategy == "gather" else BatchedFamily.build([m for m, _ in g]) for n, g in self.groups.items()}
         self._rows: dict[tuple[str, tuple[int, ...]], _Rows] = {}
-        self._routes: dict[tuple[str, str, tuple[int, ...]], Tensor] = {}
+        self._routes: dict[tuple[str, str, tuple[int, ...]], tuple[Tensor, Tensor]] = {}
 
     def forward(self, batch: dict[str, dict[str, Tensor]]) -> dict[str, Tensor]:
         """Each world's actions (B_w, A_w), as the per-world loop returns them."""
@@ -100,7 +117,7 @@ class GroupedPolicy(nn.Module):
             groups = self.groups[fam]
             bf = self.batched[fam]
             rows = self._layout(fam, bsz) if bf is not None else None
-            if bf is not None and rows is not None and (self.strategy == "batch" or bf.waste(rows.counts) <= MAX_WASTE):
+            if bf is not None and rows is not None and (self.strategy == "batch" or bf.pays(rows.counts)):
                 m, r = len(groups), rows.per_member
                 ins = [self._batched_input(fam, j, p, rows, bsz, obs, outs, flat).view(m, r, -1)
                        for j, p in enumerate(self.plans[fam])]
@@ -110,12 +127,9 @@ class GroupedPolicy(nn.Module):
                         result.append(([self.names[i] for i in idx], [bsz[i] for i in idx],
                                        y[k, :rows.counts[k], :bf.out[k]]))
                 else:
-                    yf = y.reshape(m * r, -1)
-                    flat[fam] = yf
-                    for k, (_, idx) in enumerate(groups):
-                        for i in idx:
-                            outs[i][fam] = yf[rows.start[i]:rows.start[i] + bsz[i], :bf.out[k]]
+                    flat[fam] = y.reshape(m * r, -1)
                 continue
+            self._world_views(fam, flat, bsz, outs)
             for member, idx in groups:
                 sizes = [bsz[i] for i in idx]
                 out = member([self._gather(p, idx, obs, outs) for p in self.plans[fam]])
@@ -139,6 +153,20 @@ class GroupedPolicy(nn.Module):
         return torch.cat([gather_input(p, obs[i], outs[i], self.table, self.bank.embeddings) for i in idx], dim=0)
 
     # -- batched
+    def _world_views(self, fam: str, flat: dict[str, Tensor], bsz: tuple[int, ...],
+                     outs: list[dict[str, Tensor]]) -> None:
+        """Per-world rows of the batched outputs that family `fam` reads world by world
+        (made only when a family runs by gather/scatter: batched consumers route rows)."""
+        for producer, yf in flat.items():
+            if producer in outs[0] or not any(p.kind in ("module", "expr") for p in self.plans[fam]):
+                continue
+            bf = self.batched[producer]
+            assert bf is not None
+            rows = self._layout(producer, bsz)
+            for k, (_, idx) in enumerate(self.groups[producer]):
+                for i in idx:
+                    outs[i][producer] = yf[rows.start[i]:rows.start[i] + bsz[i], :bf.out[k]]
+
     def _layout(self, fam: str, bsz: tuple[int, ...]) -> _Rows:
         key = (fam, bsz)
         if key not in self._rows:
@@ -154,16 +182,23 @@ class GroupedPolicy(nn.Module):
             self._rows[key] = _Rows(r, tuple(counts), start)
         return self._rows[key]
 
-    def _route(self, fam: str, producer: str, bsz: tuple[int, ...]) -> Tensor:
-        """Row index into the producer's batched output, in this family's row order
-        (padding rows read row 0: their results are never used)."""
+    def _route(self, fam: str, producer: str, bsz: tuple[int, ...]) -> tuple[Tensor, Tensor]:
+        """Row indices from the producer's batched output to this family's rows, and back.
+
+        `index[r]` is the producer row that row r of this family reads (padding rows
+        read row 0; their results are never used). `inverse[q]` is the row of this
+        family that reads producer row q, or the extra zero row appended in the
+        backward pass (producer padding rows, and row 0's duplicates, get no gradient)."""
         key = (fam, producer, bsz)
         if key not in self._routes:
             mine, theirs = self._layout(fam, bsz), self._layout(producer, bsz)
-            index = torch.zeros(len(self.groups[fam]) * mine.per_member, dtype=torch.long)
+            total = len(self.groups[fam]) * mine.per_member
+            index = torch.zeros(total, dtype=torch.long)
+            inverse = torch.full((len(self.groups[producer]) * theirs.per_member,), total, dtype=torch.long)
             for i, at in mine.start.items():
                 index[at:at + bsz[i]] = torch.arange(theirs.start[i], theirs.start[i] + bsz[i])
-            self._routes[key] = index
+                inverse[theirs.start[i]:theirs.start[i] + bsz[i]] = torch.arange(at, at + bsz[i])
+            self._routes[key] = (index, inverse)
         return self._routes[key]
 
     def _batched_input(self, fam: str, j: int, p: InputPlan, rows: _Rows, bsz: tuple[int, ...],
@@ -175,10 +210,11 @@ class GroupedPolicy(nn.Module):
         width = bf.in_max[j]
         groups = self.groups[fam]
         total = len(groups) * rows.per_member
-        if p.kind == "module" and p.name in flat:  # from a batched family: one index_select
-            src = flat[p.name]
-            x = src.index_select(0, self._route(fam, p.name, bsz))
+        if p.kind == "module" and p.name in flat:  # from a batched family: rows routed in one gather
+            index, inverse = self._route(fam, p.name, bsz)
+            x = Route.apply(flat[p.name], index, inverse)
             return x if x.shape[1] == width else x[:, :width]
+        self._world_views(fam, flat, bsz, outs)
         fields = p.fields if p.kind == "side" else (p.name,)
         if p.kind in ("field", "side") and not any(obs[i][f].requires_grad for i in rows.start for f in fields):
             # observations: no gradient, so copy each world's rows into one zero buffer

@@ -106,3 +106,13 @@ def test_torch_export_of_one_world() -> None:
     out = exported.module()(obs)
     assert torch.allclose(out, pol(obs), atol=1e-6)
     assert out.shape == (2, 4)
+
+
+def test_batching_pays_only_for_small_even_batches() -> None:
+    p = program("specs/modular/reach_positions.compo")
+    grouped = GroupedPolicy(p, p.train_worlds(), p.bank)
+    task = grouped.batched["task"]
+    assert task is not None
+    assert task.pays([75, 75, 75, 50])  # 25 samples per world
+    assert not task.pays([768, 768, 768, 512])  # compute-bound: one product per member
+    assert not task.pays([100, 1, 1, 1])  # mostly padding
