@@ -65,54 +65,80 @@ def metric_of(metric: str, env: Any, program: Any) -> Callable[[], float]:
 
 def evaluate_world(job: EvalJob) -> dict[str, Any]:
     """{"world", "values": {method: [metric per (seed, position, episode)]}, "keys": [...]}."""
-    import torch
-
-    from compodsl import registry
-    from compodsl.runtime.experts import build_expert
-
     program = program_of(job.setup)
     world = program.world(job.world)
     keys = [(s, p, e) for s in job.seeds for p in range(job.positions) for e in range(job.episodes)]
     envs = [env_of(job.setup, job.world, i) for i in range(len(keys))]
-    scene = envs[0].scene
     measures = [metric_of(job.metric, e, program) for e in envs]
     values: dict[str, list[float]] = {}
-    for label, kind, dov, value in job.methods:
-        if kind == "wrong" and dov is not None and world.value(dov) == value:
-            continue  # the "wrong" module is this world's own
-        if kind == "expert":
-            k, raw = job.expert
-            schema = registry.get(k)
-            assert schema is not None
-            experts = [build_expert(k, schema.schema.model_validate(raw), e.scene, e.sim) for e in envs]
-            act_fn: Any = lambda obs, live, exs=experts: [exs[i].act() for i in live]  # noqa: E731
-        else:
-            if kind == "random":
-                policy = program.policy(world, program.new_bank(job.random_seed))
-                policy.eval()
-            else:
-                policy = policy_of(job.setup, job.world, job.checkpoint,
-                                   (dov, value) if kind == "wrong" and dov and value else None)
-
-            def act_fn(obs: list[dict[str, np.ndarray]], live: list[int], pol: Any = policy) -> list[np.ndarray]:
-                with torch.no_grad():
-                    return list(pol(stack_obs([obs[i] for i in live])).numpy())
-        obs = [e.reset(seed=test_seed(*key))[0] for e, key in zip(envs, keys, strict=True)]
-        if kind == "expert":
-            for ex in experts:
-                ex.reset()  # after the env's reset: an expert may read the episode's start state
-        dists: list[list[float]] = [[] for _ in envs]
-        live = list(range(len(envs)))
-        for _ in range(scene.settings.horizon):
-            if not live:
-                break
-            acts = act_fn(obs, live)
-            still = []
-            for a, i in zip(acts, live, strict=True):
-                obs[i], _, terminated, truncated, _ = envs[i].step(np.asarray(a, dtype=np.float32))
-                dists[i].append(measures[i]())
-                if not (terminated or truncated):
-                    still.append(i)
-            live = still
-        values[label] = [float(np.mean(d[-job.last:])) for d in dists]
+    for method in job.methods:
+        act = actor(job, program, world, envs, method)
+        if act is None:
+            continue
+        dists = rollout(envs, act, [test_seed(*key) for key in keys], measures)
+        values[method[0]] = [float(np.mean(d[-job.last:])) for d in dists]
     return {"world": job.world, "values": values, "keys": [list(k) for k in keys]}
+
+
+@dataclass
+class Actor:
+    """Acts for several envs in lockstep: an expert per env, or one batched policy call."""
+
+    policy: Any = None
+    experts: list[Any] | None = None
+
+    def reset(self) -> None:
+        for ex in self.experts or ():
+            ex.reset()  # after the env's reset: an expert may read the episode's start state
+
+    def __call__(self, obs: list[dict[str, np.ndarray]], live: list[int]) -> list[np.ndarray]:
+        if self.experts is not None:
+            return [self.experts[i].act() for i in live]
+        import torch
+
+        with torch.no_grad():
+            return list(self.policy(stack_obs([obs[i] for i in live])).numpy())
+
+
+def actor(job: EvalJob, program: Any, world: Any, envs: list[Any],
+          method: tuple[str, str, str | None, str | None]) -> Actor | None:
+    """What acts for a method (label, kind, dov, value) in these envs; None for a
+    `wrong` module that is the world's own."""
+    from compodsl import registry
+    from compodsl.runtime.experts import build_expert
+
+    _, kind, dov, value = method
+    if kind == "wrong" and dov is not None and world.value(dov) == value:
+        return None
+    if kind == "expert":
+        k, raw = job.expert
+        schema = registry.get(k)
+        assert schema is not None
+        return Actor(experts=[build_expert(k, schema.schema.model_validate(raw), e.scene, e.sim) for e in envs])
+    if kind == "random":
+        policy = program.policy(world, program.new_bank(job.random_seed))
+        policy.eval()
+        return Actor(policy=policy)
+    return Actor(policy=policy_of(job.setup, job.world, job.checkpoint,
+                                  (dov, value) if kind == "wrong" and dov and value else None))
+
+
+def rollout(envs: list[Any], act: Actor, seeds: list[int],
+            measures: list[Callable[[], float]] | None = None) -> list[list[float]]:
+    """Episodes in lockstep from these reset seeds; each env's measure after every step."""
+    obs = [e.reset(seed=s)[0] for e, s in zip(envs, seeds, strict=True)]
+    act.reset()
+    values: list[list[float]] = [[] for _ in envs]
+    live = list(range(len(envs)))
+    for _ in range(envs[0].scene.settings.horizon):
+        if not live:
+            break
+        still = []
+        for a, i in zip(act(obs, live), live, strict=True):
+            obs[i], _, terminated, truncated, _ = envs[i].step(np.asarray(a, dtype=np.float32))
+            if measures is not None:
+                values[i].append(measures[i]())
+            if not (terminated or truncated):
+                still.append(i)
+        live = still
+    return values

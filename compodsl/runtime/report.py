@@ -228,6 +228,10 @@ def markdown(report: dict[str, Any], evaluations: Sequence[dict[str, Any]], univ
         lines.append(f"| {ev['world']} | {report_split(report, ev['world'])} | " +
                      " | ".join(_fmt(ev["values"], m, allidx) for m in cols) + " |")
     lines += ["", *curves_markdown(report.get("learning_curves", []))]
+    if report.get("final_frames"):
+        lines += ["## Final frames of the held-out episodes (Fig 3.9)", "",
+                  "Methods across, test positions down; each frame is the last of that test episode.", "",
+                  f"![final frames]({report['final_frames']})", ""]
     wall = report.get("wall_time_s", {})
     lines += ["## Where the wall time went", "", "| stage | seconds |", "|---|---|"]
     lines += [f"| {k} | {v:.1f} |" for k, v in wall.items()]

@@ -3,10 +3,11 @@
 Takes a spec, a backend, a budget and a seed; compiles the spec, then runs
 the stages in order, each recorded in `OUT/state.json` when it completes:
 
-    collect:0  train:0  collect:1  train:1  ...  evaluate  report
+    collect:0  train:0  collect:1  train:1  ...  evaluate  render  [ppo:NAME ...]  report
 
 (`collect:r` for r >= 1 are DAgger rounds rolled out with the policy of
-`train:r-1`). Every artefact is written atomically; training checkpoints
+`train:r-1`; `render` draws the held-out worlds' final frames, Fig 3.9;
+`ppo:NAME` fine-tunes per PPO train block, Fig 3.7). Every artefact is written atomically; training checkpoints
 each epoch. `resume=True` skips completed stages and continues an
 interrupted training round from its last epoch, so the report equals an
 uninterrupted run of the same seed (tests/runtime check both that and
@@ -18,6 +19,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -28,9 +30,10 @@ from typing import Any
 from compodsl import checkpoint as ckpt
 from compodsl import ir
 from compodsl.errors import CompoError, Diagnostic
-from compodsl.runtime import files, report
+from compodsl.runtime import files, frames, report
 from compodsl.runtime.collect import Executor, LocalExecutor, Setup, collect, jobs_for, merge
 from compodsl.runtime.evaluate import EvalJob, evaluate_world
+from compodsl.runtime.frames import FrameJob, final_frames
 from compodsl.runtime.plan import FinetunePlan, RunPlan, finetune_plans, is_finetune, make_plan
 from compodsl.runtime.train import Interrupted, TrainConfig, train_round, world_data
 
@@ -132,6 +135,7 @@ def _run(opts: RunOptions, executor: Executor | None) -> dict[str, Any]:
                 pipeline.stage(f"collect:{r}", "collection", partial(pipeline.collect_round, r))
                 pipeline.stage(f"train:{r}", "training", partial(pipeline.train_round, r))
             pipeline.stage("evaluate", "evaluation", pipeline.evaluate)
+            pipeline.stage("render", "rendering", pipeline.render_frames)
             for ft in pipeline.finetunes:
                 pipeline.stage(f"ppo:{ft.name}", "finetuning", partial(pipeline.finetune, ft))
             return pipeline.write_report()
@@ -228,17 +232,36 @@ class Pipeline:
     def final(self) -> Path:
         return self.round_dir(self.plan.rounds - 1) / "final"
 
-    def evaluate(self) -> None:
+    def eval_jobs(self) -> list[EvalJob]:
         plan, ev = self.plan, self.plan.evaluate
         methods = (("composed", "composed", None, None),
                    *((b.label, b.kind, b.dov, b.value) for b in plan.baselines),
                    ("expert", "expert", None, None))
-        jobs = [EvalJob(self.setup, w, str(self.final), self.opts.seed + 1, methods, tuple(ev.seeds), ev.positions,
+        return [EvalJob(self.setup, w, str(self.final), self.opts.seed + 1, methods, tuple(ev.seeds), ev.positions,
                         ev.episodes, plan.metric_last, self.experts[w], plan.metric)
                 for w in _eval_worlds(self.program, ev)]
+
+    def evaluate(self) -> None:
+        jobs = self.eval_jobs()
         tick = self.bars.task("evaluate worlds", len(jobs))
         results = self.pool.map(evaluate_world, jobs, partial(_tick_world, jobs, tick))
         files.write_json(self.out / "eval" / "results.json", results)
+
+    def render_frames(self) -> None:
+        """Fig 3.9: the last frame of every test position's episode, per method, for each held-out world."""
+        positions = tuple(range(self.plan.evaluate.positions))
+        jobs = [FrameJob(job, positions) for job in self.eval_jobs()
+                if self.program.split(self.program.world(job.world)) == "holdout"]
+        if not jobs:
+            return
+        tick = self.bars.task("render final frames", len(jobs))
+        try:
+            results = self.pool.map(final_frames, jobs, partial(_tick_world, [j.eval for j in jobs], tick))
+        except Exception as e:  # noqa: BLE001 - frames are an illustration; a machine without GL still gets its numbers
+            print(f"warning: final frames not rendered ({type(e).__name__}: {e}); "
+                  "headless MuJoCo needs MUJOCO_GL=egl", file=sys.stderr)
+            return
+        frames.write_frames(self.out, results, positions)
 
     def write_report(self) -> dict[str, Any]:
         program, plan, out, wall = self.program, self.plan, self.out, self.wall
@@ -264,6 +287,8 @@ class Pipeline:
         report.write_all(out, rep, evaluations, self.histories, manifest, program.universe.name, self.methods)
         wall["report"] = time.perf_counter() - t0
         rep["wall_time_s"] = {k: round(v, 3) for k, v in _totals(wall).items()}
+        if (out / "plots" / "final_frames.png").exists():
+            rep["final_frames"] = "plots/final_frames.png"
         files.write_json(out / "report.json", rep)
         files.write_text(out / "report.md", report.markdown(rep, evaluations, program.universe.name, self.methods))
         if "report" not in self.state["done"]:

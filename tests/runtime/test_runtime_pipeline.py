@@ -28,7 +28,7 @@ def test_quick_run_of_reach_positions(tmp_path: Path, backend: str) -> None:
     on_disk = json.loads((out / "report.json").read_text())
     assert on_disk == rep
     assert REPORT_KEYS <= set(rep) and rep["backend"] == backend and rep["budget"] == "quick"
-    assert {"collection", "training", "evaluation", "total"} <= set(rep["wall_time_s"])
+    assert {"collection", "training", "evaluation", "rendering", "total"} <= set(rep["wall_time_s"])
     program = compodsl.compile(REACH)
     assert rep["spec_sha256"] == program.spec_sha256
     for r in rep["results"]:
@@ -43,6 +43,11 @@ def test_quick_run_of_reach_positions(tmp_path: Path, backend: str) -> None:
     for name in ("report.md", "metrics.csv", "manifest.json", "plots/training_loss.png", "plots/evaluation.png"):
         assert (out / name).stat().st_size > 0, name
     assert "Held-out world `arm4/black`" in (out / "report.md").read_text()
+    # Fig 3.9: the held-out world's final frames, every method at every test position
+    assert rep["final_frames"] == "plots/final_frames.png" and (out / rep["final_frames"]).stat().st_size > 0
+    frames = sorted(p.name for p in (out / "frames" / "arm4_black").iterdir())
+    assert frames == sorted(f"{m}_p{i}.png" for m in ("composed", "random", "wrong_task-red", "expert")
+                            for i in range(1, 5))
     rows = list(csv.DictReader((out / "metrics.csv").open()))
     assert len(rows) == sum(r["episodes"] for r in rep["results"] + rep["reference"])
     bank = program.new_bank(5)
