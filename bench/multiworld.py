@@ -6,16 +6,16 @@ backward, Adam) is timed in one run, on the same data and the same bank:
 
 - baseline: the per-world loop, each training world's `WorldPolicy` on its
   own samples, losses summed;
-- candidates: grouped execution (`GroupedPolicy`) with `strategy="gather"`
-  (each bank module runs once on all samples routed to it, gather/scatter by
-  world) and with the default `strategy="auto"` (families of linear layers
-  run all their members as one padded batched call per layer,
-  `compodsl.lower.batched`; the others gather/scatter).
+- candidates: grouped execution (`GroupedPolicy`) with its default
+  `strategy="gather"` (each bank module runs once on all samples routed to
+  it, gather/scatter by world), and with `strategy="auto"` (families of
+  linear layers run all their members as one padded batched call per layer,
+  `compodsl.lower.batched`, where that should pay; the others gather).
 
 Steps alternate between the methods so both see the same machine load.
 Both methods step the same optimiser: fused Adam over one flat buffer
 (`FlatParameters`), as the runtime trains. Prints one JSON line; `ratio` =
-loop time / default (`auto`) grouped time for the state bank at 25 samples
+loop time / default (`gather`) grouped time for the state bank at 25 samples
 per world (goal >= 2.5), `results` has every configuration (goal >= 1.0 for
 the image bank).
 """
@@ -155,12 +155,12 @@ def main() -> None:
                             "batched_families": batched})
             print(json.dumps(results[-1]), flush=True)
     head = next((r for r in results if r["bank"] == "state" and r["samples_per_world"] == 25), results[0])
-    image_min = min((r["ratio_auto"] for r in results if r["bank"] == "image"), default=None)
+    image_min = min((r["ratio_gather"] for r in results if r["bank"] == "image"), default=None)
     load = os.getloadavg()[0]
     print(json.dumps({
-        "bench": "multiworld", "ratio": head["ratio_auto"],
+        "bench": "multiworld", "ratio": head["ratio_gather"],
         "baseline": "per-world loop of WorldPolicy (forward, backward, Adam), reach_positions, 25 samples/world",
-        "candidate": "GroupedPolicy, default strategy auto (batched linear families), same bank, data and optimiser",
+        "candidate": "GroupedPolicy, default strategy gather (auto: batched linear families, in results)",
         "goal": {"state": 2.5, "image": 1.0},
         "image_ratio_min": image_min,
         "threads": torch.get_num_threads(), "load_avg": round(load, 2), "cores": os.cpu_count(),

@@ -14,11 +14,11 @@ Two ways to run a family's members (`strategy`):
 - `batch`: all members at once (`compodsl.lower.batched`), one call per layer
   over weights stacked for the step and inputs padded to (members, rows,
   width); only for families of linear layers and activations;
-- `auto` (the default): `batch` where a family allows it and it pays (small
-  batches, little padding: `BatchedFamily.pays`), `gather` elsewhere.
+- `auto`: `batch` where a family allows it and it should pay (small batches,
+  little padding: `BatchedFamily.pays`), `gather` elsewhere.
 
-docs/compiler.md records what bench/multiworld.py measured for each and why
-`auto` is the default.
+`gather` is the default: on these CPUs batching measured level with it at 25
+samples per world and slower beyond (docs/compiler.md, bench/multiworld.py).
 """
 
 from __future__ import annotations
@@ -70,7 +70,7 @@ class Route(torch.autograd.Function):
 
 class GroupedPolicy(nn.Module):
     def __init__(self, program: Program, worlds: Sequence[World], bank: ModuleBank,
-                 strategy: Strategy = "auto") -> None:
+                 strategy: Strategy = "gather") -> None:
         super().__init__()
         c = program.compilation
         graph = c.need_graph()

@@ -90,12 +90,12 @@ def test_uneven_batches_pad_rows_and_widths() -> None:
 def test_which_families_batch() -> None:
     """Linear families batch; convolutional ones fall back to gather/scatter."""
     q = program("specs/modular/reach_positions.compo")
-    state = GroupedPolicy(q, q.train_worlds(), q.bank)
+    state = GroupedPolicy(q, q.train_worlds(), q.bank, strategy="auto")
     assert {f for f, b in state.batched.items() if b is not None} == {"task", "robot"}
     p = program("specs/modular/reach_colors.compo")
-    image = GroupedPolicy(p, p.train_worlds(), p.bank)
+    image = GroupedPolicy(p, p.train_worlds(), p.bank, strategy="auto")
     assert image.batched["task"] is None  # convolutions
-    assert GroupedPolicy(p, p.train_worlds(), p.bank, strategy="gather").batched == {"task": None, "robot": None}
+    assert GroupedPolicy(p, p.train_worlds(), p.bank).batched == {"task": None, "robot": None}  # default: gather
 
 
 def test_torch_export_of_one_world() -> None:
@@ -110,7 +110,7 @@ def test_torch_export_of_one_world() -> None:
 
 def test_batching_pays_only_for_small_even_batches() -> None:
     p = program("specs/modular/reach_positions.compo")
-    grouped = GroupedPolicy(p, p.train_worlds(), p.bank)
+    grouped = GroupedPolicy(p, p.train_worlds(), p.bank, strategy="auto")
     task = grouped.batched["task"]
     assert task is not None
     assert task.pays([75, 75, 75, 50])  # 25 samples per world
