@@ -95,6 +95,7 @@ def test_which_families_batch() -> None:
     p = program("specs/modular/reach_colors.compo")
     image = GroupedPolicy(p, p.train_worlds(), p.bank, strategy="auto")
     assert image.batched["task"] is None  # convolutions
+    assert image.per_world == {"task": True, "robot": False}  # images: one call per world's block
     assert GroupedPolicy(p, p.train_worlds(), p.bank).batched == {"task": None, "robot": None}  # default: gather
 
 
