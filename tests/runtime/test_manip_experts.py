@@ -76,7 +76,7 @@ def test_object_distance_is_the_task_error(program: compodsl.program.Program) ->
 
 
 def test_peg_expert_brings_the_peg_to_the_slot() -> None:
-    """A first version (docs/results/manipulation.md): on arm4 it inserts on about half the
+    """A first version (docs/results/chapter3.md (Part 2)): on arm4 it inserts on about half the
     seeds; here only that it ends far nearer the slot's bottom than it starts, with the
     peg's tip, not the fingertip, measured."""
     program = compodsl.compile("specs/modular/visual_manipulation.compo")
