@@ -841,8 +841,7 @@ def render_worlds(spec: ir.Spec, worlds: Sequence[str] | None, backend: str | No
                   columns: int = 4, universe: str | None = None) -> Array:
     """Render worlds at their reset state (world i with seed + i) through the
     figure camera, tiled in a labelled grid when there are several; write a PNG."""
-    from PIL import Image, ImageDraw
-
+    from compodsl import images
     from compodsl.scene import find_universe
     from compodsl.worlds import WorldSpace
 
@@ -856,20 +855,8 @@ def render_worlds(spec: ir.Spec, worlds: Sequence[str] | None, backend: str | No
             tiles.append((name, space.split(space.world(name)), env.render()))
         finally:
             env.close()
-    if len(tiles) == 1:
-        grid = tiles[0][2]
-    else:
-        h, w = tiles[0][2].shape[:2]
-        label = 18
-        cols = min(columns, len(tiles))
-        rows = -(-len(tiles) // cols)
-        canvas = Image.new("RGB", (cols * (w + 4), rows * (h + label + 4)), "white")
-        draw = ImageDraw.Draw(canvas)
-        for k, (name, split, img) in enumerate(tiles):
-            x, y = (k % cols) * (w + 4), (k // cols) * (h + label + 4)
-            canvas.paste(Image.fromarray(img).resize((w, h)), (x, y + label))
-            draw.text((x + 4, y + 3), f"{name}" + ("  (held out)" if split == "holdout" else ""), fill="black")
-        grid = np.asarray(canvas)
+    grid = tiles[0][2] if len(tiles) == 1 else images.tile(
+        [(name + ("  (held out)" if split == "holdout" else ""), img) for name, split, img in tiles], columns)
     out.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(grid).save(out)
+    out.write_bytes(images.png(grid))
     return grid

@@ -47,8 +47,7 @@ def final_frames(job: FrameJob) -> dict[str, Any]:
 
 def write_frames(out: Path, results: Sequence[dict[str, Any]], positions: Sequence[int]) -> list[Path]:
     """Each frame as a PNG under `out/frames/`, and the labelled grid `out/plots/final_frames.png`."""
-    from PIL import Image
-
+    from compodsl.images import png, tile
     from compodsl.runtime import files
 
     written = []
@@ -57,40 +56,15 @@ def write_frames(out: Path, results: Sequence[dict[str, Any]], positions: Sequen
         for method, images in res["frames"].items():
             for p, img in zip(positions, images, strict=True):
                 path = out / "frames" / res["world"].replace("/", "_") / f"{_slug(method)}_p{p + 1}.png"
-                files.write_bytes(path, _png(Image.fromarray(img)))
+                files.write_bytes(path, png(img))
                 written.append(path)
         for k, p in enumerate(positions):
             for method, images in res["frames"].items():
                 tiles.append((f"{res['world']} {method} (position {p + 1})", images[k]))
     if tiles:
         columns = max(len(r["frames"]) for r in results)
-        files.write_bytes(out / "plots" / "final_frames.png", _png(Image.fromarray(tile(tiles, columns))))
+        files.write_bytes(out / "plots" / "final_frames.png", png(tile(tiles, columns)))
     return written
-
-
-def tile(tiles: Sequence[tuple[str, np.ndarray]], columns: int) -> np.ndarray:
-    """Images in a grid, each under its label, on white."""
-    from PIL import Image, ImageDraw
-
-    h, w = tiles[0][1].shape[:2]
-    label, gap = 18, 4
-    cols = min(columns, len(tiles))
-    rows = -(-len(tiles) // cols)
-    canvas = Image.new("RGB", (cols * (w + gap), rows * (h + label + gap)), "white")
-    draw = ImageDraw.Draw(canvas)
-    for k, (name, img) in enumerate(tiles):
-        x, y = (k % cols) * (w + gap), (k // cols) * (h + label + gap)
-        canvas.paste(Image.fromarray(img).resize((w, h)), (x, y + label))
-        draw.text((x + 4, y + 3), name, fill="black")
-    return np.asarray(canvas)
-
-
-def _png(img: Any) -> bytes:
-    import io
-
-    buf = io.BytesIO()
-    img.save(buf, format="PNG")
-    return buf.getvalue()
 
 
 def _slug(method: str) -> str:
