@@ -250,15 +250,7 @@ def cost(kind: str) -> Callable[[CostBuilder], CostBuilder]:
 
 def cost_kinds(expr: Any) -> Iterator[tuple[str, Any]]:
     """Every call in a cost expression, with its span (for capability checks)."""
-    if isinstance(expr, ir.Call):
-        yield expr.fn, expr.span
-        for a in list(expr.args) + [k.value for k in expr.kwargs]:
-            yield from cost_kinds(a)
-    elif isinstance(expr, ir.BinOp):
-        yield from cost_kinds(expr.left)
-        yield from cost_kinds(expr.right)
-    elif isinstance(expr, ir.Neg):
-        yield from cost_kinds(expr.operand)
+    return ((c.fn, c.span) for c in ir.calls(expr))
 
 
 class CostCompiler:
