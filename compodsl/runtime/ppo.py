@@ -21,8 +21,8 @@ curve, one row per update.
   `CompoEnv`s stepped in a loop, not a `MultiWorldEnv`: until 2a650ab
   `MultiWorldEnv.reset_world` left the previous episode's robot state in
   its batch arrays, so the first observation of every later episode was
-  wrong (the figures in docs/results/chapter3.md (Part 2) were measured with
-  these envs; moving to `MultiWorldEnv` now is a measured change to make).
+  wrong. The figures in docs/results/chapter3.md (Part 2) were measured with
+  these envs; moving to `MultiWorldEnv` is possible now and not yet measured.
 - **Update**: GAE(`gamma`, `lam`), clipped surrogate (`clip`), value loss,
   optional entropy bonus, `epochs` passes over shuffled minibatches,
   advantages normalised per minibatch, gradient norm clipped at 0.5.
