@@ -144,25 +144,14 @@ def _run(opts: RunOptions, executor: Executor | None) -> dict[str, Any]:
             pool.close()
 
 
-class Pipeline:
-    """The stages of one run folder; each stage runs once and is recorded in `state.json`."""
+class Stages:
+    """What the run pipelines share (this one and `sequence_run`'s): each stage runs
+    once, is timed under its kind and is recorded in `state.json` when it completes."""
 
-    def __init__(self, opts: RunOptions, program: Any, plan: RunPlan, pool: Executor, bars: Progress,
-                 workers: int) -> None:
-        self.opts, self.program, self.plan, self.pool, self.bars, self.workers = opts, program, plan, pool, bars, workers
-        self.out = Path(opts.out or default_out(opts))
-        self.identity = {"spec": str(opts.spec), "spec_sha256": program.spec_sha256, "backend": opts.backend,
-                         "seed": opts.seed, "budget": opts.budget, "versions": report.versions()}
-        self.state = _open_state(self.out, self.identity, opts.resume)
-        self.wall: dict[str, float] = self.state.setdefault("wall", {})
-        self.histories: list[dict[str, Any]] = self.state.setdefault("histories", [])
-        self.setup = Setup(str(Path(opts.spec)), program.universe.name, opts.backend)
-        self.train_worlds = [w.name for w in program.train_worlds()]
-        self.experts = {w.name: plan.expert_for(program, w).as_job() for w in program.worlds}
-        self.methods = ["composed", *(b.label for b in plan.baselines)]
-        self.bank = program.new_bank(opts.seed)
-        supervised = next((b.name for b in program.spec.of_kind(ir.Train) if not is_finetune(b)), None)
-        self.finetunes = finetune_plans(program, opts.budget, supervised)
+    opts: RunOptions
+    out: Path
+    state: dict[str, Any]
+    wall: dict[str, float]
 
     def stage(self, name: str, kind: str, body: Callable[[], None]) -> None:
         """Run `body` unless a resumed run already completed it; record it and its time."""
@@ -175,6 +164,27 @@ class Pipeline:
         files.write_json(self.out / STATE, self.state)
         if self.opts.stop_after == name:
             raise Interrupted(f"stopped after stage {name}")
+
+
+class Pipeline(Stages):
+    """The stages of one run folder; each stage runs once and is recorded in `state.json`."""
+
+    def __init__(self, opts: RunOptions, program: Any, plan: RunPlan, pool: Executor, bars: Progress,
+                 workers: int) -> None:
+        self.opts, self.program, self.plan, self.pool, self.bars, self.workers = opts, program, plan, pool, bars, workers
+        self.out = Path(opts.out or default_out(opts))
+        self.identity = {"spec": str(opts.spec), "spec_sha256": program.spec_sha256, "backend": opts.backend,
+                         "seed": opts.seed, "budget": opts.budget, "versions": report.versions()}
+        self.state = open_state(self.out, self.identity, opts.resume)
+        self.wall: dict[str, float] = self.state.setdefault("wall", {})
+        self.histories: list[dict[str, Any]] = self.state.setdefault("histories", [])
+        self.setup = Setup(str(Path(opts.spec)), program.universe.name, opts.backend)
+        self.train_worlds = [w.name for w in program.train_worlds()]
+        self.experts = {w.name: plan.expert_for(program, w).as_job() for w in program.worlds}
+        self.methods = ["composed", *(b.label for b in plan.baselines)]
+        self.bank = program.new_bank(opts.seed)
+        supervised = next((b.name for b in program.spec.of_kind(ir.Train) if not is_finetune(b)), None)
+        self.finetunes = finetune_plans(program, opts.budget, supervised)
 
     def round_dir(self, r: int) -> Path:
         return self.out / "train" / f"round{r}"
@@ -328,7 +338,7 @@ def _eval_worlds(program: Any, ev: Any) -> list[str]:
     return [w.name for w in program.worlds.split(ev.worlds)]
 
 
-def _open_state(out: Path, identity: dict[str, Any], resume: bool) -> dict[str, Any]:
+def open_state(out: Path, identity: dict[str, Any], resume: bool) -> dict[str, Any]:
     """The run's state: resumed when asked and compatible, else a fresh folder."""
     key = {k: v for k, v in identity.items() if k != "versions"}
     path = out / STATE

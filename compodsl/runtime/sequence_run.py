@@ -30,7 +30,6 @@ import json
 import os
 import shutil
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -47,7 +46,7 @@ from compodsl.datasets import PairedDataset, load_or_build
 from compodsl.errors import CompoError, Diagnostic
 from compodsl.evaluate import settings_model
 from compodsl.runtime import files, report
-from compodsl.runtime.run import STATE, Progress, RunOptions, _open_state, default_out
+from compodsl.runtime.run import STATE, Progress, RunOptions, Stages, default_out, open_state
 from compodsl.runtime.train import Interrupted
 from compodsl.sequences import CompositionSetting, EvalSetting, TaskProgram
 from compodsl.vocabulary.blocks import EvaluateSettings, TrainSettings
@@ -156,7 +155,7 @@ def run(opts: RunOptions, program: Any) -> dict[str, Any]:
         torch.set_num_threads(threads)
 
 
-class SequencePipeline:
+class SequencePipeline(Stages):
     """The stages of one run folder."""
 
     def __init__(self, opts: RunOptions, program: Any, bars: Progress) -> None:
@@ -166,7 +165,7 @@ class SequencePipeline:
         self.out = Path(opts.out or default_out(RunOptions(opts.spec, BACKEND, opts.budget, opts.seed)))
         self.identity = {"spec": str(opts.spec), "spec_sha256": program.spec_sha256, "backend": BACKEND,
                          "seed": opts.seed, "budget": opts.budget, "versions": report.versions()}
-        self.state = _open_state(self.out, self.identity, opts.resume)
+        self.state = open_state(self.out, self.identity, opts.resume)
         self.wall: dict[str, float] = self.state.setdefault("wall", {})
         self.histories: list[dict[str, Any]] = self.state.setdefault("histories", [])
         self.seeds = list(self.plan.evaluate.seeds)
@@ -179,17 +178,6 @@ class SequencePipeline:
             self.stage(f"train:{k}", "training", partial(self.train, k, s))
             self.stage(f"evaluate:{k}", "evaluation", partial(self.evaluate, s))
         return self.write_report()
-
-    def stage(self, name: str, kind: str, body: Callable[[], None]) -> None:
-        if name in self.state["done"]:
-            return
-        t0 = time.perf_counter()
-        body()
-        self.wall[kind] = self.wall.get(kind, 0.0) + time.perf_counter() - t0
-        self.state["done"].append(name)
-        files.write_json(self.out / STATE, self.state)
-        if self.opts.stop_after == name:
-            raise Interrupted(f"stopped after stage {name}")
 
     # ---- data -------------------------------------------------------------------------
     def data(self) -> PairedDataset:

@@ -1,13 +1,16 @@
-"""Fixtures for the crafting-world tests: the shipped world, compiled once."""
+"""Fixtures for the crafting-world tests: the shipped world and the CPV-Full
+program, compiled once."""
 
 from __future__ import annotations
 
 import pytest
+import torch
 from compodsl_grid import GridModel, compile_world
-from grid_helpers import LIBRARY
+from grid_helpers import LIBRARY, ROOT
 
 import compodsl
 from compodsl import ir
+from compodsl.program import Program, compile
 from compodsl.sequences import TaskProgram
 
 
@@ -25,3 +28,15 @@ def model(spec: ir.Spec) -> GridModel:
 def program(spec: ir.Spec) -> TaskProgram:
     return TaskProgram.from_spec(spec)
 
+
+
+@pytest.fixture(scope="session")
+def full() -> Program:
+    """specs/cpv/crafting.compo (CPV-Full), compiled."""
+    torch.set_num_threads(1)
+    return compile(ROOT / "specs" / "cpv" / "crafting.compo")
+
+
+@pytest.fixture(scope="session")
+def world(full: Program) -> GridModel:
+    return compile_world(full.spec)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from compodsl_grid import GridModel, compile_world
+from compodsl_grid import GridModel
 from grid_helpers import ROOT
 
 from compodsl import cpv
@@ -21,17 +21,6 @@ from compodsl.program import Program, compile
 from compodsl.sequences import CompositionSetting, SequenceSetting, TaskProgram
 
 SPECS = sorted(glob.glob(str(ROOT / "specs" / "cpv" / "crafting*.compo")))
-
-
-@pytest.fixture(scope="module")
-def full() -> Program:
-    torch.set_num_threads(1)
-    return compile(ROOT / "specs" / "cpv" / "crafting.compo")
-
-
-@pytest.fixture(scope="module")
-def world(full: Program) -> GridModel:
-    return compile_world(full.spec)
 
 
 @pytest.fixture(scope="module")

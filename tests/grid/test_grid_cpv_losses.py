@@ -7,26 +7,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from compodsl_grid import GridModel, compile_world
-from grid_helpers import ROOT
+from compodsl_grid import GridModel
 
 from compodsl import cpv
 from compodsl.datasets import PairedDataset, build_paired
-from compodsl.program import Program, compile
+from compodsl.program import Program
 from compodsl.sequences import TaskProgram
 
 MARGIN = 1.0  # the spec's `triplet(margin = 1.0)` and `pair(margin = 1.0)`
-
-
-@pytest.fixture(scope="module")
-def full() -> Program:
-    torch.set_num_threads(1)
-    return compile(ROOT / "specs" / "cpv" / "crafting.compo")
-
-
-@pytest.fixture(scope="module")
-def world(full: Program) -> GridModel:
-    return compile_world(full.spec)
 
 
 @pytest.fixture(scope="module")
