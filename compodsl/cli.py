@@ -386,7 +386,9 @@ def _run_summary(rep: dict[str, object], out: Path) -> None:
     assert isinstance(results, list)
     methods = list(dict.fromkeys(r["method"] for r in results))
     table = Table(title=f"{rep['spec']} on {rep['backend']} ({rep['budget']}): {results[0]['metric'] if results else ''}")
-    table.add_column("world")
+    # task-sequence runs (Table 6.1) report evaluation cases over seeds, not worlds
+    cases = bool(results) and all("std" in r for r in results)
+    table.add_column("case" if cases else "world")
     table.add_column("split")
     for m in methods:
         table.add_column(m, justify="right")
@@ -394,7 +396,8 @@ def _run_summary(rep: dict[str, object], out: Path) -> None:
     for w in worlds:
         rows = {r["method"]: r for r in results if r["world"] == w}
         split = next(iter(rows.values()))["split"]
-        cells = [f"{rows[m]['value']:.3f}" if m in rows else "—" for m in methods]
+        cells = [("—" if m not in rows else f"{rows[m]['value']:.1f} ± {rows[m]['std']:.1f}" if cases
+                  else f"{rows[m]['value']:.3f}") for m in methods]
         table.add_row(w, split, *cells, style="bold" if split == "holdout" else None)
     console = Console()
     console.print(table)
