@@ -89,6 +89,32 @@ class LiveState(Protocol):
     def live(self, kind: str, name: str | None = None) -> np.ndarray | None: ...
 
 
+@dataclass(frozen=True)
+class JointArrays:
+    """The padded (worlds, width) joint arrays a backend's batch stepper fills in place
+    (rows as wide as the widest robot, padding left zero), shared with the env."""
+
+    width: int
+    q: np.ndarray
+    qd: np.ndarray
+    scatter: np.ndarray | None  # where each world's joint values land in the flat padded arrays; None: no padding
+
+
+def joint_arrays(outputs: dict[str, np.ndarray], joint_counts: Sequence[int], owner: str) -> JointArrays:
+    """The batch's joint arrays: the env's `outputs` where it gives them (checked to be
+    writable in place), zeros otherwise."""
+    for a in outputs.values():
+        if not a.flags.c_contiguous:
+            raise ValueError(f"a {owner} writes C-contiguous arrays in place")
+    width = max([*joint_counts, *(outputs[key].shape[1] for key in ("joint_positions", "joint_velocities")
+                                  if key in outputs)])
+    k = len(joint_counts)
+    scatter = (None if all(n == width for n in joint_counts) else
+               np.concatenate([j * width + np.arange(n) for j, n in enumerate(joint_counts)]))
+    return JointArrays(width, outputs.get("joint_positions", np.zeros((k, width))),
+                       outputs.get("joint_velocities", np.zeros((k, width))), scatter)
+
+
 @runtime_checkable
 class Backend(Protocol):
     name: str

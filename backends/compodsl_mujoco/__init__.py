@@ -20,7 +20,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from compodsl.backend import Capabilities, scene_elements
+from compodsl.backend import Capabilities, joint_arrays, scene_elements
 from compodsl.envs import OBSERVATIONS
 from compodsl.errors import BackendError, Diagnostic
 from compodsl.scene import Body, Camera, Geom, InitialState, Scene, SceneElement
@@ -406,13 +406,8 @@ class MujocoBatch:
         self.sims = list(sims)
         k = len(sims)
         nj = [len(s.dof_adr) for s in sims]
-        width = max([*nj, *(outputs[key].shape[1] for key in ("joint_positions", "joint_velocities")
-                            if key in outputs)])
-        for a in outputs.values():
-            if not a.flags.c_contiguous:
-                raise ValueError("a MujocoBatch writes C-contiguous arrays in place")
-        self.q = outputs.get("joint_positions", np.zeros((k, width)))
-        self.qd = outputs.get("joint_velocities", np.zeros((k, width)))
+        joints = joint_arrays(outputs, nj, "MujocoBatch")
+        width, self.q, self.qd = joints.width, joints.q, joints.qd
         self.tp = outputs.get("fingertip_position", np.zeros((k, 3)))
         self.tv = outputs.get("fingertip_velocity", np.zeros((k, 3)))
         self.n_ctrl = [s.n_ctrl for s in sims]
@@ -429,9 +424,7 @@ class MujocoBatch:
         if self.planar:
             self._q_views = [v for v in q_views if v is not None]
             self._qd_views = [v for v in qd_views if v is not None]
-            # gathered joint states land in the (padded) output rows through one index
-            self._scatter = (None if all(n == width for n in nj) else
-                             np.concatenate([j * width + np.arange(n) for j, n in enumerate(nj)]))
+            self._scatter = joints.scatter  # gathered joint states land in the padded rows through one index
             self._qflat, self._qdflat = np.zeros(sum(nj)), np.zeros(sum(nj))
             self.kinematics = PlanarBatch([c for c in chains if c is not None], width)
             self.kinematics.start(self.tp, self.tv)

@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from compodsl.backend import Capabilities, scene_elements
+from compodsl.backend import Capabilities, joint_arrays, scene_elements
 from compodsl.envs import OBSERVATIONS
 from compodsl.errors import BackendError, Diagnostic
 from compodsl.scene import Camera, InitialState, PlanarBatch, Scene, SceneElement, planar_chain, wxyz_to_xyzw
@@ -452,18 +452,11 @@ class PybulletBatch:
         self.sims = list(sims)
         k = len(sims)
         nj = [len(s.robot_joints) for s in sims]
-        width = max([*nj, *(outputs[key].shape[1] for key in ("joint_positions", "joint_velocities")
-                            if key in outputs)])
-        for a in outputs.values():
-            if not a.flags.c_contiguous:
-                raise ValueError("a PybulletBatch writes C-contiguous arrays in place")
-        self.q = outputs.get("joint_positions", np.zeros((k, width)))
-        self.qd = outputs.get("joint_velocities", np.zeros((k, width)))
+        joints = joint_arrays(outputs, nj, "PybulletBatch")
+        width, self.q, self.qd = joints.width, joints.q, joints.qd
         self.tp = outputs.get("fingertip_position")
         self.tv = outputs.get("fingertip_velocity")
-        # every world's joint values, one flat list -> the padded arrays through one index
-        self._scatter = (None if all(n == width for n in nj) else
-                         np.concatenate([j * width + np.arange(n) for j, n in enumerate(nj)]))
+        self._scatter = joints.scatter  # every world's joint values, one flat list -> the padded arrays
         chains = [planar_chain(s.scene.robot) for s in sims]
         want_tips = self.tp is not None or self.tv is not None
         planar = all(c is not None for c in chains)
