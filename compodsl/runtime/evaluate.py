@@ -94,10 +94,13 @@ class Actor:
     def __call__(self, obs: list[dict[str, np.ndarray]], live: list[int]) -> list[np.ndarray]:
         if self.experts is not None:
             return [self.experts[i].act() for i in live]
-        import torch
-
-        with torch.no_grad():
+        with self._no_grad():
             return list(self.policy(stack_obs([obs[i] for i in live])).numpy())
+
+    def __post_init__(self) -> None:
+        import torch  # once per actor, not per step (torch stays out of the module's import)
+
+        self._no_grad = torch.no_grad
 
 
 def actor(job: EvalJob, program: Any, world: Any, envs: list[Any],

@@ -45,26 +45,23 @@ def final_frames(job: FrameJob) -> dict[str, Any]:
     return {"world": ev.world, "frames": frames}
 
 
-def write_frames(out: Path, results: Sequence[dict[str, Any]], positions: Sequence[int]) -> list[Path]:
+def write_frames(out: Path, results: Sequence[dict[str, Any]], positions: Sequence[int]) -> None:
     """Each frame as a PNG under `out/frames/`, and the labelled grid `out/plots/final_frames.png`."""
     from compodsl.images import png, tile
     from compodsl.runtime import files
 
-    written = []
     tiles: list[tuple[str, np.ndarray]] = []
     for res in results:
         for method, images in res["frames"].items():
             for p, img in zip(positions, images, strict=True):
                 path = out / "frames" / res["world"].replace("/", "_") / f"{_slug(method)}_p{p + 1}.png"
                 files.write_bytes(path, png(img))
-                written.append(path)
         for k, p in enumerate(positions):
             for method, images in res["frames"].items():
                 tiles.append((f"{res['world']} {method} (position {p + 1})", images[k]))
     if tiles:
         columns = max(len(r["frames"]) for r in results)
         files.write_bytes(out / "plots" / "final_frames.png", png(tile(tiles, columns)))
-    return written
 
 
 def _slug(method: str) -> str:

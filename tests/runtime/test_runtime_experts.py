@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from reach_helpers import expert_episode
 
 import compodsl
 from compodsl import registry
@@ -33,17 +34,8 @@ def test_reach_expert_reaches_every_target(program: compodsl.program.Program, ba
     for world in program.worlds:
         env = program.make_env(world, backend)
         expert = build_expert("reach_osc", params, env.scene, env.sim)
-        reach = sum(env.scene.robot.params.links)
         for seed in range(2):
-            env.reset(seed=100 + seed)
-            expert.reset()
-            dists = []
-            for _ in range(env.scene.settings.horizon):
-                env.step(expert.act().astype(np.float32))
-                dists.append(np.linalg.norm(env.sim.site_position(env.scene.robot.fingertip)
-                                            - env.sim.element_position(env.scene.task.target)))
-            target = env.sim.element_position(env.scene.task.target)
-            gap = max(0.0, float(np.linalg.norm(target[:2])) - reach)
+            dists, gap = expert_episode(env, expert, 100 + seed)
             final = float(np.mean(dists[-5:]))
             worst.append(final - gap)
             assert final <= gap + TOLERANCE, (world.name, seed, final, gap)

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import os
 
-import numpy as np
 import pytest
+from reach_helpers import expert_episode
 
 import compodsl
 from compodsl import registry
@@ -35,16 +35,8 @@ def test_spec_expert_reaches_and_holds(spec: str, backend: str) -> None:
     for world in (program.world("arm3/red"), program.world("arm4/black")):
         env = program.make_env(world, backend)
         expert = build_expert(kind, params, env.scene, env.sim)
-        reach = sum(env.scene.robot.params.links)
-        tip, target = env.scene.robot.fingertip, env.scene.task.target
         for seed in range(3):
-            env.reset(seed=200 + seed)
-            expert.reset()
-            dists = []
-            for _ in range(env.scene.settings.horizon):
-                env.step(expert.act().astype(np.float32))
-                dists.append(float(np.linalg.norm(env.sim.site_position(tip) - env.sim.element_position(target))))
-            gap = max(0.0, float(np.linalg.norm(env.sim.element_position(target)[:2])) - reach)
+            dists, gap = expert_episode(env, expert, 200 + seed)
             # reached within three quarters of the horizon, and still there over its last 10 steps
             assert min(dists[: 3 * len(dists) // 4]) <= gap + TOLERANCE, (world.name, seed, dists[::10])
             assert max(dists[-10:]) <= gap + TOLERANCE, (world.name, seed, dists[-10:])
