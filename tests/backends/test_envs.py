@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import warnings
+from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 import pytest
@@ -90,6 +92,23 @@ def test_nan_action_is_replaced_and_reported(backend: str) -> None:
     assert "action_fault" in info and not truncated
 
 
+def side_by_side(multi: Any, singles: list[Any], seed: int, steps: int, scale: float,
+                 rng_seed: int) -> Iterator[tuple[int, tuple[Any, Any, Any], tuple[Any, Any, Any]]]:
+    """Step a MultiWorldEnv and each of its worlds' single envs with the same random
+    actions (world i reset with seed + i in both); yield, per step and world, the
+    world index, the multi-world (obs, reward, truncated) and the single env's."""
+    multi.reset(seed=seed)
+    for i, e in enumerate(singles):
+        e.reset(seed=seed + i)
+    rng = np.random.default_rng(rng_seed)
+    for _ in range(steps):
+        acts = [rng.uniform(-scale, scale, e.action_space.shape).astype(np.float32) for e in singles]
+        obs, rew, _, truncated, _ = multi.step(acts)
+        for i, e in enumerate(singles):
+            o, r, _, tr, _ = e.step(acts[i])
+            yield i, (obs[i], rew[i], truncated[i]), (o, r, tr)
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_multi_world_stepping_equals_single_envs(backend: str) -> None:
     """Worlds of different robots (3 and 4 joints) in one MultiWorldEnv: each
@@ -99,20 +118,12 @@ def test_multi_world_stepping_equals_single_envs(backend: str) -> None:
     multi = make_multi_env(spec, worlds, backend)
     assert len(multi.groups) == 2  # 3-joint and 4-joint robots
     singles = [make_multi_env(spec, [w], backend).envs[0] for w in worlds]
-    multi.reset(seed=3)
-    for i, e in enumerate(singles):
-        e.reset(seed=3 + i)
-    rng = np.random.default_rng(0)
-    for _ in range(5):
-        acts = [rng.uniform(-3, 3, e.action_space.shape).astype(np.float32) for e in singles]
-        obs, rew, _, truncated, _ = multi.step(acts)
-        for i, e in enumerate(singles):
-            o, r, _, tr, _ = e.step(acts[i])
-            assert set(obs[i]) == set(o)
-            for k in o:
-                np.testing.assert_allclose(obs[i][k], o[k], rtol=1e-6, atol=1e-6, err_msg=k)
-            assert rew[i] == pytest.approx(r, rel=1e-5, abs=1e-6)
-            assert truncated[i] == tr
+    for _, (obs, rew, truncated), (o, r, tr) in side_by_side(multi, singles, seed=3, steps=5, scale=3, rng_seed=0):
+        assert set(obs) == set(o)
+        for k in o:
+            np.testing.assert_allclose(obs[k], o[k], rtol=1e-6, atol=1e-6, err_msg=k)
+        assert rew == pytest.approx(r, rel=1e-5, abs=1e-6)
+        assert truncated == tr
     multi.close()
 
 
@@ -162,19 +173,11 @@ def test_multi_world_general_costs_equal_single_envs(backend: str) -> None:
     worlds = ["arm3/peg", "arm4/push"]
     multi = make_multi_env(spec, worlds, backend)
     singles = [make_multi_env(spec, [w], backend).envs[0] for w in worlds]
-    multi.reset(seed=2)
-    for i, e in enumerate(singles):
-        e.reset(seed=2 + i)
-    rng = np.random.default_rng(3)
-    for _ in range(4):
-        acts = [rng.uniform(-1, 1, e.action_space.shape).astype(np.float32) for e in singles]
-        obs, rew, _, _, _ = multi.step(acts)
-        for i, e in enumerate(singles):
-            o, r, *_ = e.step(acts[i])
-            assert rew[i] == pytest.approx(r, rel=1e-5, abs=1e-6)
-            for k in o:
-                if o[k].dtype != np.uint8:
-                    np.testing.assert_allclose(obs[i][k], o[k], rtol=1e-6, atol=1e-6, err_msg=k)
+    for _, (obs, rew, _), (o, r, _) in side_by_side(multi, singles, seed=2, steps=4, scale=1, rng_seed=3):
+        assert rew == pytest.approx(r, rel=1e-5, abs=1e-6)
+        for k in o:
+            if o[k].dtype != np.uint8:
+                np.testing.assert_allclose(obs[k], o[k], rtol=1e-6, atol=1e-6, err_msg=k)
     own = multi.envs[0]
     o, r, *_ = own.step(np.zeros(own.action_space.shape, dtype=np.float32))
     assert np.isfinite(r)
@@ -191,18 +194,10 @@ def test_multi_world_env_over_both_backends_equals_single_envs() -> None:
     multi = MultiWorldEnv([make_env(spec, w, b) for w, b in cases])
     assert len(multi.segments) == 2 and {len(s.envs) for s in multi.segments} == {2}
     singles = [make_env(spec, w, b) for w, b in cases]
-    multi.reset(seed=4)
-    for i, e in enumerate(singles):
-        e.reset(seed=4 + i)
-    rng = np.random.default_rng(4)
-    for _ in range(4):
-        acts = [rng.uniform(-3, 3, e.action_space.shape).astype(np.float32) for e in singles]
-        obs, rew, *_ = multi.step(acts)
-        for i, e in enumerate(singles):
-            o, r, *_ = e.step(acts[i])
-            for k in o:
-                np.testing.assert_allclose(obs[i][k], o[k], rtol=1e-6, atol=1e-6, err_msg=f"{cases[i]} {k}")
-            assert rew[i] == pytest.approx(r, rel=1e-5, abs=1e-6)
+    for i, (obs, rew, _), (o, r, _) in side_by_side(multi, singles, seed=4, steps=4, scale=3, rng_seed=4):
+        for k in o:
+            np.testing.assert_allclose(obs[k], o[k], rtol=1e-6, atol=1e-6, err_msg=f"{cases[i]} {k}")
+        assert rew == pytest.approx(r, rel=1e-5, abs=1e-6)
     multi.close()
     for e in singles:
         e.close()
