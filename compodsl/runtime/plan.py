@@ -80,6 +80,11 @@ class RunPlan:
         """The budget's `epochs` split over the rounds (each warm-starts from the last)."""
         return max(1, -(-self.train.epochs // self.rounds))
 
+    @property
+    def updates_per_round(self) -> int | None:
+        """The budget's `updates` (optimiser steps in all) split over the rounds, if set."""
+        return None if self.train.updates is None else max(1, -(-self.train.updates // self.rounds))
+
     def expert_for(self, program: Program, world: World) -> ExpertChoice:
         from compodsl.scene import lower
 

@@ -75,9 +75,10 @@ def split_episodes(episodes: np.ndarray, fraction: float, seed: int, world: str)
 
 
 def world_data(arrays: dict[str, np.ndarray], fraction: float, seed: int, world: str) -> WorldData:
-    from compodsl.runtime.collect import obs_tensors
-
-    obs = obs_tensors({k.removeprefix("obs."): v for k, v in arrays.items() if k.startswith("obs.")}, batch=False)
+    """Images stay uint8 here and become [0, 1] floats batch by batch (`_inputs`): as
+    float32, reach_colors' 40 demos per world and round would take 2.7 GB a round."""
+    obs = {k.removeprefix("obs."): torch.from_numpy(np.ascontiguousarray(v)) if v.dtype == np.uint8
+           else torch.from_numpy(v.astype(np.float32)) for k, v in arrays.items() if k.startswith("obs.")}
     tr, va = split_episodes(arrays["episode"], fraction, seed, world)
     return WorldData(obs, torch.from_numpy(arrays["action"].astype(np.float32)), torch.from_numpy(tr),
                      torch.from_numpy(va))
@@ -104,13 +105,50 @@ class TrainConfig:
     weight_decay: float
     betas: tuple[float, float]
     patience: int
+    updates: int | None = None  # optimiser steps this round at most (caps `epochs`)
+    precision: str = "fp32"  # of the training forward pass: "fp32" or "bf16" (autocast)
+
+    def epochs_for(self, data: dict[str, WorldData]) -> int:
+        """This round's epochs: `epochs`, or fewer where `updates` runs out first."""
+        if self.updates is None:
+            return self.epochs
+        return max(1, min(self.epochs, self.updates // steps_per_epoch(data, self.batch)))
 
 
-def _loss(policy: Any, data: dict[str, WorldData], rows: dict[str, Tensor]) -> Tensor:
-    batch = {w: {k: v[rows[w]] for k, v in d.obs.items()} for w, d in data.items()}
-    pred = policy(batch)
-    losses = [((pred[w] - data[w].action[rows[w]]) ** 2).sum(dim=-1).mean() for w in data]
-    return torch.stack(losses).mean()
+def steps_per_epoch(data: dict[str, WorldData], batch: int) -> int:
+    """One epoch passes once over the largest world's training rows."""
+    return max(1, math.ceil(max(len(d.train_rows) for d in data.values()) / batch))
+
+
+def _inputs(v: Tensor, rows: Tensor) -> Tensor:
+    x = v[rows]
+    return x.float().div_(255.0) if x.dtype == torch.uint8 else x
+
+
+def _squared_errors(policy: Any, data: dict[str, WorldData], rows: dict[str, Tensor],
+                    precision: str = "fp32") -> dict[str, Tensor]:
+    """Each world's per-sample squared action error, summed over action dimensions."""
+    batch = {w: {k: _inputs(v, rows[w]) for k, v in d.obs.items()} for w, d in data.items()}
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
+        pred = policy(batch)
+    return {w: ((pred[w].float() - data[w].action[rows[w]]) ** 2).sum(dim=-1) for w in data}
+
+
+def _loss(policy: Any, data: dict[str, WorldData], rows: dict[str, Tensor], precision: str = "fp32") -> Tensor:
+    return torch.stack([e.mean() for e in _squared_errors(policy, data, rows, precision).values()]).mean()
+
+
+def _validation_loss(policy: Any, data: dict[str, WorldData], chunk: int = 256) -> float:
+    """`_loss` over every validation row, in float32, `chunk` rows per world at a
+    time (all of reach_colors' validation images at once would take gigabytes)."""
+    sums = {w: 0.0 for w in data}
+    longest = max(len(d.val_rows) for d in data.values())
+    for start in range(0, longest, chunk):
+        part = {w: d for w, d in data.items() if start < len(d.val_rows)}
+        errors = _squared_errors(policy, part, {w: d.val_rows[start:start + chunk] for w, d in part.items()})
+        for w, e in errors.items():
+            sums[w] += float(e.sum())
+    return float(np.mean([sums[w] / len(d.val_rows) for w, d in data.items()]))
 
 
 def train_round(program: Any, bank: Any, data: dict[str, WorldData], cfg: TrainConfig, state_dir: Path,
@@ -127,9 +165,9 @@ def train_round(program: Any, bank: Any, data: dict[str, WorldData], cfg: TrainC
     start = 0
     if (state_dir / "last" / "state.json").exists():
         start, history = _restore(bank, opt, params, state_dir)
-    steps = max(1, math.ceil(max(len(d.train_rows) for d in data.values()) / cfg.batch))
+    steps = steps_per_epoch(data, cfg.batch)
     has_val = all(len(d.val_rows) > 0 for d in data.values())
-    for epoch in range(start, cfg.epochs):
+    for epoch in range(start, cfg.epochs_for(data)):
         if history.done:
             break
         t0 = time.perf_counter()
@@ -140,14 +178,14 @@ def train_round(program: Any, bank: Any, data: dict[str, WorldData], cfg: TrainC
         total = 0.0
         for s in range(steps):
             rows = {w: _cycle(orders[w], s * cfg.batch, cfg.batch) for w in worlds}
-            loss = _loss(policy, data, rows)
+            loss = _loss(policy, data, rows, cfg.precision)
             flat.zero_grad()
             loss.backward()
             opt.step()
             total += float(loss.detach())
         policy.eval()
         with torch.no_grad():
-            val = float(_loss(policy, data, {w: d.val_rows for w, d in data.items()})) if has_val else total / steps
+            val = _validation_loss(policy, data) if has_val else total / steps
         row = {"round": cfg.round, "epoch": epoch, "train_loss": total / steps, "val_loss": val,
                "seconds": time.perf_counter() - t0}
         history.rows.append(row)

@@ -99,7 +99,11 @@ class TrainSettings(Params):
 
     `expert` (one, or a list: per world the first that handles its task),
     `method`, `optimizer`, `batch` samples per world, `demos` expert episodes
-    per world, `epochs`, `steps` (environment steps, RL methods), `episodes`
+    per world, `epochs`, `updates` (optimiser steps of a supervised run in
+    all, split over its rounds like `epochs` and capping them: a wall-time
+    budget for compute-bound image modules), `precision` of the training
+    forward pass (`"bf16"`: bfloat16 autocast, weights and optimiser in
+    float32), `steps` (environment steps, RL methods), `episodes`
     (collected episodes, e.g. grasps), a `validation` fraction with early
     stopping after `patience` epochs, `worlds` trained (`"train"`,
     `"holdout"`, `"all"` or a list of world names), `tasks` drawn by
@@ -115,6 +119,8 @@ class TrainSettings(Params):
     batch: PositiveInt = 25
     demos: PositiveInt = 10
     epochs: PositiveInt = 100
+    updates: PositiveInt | None = None
+    precision: Literal["fp32", "bf16"] = "fp32"
     steps: PositiveInt | None = None
     episodes: PositiveInt | None = None
     validation: Probability = 0.0

@@ -59,3 +59,24 @@ def test_every_submodule_records_its_spec_span() -> None:
         assert m.span is not None and m.span.file.endswith("reach_colors.compo"), name
         for layer in m.layers:
             assert layer.span is not None and Path(layer.span.file).name == "modules.compo"
+
+
+def test_spatial_softmax_gives_each_channels_expected_pixel_position() -> None:
+    from compodsl.lower.layers import SpatialSoftmax
+
+    h, w = 4, 5
+    layer = SpatialSoftmax(h, w)
+    x = torch.full((1, 2, h, w), -1e4)
+    x[0, 0, 1, 3] = 0.0  # channel 0 peaks at row 1, column 3
+    x[0, 1, 3, 0] = 0.0  # channel 1 at row 3, column 0
+    out = layer(x, {})
+    cols, rows = torch.linspace(-1, 1, w), torch.linspace(-1, 1, h)
+    assert torch.allclose(out, torch.tensor([[cols[3], cols[0], rows[1], rows[3]]]), atol=1e-6)
+    # a uniform map's expectation is the image centre
+    assert torch.allclose(layer(torch.zeros(1, 3, h, w), {}), torch.zeros(1, 6), atol=1e-6)
+    # equal to the elementwise definition on random maps, channels_last input included
+    r = torch.randn(3, 2, h, w, generator=torch.Generator().manual_seed(0))
+    p = torch.softmax(r.flatten(2), dim=-1)
+    want = torch.cat([(p * cols.repeat(h)).sum(-1), (p * rows.repeat_interleave(w)).sum(-1)], dim=-1)
+    assert torch.allclose(layer(r, {}), want, atol=1e-6)
+    assert torch.allclose(layer(r.contiguous(memory_format=torch.channels_last), {}), want, atol=1e-6)

@@ -86,3 +86,52 @@ def test_weight_decay_does_not_depend_on_the_labels_scale(tmp_path: Path) -> Non
     shrink = (1 - 1e-3 * 10.0) ** 12
     assert norm["small"] / norm["plain"] == pytest.approx(shrink, abs=0.02)
     assert norm["large"] / norm["plain"] == pytest.approx(shrink, abs=0.02)
+
+
+def test_updates_cap_the_rounds_epochs(tmp_path: Path) -> None:
+    """48 training rows at batch 16 are 3 steps an epoch: 7 updates allow 2 epochs of the 60."""
+    program = compodsl.compile(TINY)
+    cfg = _cfg(updates=7, patience=100)
+    data = _noise_data(program)
+    assert cfg.epochs_for(data) == 2 and _cfg().epochs_for(data) == 60
+    hist = train_round(program, program.new_bank(0), data, cfg, tmp_path / "r0")
+    assert len(hist.rows) == 2
+
+
+def _image_data(program: compodsl.Program, n: int = 12) -> dict[str, WorldData]:
+    """Random observations of every training world of an image spec, the image as bytes."""
+    gen = torch.Generator().manual_seed(0)
+    data = {}
+    for w in program.train_worlds():
+        obs: dict[str, torch.Tensor] = {}
+        for k, shape in program.policy(w).obs_shapes().items():
+            obs[k] = (torch.randint(0, 256, (n, *shape), generator=gen, dtype=torch.uint8) if k == "image"
+                      else torch.randn((n, *shape), generator=gen))
+        action = torch.randn(n, program.compilation.need_shapes().action_size(w), generator=gen)
+        data[w.name] = WorldData(obs, action, torch.arange(0, n - 4), torch.arange(n - 4, n))
+    return data
+
+
+def test_uint8_images_train_as_their_unit_floats(tmp_path: Path) -> None:
+    """Images are kept as bytes and scaled per batch: the same training as float images in [0, 1]."""
+    program = compodsl.compile(Path(__file__).parents[2] / "specs/modular/reach_colors.compo")
+    as_bytes = _image_data(program)
+    as_floats = {w: WorldData({**d.obs, "image": d.obs["image"].float() / 255.0}, d.action, d.train_rows,
+                              d.val_rows) for w, d in as_bytes.items()}
+    a = train_round(program, program.new_bank(0), as_bytes, _cfg(epochs=2, batch=4, lr=1e-3), tmp_path / "b")
+    b = train_round(program, program.new_bank(0), as_floats, _cfg(epochs=2, batch=4, lr=1e-3), tmp_path / "f")
+    assert [r["val_loss"] for r in a.rows] == [r["val_loss"] for r in b.rows]
+    assert a.rows[0]["val_loss"] != a.rows[1]["val_loss"]  # it trained
+
+
+def test_bf16_forward_trains_close_to_float32(tmp_path: Path) -> None:
+    """bfloat16 autocast changes the arithmetic (8-bit mantissa), not what is learned:
+    the round's losses differ from float32's but stay within a few percent."""
+    program = compodsl.compile(TINY)
+    data = _noise_data(program)
+    f32 = train_round(program, program.new_bank(0), data, _cfg(epochs=4, patience=100), tmp_path / "f32")
+    b16 = train_round(program, program.new_bank(0), data, _cfg(epochs=4, patience=100, precision="bf16"),
+                      tmp_path / "b16")
+    a, b = [r["train_loss"] for r in f32.rows], [r["train_loss"] for r in b16.rows]
+    assert a != b
+    assert all(abs(x - y) <= 0.05 * x for x, y in zip(a, b, strict=True))
