@@ -145,7 +145,7 @@ def test_training_on_the_spec_losses_lowers_them(full: Program, world: GridModel
 
 def test_budgets_override_the_train_block(full: Program) -> None:
     quick, whole = cpv.train_settings(full.spec, "quick"), cpv.train_settings(full.spec, "full")
-    assert (quick.demos, quick.epochs) == (200, 1) and (whole.demos, whole.epochs) == (40000, 12)
+    assert (quick.demos, quick.epochs) == (200, 1) and (whole.demos, whole.epochs) == (40000, 24)
     assert [c.target for c in quick.constraints] == ["imitation", "homomorphism", "pair"]
     with pytest.raises(CompoError, match="no budget `huge`"):
         cpv.train_settings(full.spec, "huge")
