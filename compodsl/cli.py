@@ -357,6 +357,8 @@ def run_(
     resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --out from its last checkpoint.")] = False,
     workers: Annotated[int, typer.Option("--workers", help="Processes for collection and evaluation "
                                          "(0: one per CPU at the full budget, inline at quick).")] = 0,
+    threads: Annotated[int, typer.Option("--threads", min=1, help="Torch threads for training and evaluation "
+                                         "(more pays only on an otherwise idle machine).")] = 1,
 ) -> None:
     """Collect expert data, train the training worlds jointly, evaluate every world against the baselines, report."""
     from compodsl.errors import CompoError
@@ -365,7 +367,8 @@ def run_(
 
     if not spec.exists():
         raise _usage(f"no such file: {spec}")
-    opts = RunOptions(spec, backend, budget.value, seed, out, resume, workers, progress=sys.stderr.isatty())
+    opts = RunOptions(spec, backend, budget.value, seed, out, resume, workers, threads,
+                      progress=sys.stderr.isatty())
     try:
         rep = run_pipeline(opts)
     except CompoError as e:

@@ -51,6 +51,7 @@ class RunOptions:
     out: Path | None = None
     resume: bool = False
     workers: int = 1  # collection/evaluation processes; 0: one per CPU for `full`, inline for `quick`
+    threads: int = 1  # torch threads of training and evaluation (more only pays on an otherwise idle machine)
     progress: bool = True
     stop_after: str | None = None  # tests: raise Interrupted after this stage ("collect:1", "train:0@2")
 
@@ -103,9 +104,11 @@ def run(opts: RunOptions, executor: Executor | None = None) -> dict[str, Any]:
     import torch
 
     threads = torch.get_num_threads()
-    # One thread: the networks are small and these CPUs are shared; more
-    # threads oversubscribe them (measured 30x slower per training step).
-    torch.set_num_threads(1)
+    # One thread by default: the networks are small and these CPUs are shared;
+    # more threads beside another busy process oversubscribe them (measured 30x
+    # slower per state-bank step, 10x per image step). On an idle machine the
+    # image step gains from two (0.24 -> 0.14 s, bench/image_step.py).
+    torch.set_num_threads(max(1, opts.threads))
     try:
         return _run(opts, executor)
     finally:

@@ -95,3 +95,23 @@ def test_missing_budget_is_a_diagnostic(tmp_path: Path) -> None:
     with pytest.raises(CompoError, match="no budget `full`") as e:
         _tiny(tmp_path / "x", budget="full")
     assert e.value.diagnostics[0].span is not None
+
+
+def test_threads_apply_to_the_run_and_are_restored(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """`--threads N` sets torch's threads while the run trains and evaluates, and leaves the caller's as they were."""
+    import torch
+
+    from compodsl.runtime import run as run_module
+
+    seen: list[int] = []
+    real = run_module._run
+
+    def spy(opts: RunOptions, executor: object) -> dict:
+        seen.append(torch.get_num_threads())
+        return real(opts, executor)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(run_module, "_run", spy)
+    before = torch.get_num_threads()
+    _tiny(tmp_path / "t", threads=2)
+    _tiny(tmp_path / "u")
+    assert seen == [2, 1] and torch.get_num_threads() == before
