@@ -139,14 +139,20 @@ def policy_of(setup: Setup, world: str, checkpoint: str, swap: tuple[str, str] |
     return policy
 
 
+def policy_input(t: Any) -> Any:
+    """A tensor as the policy reads it: float32, uint8 images scaled to [0, 1]."""
+    import torch
+
+    return t.float().div_(255.0) if t.dtype == torch.uint8 else t.float()
+
+
 def obs_tensors(obs: dict[str, np.ndarray], batch: bool = True) -> dict[str, Any]:
-    """Observation arrays as the policy's float32 inputs (images scaled to [0, 1])."""
+    """Observation arrays as the policy's float32 inputs (`policy_input`)."""
     import torch
 
     out = {}
     for k, v in obs.items():
-        a = np.asarray(v)
-        t = torch.from_numpy(a.astype(np.float32) / 255.0 if a.dtype == np.uint8 else a.astype(np.float32))
+        t = policy_input(torch.from_numpy(np.ascontiguousarray(v)))
         out[k] = t.unsqueeze(0) if batch else t
     return out
 

@@ -78,12 +78,12 @@ class RunPlan:
     @property
     def epochs_per_round(self) -> int:
         """The budget's `epochs` split over the rounds (each warm-starts from the last)."""
-        return max(1, -(-self.train.epochs // self.rounds))
+        return _per_round(self.train.epochs, self.rounds)
 
     @property
     def updates_per_round(self) -> int | None:
         """The budget's `updates` (optimiser steps in all) split over the rounds, if set."""
-        return None if self.train.updates is None else max(1, -(-self.train.updates // self.rounds))
+        return None if self.train.updates is None else _per_round(self.train.updates, self.rounds)
 
     def expert_for(self, program: Program, world: World) -> ExpertChoice:
         from compodsl.scene import lower
@@ -97,6 +97,11 @@ class RunPlan:
                                     f"`{world.name}`)", None, "add an expert that handles it, e.g. one of: " +
                                     ", ".join(k.name for k in registry.kinds("expert")
                                               if kind in getattr(k.schema, "handles", ()))))
+
+
+def _per_round(total: int, rounds: int) -> int:
+    """A budget's total split over the rounds, rounded up, at least 1."""
+    return max(1, -(-total // rounds))
 
 
 def _one(spec: ir.Spec, cls: type[Any], what: str) -> Any:
@@ -177,7 +182,7 @@ def make_plan(program: Program, budget: str) -> RunPlan:
         last = int(mp.last)
     baselines = tuple(_baseline(v, program) for v in e_raw.get("baselines", []))
     validation = float(train.validation) or DEFAULT_VALIDATION
-    per_round = max(1, -(-train.epochs // (dagger + 1)))
+    per_round = _per_round(train.epochs, dagger + 1)
     patience = int(train.patience) if train.patience else max(3, per_round // 10)
     return RunPlan(budget, train, tuple(experts), dagger, noise, lr, wd, betas, validation, patience,
                    evaluate, metric, last, baselines)

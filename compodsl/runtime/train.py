@@ -50,7 +50,7 @@ from torch import Tensor
 from compodsl import checkpoint as ckpt
 from compodsl.lower.flat import FlatParameters
 from compodsl.runtime import files
-from compodsl.runtime.collect import episode_seed
+from compodsl.runtime.collect import episode_seed, policy_input
 
 
 @dataclass
@@ -121,8 +121,7 @@ def steps_per_epoch(data: dict[str, WorldData], batch: int) -> int:
 
 
 def _inputs(v: Tensor, rows: Tensor) -> Tensor:
-    x = v[rows]
-    return x.float().div_(255.0) if x.dtype == torch.uint8 else x
+    return policy_input(v[rows])  # type: ignore[no-any-return]
 
 
 def _squared_errors(policy: Any, data: dict[str, WorldData], rows: dict[str, Tensor],
