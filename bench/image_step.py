@@ -7,17 +7,24 @@ convolutions, spatial softmax, dense, 12-unit bottleneck). Configurations,
 timed in one run on the same data, steps interleaved so that they share the
 machine's load:
 
-- `fp32/elementwise`: the spatial softmax as an elementwise product and sum
-  over H*W (the implementation before this bench), float32: the baseline;
-- `fp32`: the spatial softmax as one matmul (`compodsl.lower.layers`);
+- `stride1/fp32/elementwise`: the task module as first written (both
+  convolutions at stride 1) with the spatial softmax as an elementwise
+  product and sum over H*W, float32: the baseline;
+- `stride1/fp32`: the same with the spatial softmax as one matmul
+  (`compodsl.lower.layers`);
+- `fp32`: the shipped module, whose first convolution has stride 2 (as in
+  GPS's feature-point network), matmul softmax;
 - `fp32/channels_last`: the same with convolutions in channels_last;
 - `bf16`: the training forward under bfloat16 autocast (`precision = "bf16"`),
   what `specs/modular/reach_colors.compo` trains with;
 - each of `fp32` and `bf16` at `--threads` threads as well (default 2), for an
   otherwise idle machine.
 
-Prints one line per configuration and one JSON line: ratio = baseline time /
-`bf16` time at one thread (> 1: faster).
+bf16 pays only where the CPU has it in hardware (AMX or AVX-512 BF16); elsewhere
+torch emulates it and it is several times slower than fp32, which is why the
+spec asks for `precision = "auto"`. Prints one line per configuration and one
+JSON line: ratio = baseline time / the time of the step the spec trains with on
+this machine (`auto` resolved, one thread; > 1: faster).
 
     python bench/image_step.py [--rounds N] [--threads T]
 """
@@ -27,7 +34,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import statistics
+import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -38,6 +47,7 @@ from multiworld import batch_for
 import compodsl
 from compodsl.lower import layers
 from compodsl.lower.flat import FlatParameters
+from compodsl.runtime.train import native_bf16, resolve_precision
 
 ROOT = Path(__file__).resolve().parents[1]
 SPEC = "specs/modular/reach_colors.compo"
@@ -49,8 +59,21 @@ def elementwise_spatial_softmax(self: layers.SpatialSoftmax, x: torch.Tensor, en
     return torch.cat([(p * self.grid[:, 0]).sum(-1), (p * self.grid[:, 1]).sum(-1)], dim=-1)
 
 
-def make_step(precision: str, channels_last: bool) -> Callable[[], float]:
-    program = compodsl.compile(ROOT / SPEC)
+STRIDE2 = "conv 10 3x3 stride = 2 -> relu"
+
+
+def stride1_specs(folder: Path) -> Path:
+    """A copy of specs/ whose image task module has both convolutions at stride 1."""
+    shutil.copytree(ROOT / "specs", folder / "specs")
+    lib = folder / "specs" / "lib" / "modules.compo"
+    text = lib.read_text()
+    assert STRIDE2 in text, "the image task module changed: update this bench"
+    lib.write_text(text.replace(STRIDE2, "conv 10 3x3 -> relu"))
+    return folder / "specs"
+
+
+def make_step(precision: str, channels_last: bool, specs: Path = ROOT / "specs") -> Callable[[], float]:
+    program = compodsl.compile(specs / Path(SPEC).relative_to("specs"))
     torch.manual_seed(0)
     bank = program.new_bank(seed=0).train()
     flat = FlatParameters(bank.parameters())
@@ -80,7 +103,9 @@ def main() -> None:
     os.chdir(ROOT)
     matmul = layers.SpatialSoftmax.forward
     configs: dict[str, tuple[Callable[[], float], int, bool]] = {}  # name -> (step, threads, elementwise)
-    configs["fp32/elementwise"] = (make_step("fp32", False), 1, True)
+    old = stride1_specs(Path(tempfile.mkdtemp(prefix="image_step-")))
+    configs["stride1/fp32/elementwise"] = (make_step("fp32", False, old), 1, True)
+    configs["stride1/fp32"] = (make_step("fp32", False, old), 1, False)
     configs["fp32"] = (make_step("fp32", False), 1, False)
     configs["fp32/channels_last"] = (make_step("fp32", True), 1, False)
     configs["bf16"] = (make_step("bf16", False), 1, False)
@@ -96,12 +121,17 @@ def main() -> None:
             if r:
                 times[name].append(time.perf_counter() - t)
     layers.SpatialSoftmax.forward = matmul  # type: ignore[method-assign]
+    shutil.rmtree(old.parent, ignore_errors=True)
     best = {k: min(v) for k, v in times.items()}
+    base = best["stride1/fp32/elementwise"]
     for k, v in times.items():
-        print(f"{k:22s} min {best[k] * 1e3:7.1f} ms  median {statistics.median(v) * 1e3:7.1f} ms  "
-              f"x{best['fp32/elementwise'] / best[k]:.2f}")
-    print(json.dumps({"bench": "image_step", "ratio": round(best["fp32/elementwise"] / best["bf16"], 3),
-                      "baseline": "fp32/elementwise, 1 thread", "candidate": "bf16, 1 thread",
+        print(f"{k:26s} min {best[k] * 1e3:7.1f} ms  median {statistics.median(v) * 1e3:7.1f} ms  x{base / best[k]:.2f}")
+    spec_step = resolve_precision("auto")
+    print(f"native bf16 on this CPU: {native_bf16()}; the spec trains in {spec_step} here")
+    print(json.dumps({"bench": "image_step", "ratio": round(base / best[spec_step], 3),
+                      "baseline": "stride-1 task module, fp32, elementwise spatial softmax, 1 thread",
+                      "candidate": f"the shipped task module, precision auto ({spec_step}), 1 thread",
+                      "native_bf16": native_bf16(),
                       "seconds": {k: round(v, 4) for k, v in best.items()}, "rounds": args.rounds,
                       "load": os.getloadavg()[0]}))
 

@@ -22,6 +22,7 @@ import atexit
 import concurrent.futures as cf
 import multiprocessing as mp
 import zlib
+from collections import OrderedDict
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol, TypeVar
@@ -92,7 +93,13 @@ class Setup:
 
 
 _PROGRAMS: dict[tuple[str, str | None], Any] = {}
-_ENVS: dict[tuple[str, str | None, str, str, int], Any] = {}
+_ENVS: OrderedDict[tuple[str, str | None, str, str, int], Any] = OrderedDict()
+#: envs a process keeps, other worlds' least recently used closed first (a world's own
+#: are never closed for it, so one job may exceed the cap). Jobs come world by world,
+#: so a few worlds' lockstep envs are reused; an image env holds 20-30 MB (model,
+#: data, renderer or PyBullet client), and reach_colors' 12 worlds x 12 lockstep
+#: envs kept 3-4 GB in every process for the whole run.
+MAX_ENVS = 32
 
 
 @atexit.register
@@ -115,9 +122,15 @@ def program_of(setup: Setup) -> Any:
 def env_of(setup: Setup, world: str, index: int = 0) -> Any:
     """The `index`-th env of a world in this process (episodes run in lockstep on several)."""
     key = (setup.spec, setup.universe, setup.backend, world, index)
-    if key not in _ENVS:
-        _ENVS[key] = program_of(setup).make_env(world, setup.backend)
-    return _ENVS[key]
+    if key in _ENVS:
+        _ENVS.move_to_end(key)
+        return _ENVS[key]
+    # never another env of this world: a job's lockstep envs are all in use together
+    others = [k for k in _ENVS if k[:4] != key[:4]]
+    for old in others[:max(0, len(_ENVS) + 1 - MAX_ENVS)]:
+        _ENVS.pop(old).close()
+    env = _ENVS[key] = program_of(setup).make_env(world, setup.backend)
+    return env
 
 
 def policy_of(setup: Setup, world: str, checkpoint: str, swap: tuple[str, str] | None = None) -> Any:

@@ -35,7 +35,7 @@ from compodsl.runtime.collect import Executor, LocalExecutor, Setup, collect, jo
 from compodsl.runtime.evaluate import EvalJob, evaluate_world
 from compodsl.runtime.frames import FrameJob, final_frames
 from compodsl.runtime.plan import FinetunePlan, RunPlan, finetune_plans, is_finetune, make_plan
-from compodsl.runtime.train import Interrupted, TrainConfig, train_round, world_data
+from compodsl.runtime.train import Interrupted, TrainConfig, resolve_precision, train_round, world_data
 
 STATE = "state.json"
 OWNED = ("data", "train", "ppo", "checkpoints", "plots", "eval", STATE, "report.json", "report.md", "metrics.csv",
@@ -217,7 +217,8 @@ class Pipeline(Stages):
         data = {w: world_data(merge([files.read_arrays(self.data_file(k, w)) for k in range(r + 1)]),
                               plan.validation, opts.seed, w) for w in self.train_worlds}
         cfg = TrainConfig(opts.seed, r, plan.epochs_per_round, plan.train.batch, plan.lr, plan.weight_decay,
-                          plan.betas, plan.patience, plan.updates_per_round, plan.train.precision)
+                          plan.betas, plan.patience, plan.updates_per_round,
+                          resolve_precision(plan.train.precision))
         rows = sum(len(d.train_rows) for d in data.values())
         tick = self.bars.task(f"train round {r} ({rows} rows)", cfg.epochs_for(data))
         stop = None
@@ -288,7 +289,8 @@ class Pipeline(Stages):
                     "plan": {"rounds": plan.rounds, "epochs_per_round": plan.epochs_per_round,
                              "demos": plan.train.demos, "batch": plan.train.batch, "noise": plan.noise,
                              "lr": plan.lr, "weight_decay": plan.weight_decay, "validation": plan.validation,
-                             "patience": plan.patience, "workers": self.workers},
+                             "patience": plan.patience, "workers": self.workers,
+                             "precision": resolve_precision(plan.train.precision)},
                     "command": report.command_line(), "stages": self.state["done"]}
         metric = report.metric_name(plan.metric, plan.metric_last)
         wall["report"] = 0.0

@@ -106,13 +106,30 @@ class TrainConfig:
     betas: tuple[float, float]
     patience: int
     updates: int | None = None  # optimiser steps this round at most (caps `epochs`)
-    precision: str = "fp32"  # of the training forward pass: "fp32" or "bf16" (autocast)
+    precision: str = "fp32"  # of the training forward pass: "fp32" or "bf16" (autocast; see resolve_precision)
 
     def epochs_for(self, data: dict[str, WorldData]) -> int:
         """This round's epochs: `epochs`, or fewer where `updates` runs out first."""
         if self.updates is None:
             return self.epochs
         return max(1, min(self.epochs, self.updates // steps_per_epoch(data, self.batch)))
+
+
+def native_bf16() -> bool:
+    """Whether this CPU multiplies bfloat16 in hardware (AMX tiles or AVX-512
+    BF16). Elsewhere torch emulates it: reach_colors' bf16 step took 4.9 s on
+    an AVX2-only EPYC against 0.63 s in float32, and 0.24 s against 0.47 s on
+    a Xeon with AMX."""
+    cpu = torch.cpu
+    return bool(cpu._is_amx_tile_supported() or cpu._is_avx512_bf16_supported())
+
+
+def resolve_precision(setting: str) -> str:
+    """The training forward's precision on this machine: `auto` is bf16 where
+    the CPU has native bf16, fp32 elsewhere; `fp32` and `bf16` are taken as given."""
+    if setting == "auto":
+        return "bf16" if native_bf16() else "fp32"
+    return setting
 
 
 def steps_per_epoch(data: dict[str, WorldData], batch: int) -> int:

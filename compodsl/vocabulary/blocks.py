@@ -103,7 +103,9 @@ class TrainSettings(Params):
     all, split over its rounds like `epochs` and capping them: a wall-time
     budget for compute-bound image modules), `precision` of the training
     forward pass (`"bf16"`: bfloat16 autocast, weights and optimiser in
-    float32), `steps` (environment steps, RL methods), `episodes`
+    float32; `"auto"`: bf16 where the CPU multiplies bf16 natively (AMX or
+    AVX-512 BF16), fp32 elsewhere, where emulated bf16 is several times
+    slower than fp32), `steps` (environment steps, RL methods), `episodes`
     (collected episodes, e.g. grasps), a `validation` fraction with early
     stopping after `patience` epochs, `worlds` trained (`"train"`,
     `"holdout"`, `"all"` or a list of world names), `tasks` drawn by
@@ -120,7 +122,7 @@ class TrainSettings(Params):
     demos: PositiveInt = 10
     epochs: PositiveInt = 100
     updates: PositiveInt | None = None
-    precision: Literal["fp32", "bf16"] = "fp32"
+    precision: Literal["fp32", "bf16", "auto"] = "fp32"
     steps: PositiveInt | None = None
     episodes: PositiveInt | None = None
     validation: Probability = 0.0

@@ -13,7 +13,7 @@ import torch
 
 import compodsl
 from compodsl import checkpoint
-from compodsl.runtime.train import Interrupted, TrainConfig, WorldData, train_round
+from compodsl.runtime.train import Interrupted, TrainConfig, WorldData, resolve_precision, train_round
 
 TINY = Path(__file__).parent / "tiny_reach.compo"
 
@@ -135,3 +135,26 @@ def test_bf16_forward_trains_close_to_float32(tmp_path: Path) -> None:
     a, b = [r["train_loss"] for r in f32.rows], [r["train_loss"] for r in b16.rows]
     assert a != b
     assert all(abs(x - y) <= 0.05 * x for x, y in zip(a, b, strict=True))
+
+
+@pytest.mark.parametrize(("amx", "avx512_bf16", "expected"),
+                         [(True, False, "bf16"), (False, True, "bf16"), (False, False, "fp32")])
+def test_auto_precision_follows_the_cpus_native_bf16(monkeypatch: pytest.MonkeyPatch, amx: bool, avx512_bf16: bool,
+                                                     expected: str) -> None:
+    """`precision = "auto"` trains in bf16 only where the CPU has it in hardware
+    (emulated bf16 was 8x slower than fp32 on an AVX2-only EPYC); the explicit
+    settings are taken as given on every CPU."""
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: amx)
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: avx512_bf16)
+    assert resolve_precision("auto") == expected
+    assert resolve_precision("fp32") == "fp32"
+    assert resolve_precision("bf16") == "bf16"
+
+
+def test_a_spec_may_ask_for_auto_precision() -> None:
+    text = TINY.read_text()
+    assert "train {" in text
+    spec = compodsl.parse(text.replace("train {", 'train {\n  precision = "auto"', 1), str(TINY))
+    from compodsl.runtime.plan import make_plan
+
+    assert make_plan(compodsl.compile(spec), "quick").train.precision == "auto"
