@@ -37,6 +37,7 @@ from __future__ import annotations
 import json
 import math
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -126,9 +127,14 @@ def native_bf16() -> bool:
 
 def resolve_precision(setting: str) -> str:
     """The training forward's precision on this machine: `auto` is bf16 where
-    the CPU has native bf16, fp32 elsewhere; `fp32` and `bf16` are taken as given."""
+    the CPU has native bf16, fp32 elsewhere; `fp32` and `bf16` are taken as
+    given (an emulated `bf16` with a warning)."""
     if setting == "auto":
         return "bf16" if native_bf16() else "fp32"
+    if setting == "bf16" and not native_bf16():
+        warnings.warn("precision = \"bf16\" on a CPU without native bf16 (no AMX, no AVX-512 BF16): torch "
+                      "emulates it, several times slower than fp32; `precision = \"auto\"` picks fp32 here",
+                      RuntimeWarning, stacklevel=2)
     return setting
 
 

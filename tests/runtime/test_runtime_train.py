@@ -148,7 +148,11 @@ def test_auto_precision_follows_the_cpus_native_bf16(monkeypatch: pytest.MonkeyP
     monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: avx512_bf16)
     assert resolve_precision("auto") == expected
     assert resolve_precision("fp32") == "fp32"
-    assert resolve_precision("bf16") == "bf16"
+    if expected == "bf16":
+        assert resolve_precision("bf16") == "bf16"
+    else:
+        with pytest.warns(RuntimeWarning, match="without native bf16"):
+            assert resolve_precision("bf16") == "bf16"
 
 
 def test_a_spec_may_ask_for_auto_precision() -> None:
