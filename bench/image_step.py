@@ -16,7 +16,8 @@ machine's load:
   GPS's feature-point network), matmul softmax;
 - `fp32/channels_last`: the same with convolutions in channels_last;
 - `bf16`: the training forward under bfloat16 autocast (`precision = "bf16"`),
-  what `specs/modular/reach_colors.compo` trains with;
+  what `specs/modular/reach_colors.compo` (`precision = "auto"`) trains with
+  on a CPU with native bf16;
 - each of `fp32` and `bf16` at `--threads` threads as well (default 2), for an
   otherwise idle machine.
 

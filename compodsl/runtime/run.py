@@ -185,6 +185,7 @@ class Pipeline(Stages):
         self.train_worlds = [w.name for w in program.train_worlds()]
         self.experts = {w.name: plan.expert_for(program, w).as_job() for w in program.worlds}
         self.methods = ["composed", *(b.label for b in plan.baselines)]
+        self.precision = resolve_precision(plan.train.precision)  # once: `auto` resolved on this machine
         self.bank = program.new_bank(opts.seed)
         supervised = next((b.name for b in program.spec.of_kind(ir.Train) if not is_finetune(b)), None)
         self.finetunes = finetune_plans(program, opts.budget, supervised)
@@ -217,8 +218,7 @@ class Pipeline(Stages):
         data = {w: world_data(merge([files.read_arrays(self.data_file(k, w)) for k in range(r + 1)]),
                               plan.validation, opts.seed, w) for w in self.train_worlds}
         cfg = TrainConfig(opts.seed, r, plan.epochs_per_round, plan.train.batch, plan.lr, plan.weight_decay,
-                          plan.betas, plan.patience, plan.updates_per_round,
-                          resolve_precision(plan.train.precision))
+                          plan.betas, plan.patience, plan.updates_per_round, self.precision)
         rows = sum(len(d.train_rows) for d in data.values())
         tick = self.bars.task(f"train round {r} ({rows} rows)", cfg.epochs_for(data))
         stop = None
@@ -290,7 +290,7 @@ class Pipeline(Stages):
                              "demos": plan.train.demos, "batch": plan.train.batch, "noise": plan.noise,
                              "lr": plan.lr, "weight_decay": plan.weight_decay, "validation": plan.validation,
                              "patience": plan.patience, "workers": self.workers,
-                             "precision": resolve_precision(plan.train.precision)},
+                             "precision": self.precision},
                     "command": report.command_line(), "stages": self.state["done"]}
         metric = report.metric_name(plan.metric, plan.metric_last)
         wall["report"] = 0.0

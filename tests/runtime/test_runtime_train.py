@@ -13,6 +13,7 @@ import torch
 
 import compodsl
 from compodsl import checkpoint
+from compodsl.runtime.plan import make_plan
 from compodsl.runtime.train import Interrupted, TrainConfig, WorldData, resolve_precision, train_round
 
 TINY = Path(__file__).parent / "tiny_reach.compo"
@@ -159,6 +160,4 @@ def test_a_spec_may_ask_for_auto_precision() -> None:
     text = TINY.read_text()
     assert "train {" in text
     spec = compodsl.parse(text.replace("train {", 'train {\n  precision = "auto"', 1), str(TINY))
-    from compodsl.runtime.plan import make_plan
-
     assert make_plan(compodsl.compile(spec), "quick").train.precision == "auto"
