@@ -77,11 +77,12 @@ def make_step(precision: str, channels_last: bool, specs: Path = ROOT / "specs")
     program = compodsl.compile(specs / Path(SPEC).relative_to("specs"))
     torch.manual_seed(0)
     bank = program.new_bank(seed=0).train()
+    if channels_last:  # before flattening: the buffer keeps each weight's layout (converting after would unlink it)
+        bank.to(memory_format=torch.channels_last)
     flat = FlatParameters(bank.parameters())
+    assert flat.linked()
     opt = torch.optim.AdamW([flat.flat], lr=1e-3, weight_decay=0.005, fused=True)
     obs, targets = batch_for(program, 25, seed=1)
-    if channels_last:
-        bank.to(memory_format=torch.channels_last)
     policy = program.grouped([w.name for w in program.train_worlds()], bank)
 
     def step() -> float:

@@ -22,6 +22,17 @@ import torch
 from torch import Tensor, nn
 
 
+def _dense(p: Tensor) -> bool:
+    """Whether p's elements fill exactly numel() consecutive slots in some order of its dims."""
+    order = sorted(range(p.dim()), key=lambda d: p.stride(d))
+    expected = 1
+    for d in order:
+        if p.size(d) != 1 and p.stride(d) != expected:
+            return False
+        expected *= p.size(d)
+    return True
+
+
 class FlatParameters:
     """Parameters re-homed into one contiguous buffer (`flat`), gradients into `flat.grad`."""
 
@@ -43,10 +54,13 @@ class FlatParameters:
         with torch.no_grad():
             for p in self.params:
                 n = p.numel()
-                data = self.flat.data[offset:offset + n].view_as(p)
+                if not _dense(p):
+                    raise ValueError("FlatParameters needs dense parameters (contiguous in some dimension order)")
+                # the same strides as the parameter's: a channels_last convolution weight stays channels_last
+                data = self.flat.data[offset:offset + n].as_strided(p.shape, p.stride())
                 data.copy_(p.data)
                 p.data = data
-                grad = self.flat.grad[offset:offset + n].view_as(p)
+                grad = self.flat.grad[offset:offset + n].as_strided(p.shape, p.stride())
                 if p.grad is not None:
                     grad.copy_(p.grad)
                 p.grad = grad

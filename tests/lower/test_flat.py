@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 
+import pytest
 import torch
 from lower_helpers import program, random_obs
 
@@ -74,3 +75,24 @@ def test_a_flattened_bank_checkpoints_and_loads(tmp_path) -> None:  # type: igno
     checkpoint.load(fresh, tmp_path)
     for (k, a), (_, b) in zip(bank.state_dict().items(), fresh.state_dict().items(), strict=True):
         assert torch.equal(a, b), k
+
+
+def test_a_channels_last_weight_keeps_its_layout_and_trains() -> None:
+    """Each parameter keeps its strides in the buffer: a bank converted to channels_last before
+    flattening still trains through the buffer (a plain `view_as` would make it contiguous)."""
+    conv = torch.nn.Conv2d(3, 4, 3).to(memory_format=torch.channels_last)
+    flat = FlatParameters(conv.parameters())
+    assert conv.weight.is_contiguous(memory_format=torch.channels_last) and flat.linked()
+    before = conv.weight.detach().clone()
+    opt = flat.adam(lr=1e-2)
+    flat.zero_grad()
+    conv(torch.randn(2, 3, 8, 8)).square().mean().backward()
+    opt.step()
+    assert not torch.equal(conv.weight.detach(), before)
+
+
+def test_a_parameter_with_gaps_is_refused() -> None:
+    base = torch.zeros(4, 6)
+    gappy = torch.nn.Parameter(base[:, ::2])  # strides (6, 2): not dense
+    with pytest.raises(ValueError, match="dense"):
+        FlatParameters([gappy])
