@@ -156,12 +156,41 @@ def _squared_errors(policy: Any, data: dict[str, WorldData], rows: dict[str, Ten
     return {w: ((pred[w].float() - data[w].action[rows[w]]) ** 2).sum(dim=-1) for w in data}
 
 
-def _loss(policy: Any, data: dict[str, WorldData], rows: dict[str, Tensor], precision: str = "fp32") -> Tensor:
-    return torch.stack([e.mean() for e in _squared_errors(policy, data, rows, precision).values()]).mean()
+class EpochRows:
+    """One world's training rows for one epoch, in the order its steps read them.
+
+    Float fields and the actions are gathered once per epoch, so that a step reads
+    a slice (a view) instead of indexing every field of every world; uint8 images
+    are indexed and converted step by step (as float32 a round's images would not fit)."""
+
+    def __init__(self, d: WorldData, order: Tensor) -> None:
+        self.order = order
+        self.obs = {k: v if v.dtype == torch.uint8 else v[order] for k, v in d.obs.items()}
+        self.action = d.action[order]
+
+    def batch(self, start: int, n: int) -> tuple[dict[str, Tensor], Tensor]:
+        rows = slice(start, start + n)
+        obs = {k: policy_input(v[self.order[rows]]) if v.dtype == torch.uint8 else v[rows]
+               for k, v in self.obs.items()}
+        return obs, self.action[rows]
+
+
+def _batch_loss(policy: Any, epochs: dict[str, EpochRows], start: int, n: int, precision: str = "fp32") -> Tensor:
+    """Mean over worlds of each world's mean squared action error (summed over action dims), on
+    rows start..start+n of every world. Every world has n rows, so that is the sum of all squared
+    errors over n x worlds, computed per root module on its concatenated output (no split by world)."""
+    obs, target = {}, {}
+    for w, e in epochs.items():
+        obs[w], target[w] = e.batch(start, n)
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
+        groups = policy.forward_groups(obs)
+    sums = [((y.float() - (target[names[0]] if len(names) == 1 else torch.cat([target[w] for w in names]))) ** 2).sum()
+            for names, _, y in groups]
+    return torch.stack(sums).sum() / (n * len(epochs))
 
 
 def _validation_loss(policy: Any, data: dict[str, WorldData], chunk: int = 256) -> float:
-    """`_loss` over every validation row, in float32, `chunk` rows per world at a
+    """The training loss over every validation row, in float32, `chunk` rows per world at a
     time (all of reach_colors' validation images at once would take gigabytes)."""
     sums = {w: 0.0 for w in data}
     longest = max(len(d.val_rows) for d in data.values())
@@ -195,12 +224,12 @@ def train_round(program: Any, bank: Any, data: dict[str, WorldData], cfg: TrainC
         t0 = time.perf_counter()
         gen = torch.Generator().manual_seed(episode_seed(cfg.seed, "epoch", cfg.round, epoch))
         torch.manual_seed(episode_seed(cfg.seed, "dropout", cfg.round, epoch))
-        orders = {w: d.train_rows[torch.randperm(len(d.train_rows), generator=gen)] for w, d in data.items()}
+        epochs = {w: EpochRows(d, _cycle(d.train_rows[torch.randperm(len(d.train_rows), generator=gen)], 0,
+                                         steps * cfg.batch)) for w, d in data.items()}
         policy.train()
         total = 0.0
         for s in range(steps):
-            rows = {w: _cycle(orders[w], s * cfg.batch, cfg.batch) for w in worlds}
-            loss = _loss(policy, data, rows, cfg.precision)
+            loss = _batch_loss(policy, epochs, s * cfg.batch, cfg.batch, cfg.precision)
             flat.zero_grad()
             loss.backward()
             opt.step()

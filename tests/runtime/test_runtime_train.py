@@ -14,7 +14,15 @@ import torch
 import compodsl
 from compodsl import checkpoint
 from compodsl.runtime.plan import make_plan
-from compodsl.runtime.train import Interrupted, TrainConfig, WorldData, resolve_precision, train_round
+from compodsl.runtime.train import (
+    EpochRows,
+    Interrupted,
+    TrainConfig,
+    WorldData,
+    _batch_loss,
+    resolve_precision,
+    train_round,
+)
 
 TINY = Path(__file__).parent / "tiny_reach.compo"
 
@@ -161,3 +169,26 @@ def test_a_spec_may_ask_for_auto_precision() -> None:
     assert "train {" in text
     spec = compodsl.parse(text.replace("train {", 'train {\n  precision = "auto"', 1), str(TINY))
     assert make_plan(compodsl.compile(spec), "quick").train.precision == "auto"
+
+
+def test_the_step_loss_is_the_mean_of_each_worlds_mean_squared_error() -> None:
+    """The training step's loss (gathered once per epoch, summed per root module) equals the
+    per-world form: the mean over worlds of each world's mean over rows of the squared error summed
+    over action dims, on the rows the epoch's order gives, wrapping worlds with fewer rows."""
+    program = compodsl.compile(TINY)
+    bank = program.new_bank(0).eval()
+    data = _noise_data(program)
+    first = next(iter(data))
+    data[first] = WorldData(data[first].obs, data[first].action, torch.arange(0, 20), data[first].val_rows)
+    policy = program.grouped(list(data), bank)
+    gen = torch.Generator().manual_seed(3)
+    orders = {w: d.train_rows[torch.randperm(len(d.train_rows), generator=gen)] for w, d in data.items()}
+    epochs = {w: EpochRows(d, orders[w][torch.arange(0, 64) % len(orders[w])]) for w, d in data.items()}
+    for start in (0, 16, 48):
+        got = _batch_loss(policy, epochs, start, 16)
+        per_world = []
+        for w, d in data.items():
+            rows = orders[w][torch.arange(start, start + 16) % len(orders[w])]
+            pred = program.policy(w, bank=bank)({k: v[rows] for k, v in d.obs.items()})
+            per_world.append(((pred - d.action[rows]) ** 2).sum(-1).mean())
+        assert torch.allclose(got, torch.stack(per_world).mean(), rtol=1e-6, atol=0), start
