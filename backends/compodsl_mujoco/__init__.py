@@ -212,8 +212,9 @@ class MujocoSim:
         # MjData's arrays are fixed views: take them once (each attribute access costs a binding call)
         self._qpos_view, self._qvel_view, self._ctrl_view = self.data.qpos, self.data.qvel, self.data.ctrl
         self._site_xpos, self._sensordata = self.data.site_xpos, self.data.sensordata
-        self._xpos = self.data.xpos
+        self._xpos, self._qfrc_bias = self.data.xpos, self.data.qfrc_bias
         self._qpos_sl, self._qvel_sl = _as_slice(self.qpos_adr), _as_slice(self.dof_adr)
+        self._jacp, self._full_m = np.zeros((3, m.nv)), np.zeros((m.nv, m.nv))  # experts' query buffers
         mujoco.mj_forward(m, self.data)
 
     def _sync(self) -> None:
@@ -312,19 +313,20 @@ class MujocoSim:
     def site_jacobian(self, site: str) -> np.ndarray:
         if not self._fresh:
             self._sync()
-        jacp = np.zeros((3, self.model.nv))
+        jacp = self._jacp
         mujoco.mj_jacSite(self.model, self.data, jacp, None, self.site_ids[site])
-        return jacp[:, self.dof_adr]
+        return jacp[:, self._qvel_sl].copy()
 
     def mass_matrix(self) -> np.ndarray:
         """n x n joint-space inertia of the robot's joints (for experts; current after every step)."""
-        full = np.zeros((self.model.nv, self.model.nv))
+        full = self._full_m
         mujoco.mj_fullM(self.model, self.data, full)
-        return full[np.ix_(self.dof_adr, self.dof_adr)]
+        dofs = self._qvel_sl
+        return full[dofs, dofs].copy() if isinstance(dofs, slice) else full[np.ix_(dofs, dofs)]
 
     def bias_torques(self) -> np.ndarray:
         """Gravity and Coriolis/centrifugal torques on the robot's joints (for experts)."""
-        return self.data.qfrc_bias[self.dof_adr].copy()
+        return self._qfrc_bias[self._qvel_sl].copy()
 
     def element_position(self, element: str) -> np.ndarray:
         if not self._fresh:

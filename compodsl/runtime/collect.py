@@ -190,7 +190,7 @@ def collect(job: CollectJob) -> dict[str, np.ndarray]:
     import torch
 
     from compodsl import registry
-    from compodsl.runtime.experts import build_expert
+    from compodsl.runtime.experts import act_all, build_expert
 
     kind, raw = job.expert
     schema = registry.get(kind)
@@ -212,7 +212,7 @@ def collect(job: CollectJob) -> dict[str, np.ndarray]:
     for _ in _steps(envs[0]):
         if not live:
             break
-        expert_acts = [experts[i].act() for i in live]
+        expert_acts = act_all([experts[i] for i in live])
         if policy is None:
             acts = expert_acts
         else:

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from compodsl.runtime.collect import Setup, env_of, policy_of, program_of, stack_obs
+from compodsl.runtime.experts import act_all
 
 TEST_SEED_BASE = 1_000_000_000  # episode_seed() stays below this
 
@@ -93,7 +94,7 @@ class Actor:
 
     def __call__(self, obs: list[dict[str, np.ndarray]], live: list[int]) -> list[np.ndarray]:
         if self.experts is not None:
-            return [self.experts[i].act() for i in live]
+            return act_all([self.experts[i] for i in live])
         with self._no_grad():
             return list(self.policy(stack_obs([obs[i] for i in live])).numpy())
 

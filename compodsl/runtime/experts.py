@@ -18,7 +18,7 @@ Implementations attach to the vocabulary's `expert` kinds by name with
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -64,6 +64,22 @@ def build_expert(kind: str, params: Any, scene: Scene, sim: Any) -> Expert:
     return factory(params, scene, sim)
 
 
+def act_all(experts: Sequence[Any]) -> list[Array]:
+    """Every expert's action this step. Those that drive an operational-space
+    controller towards a target (`aim()`) are computed together by
+    `osc_torques`; the others (`act()`) one by one."""
+    acts: list[Array] = [np.empty(0)] * len(experts)
+    aimed = [i for i, ex in enumerate(experts) if hasattr(ex, "aim")]
+    if aimed:
+        targets = [experts[i].aim() for i in aimed]
+        for i, tau in zip(aimed, osc_torques([experts[i].osc for i in aimed], targets), strict=True):
+            acts[i] = tau
+    for i, ex in enumerate(experts):
+        if not hasattr(ex, "aim"):
+            acts[i] = ex.act()
+    return acts
+
+
 @runtime_checkable
 class DynamicsSim(Protocol):
     """The dynamics queries an operational-space controller needs from a backend."""
@@ -96,54 +112,98 @@ class OperationalSpace:
     damping: float = 0.05
     max_speed: float = 1.0
     lookahead: float = 0.3
+    dynamics: bool = field(init=False, default=False)  # the backend answers mass_matrix / bias_torques
 
-    def carrot(self, x: Array, goal: Array) -> Array:
-        """The point `lookahead` metres along the path to the goal that sweeps
-        around the robot's base in polar coordinates: a straight line would
-        cross the base, where the arm is singular and folding it costs more
-        torque than it has."""
-        b = self.base
-        r0, r1 = np.hypot(*(x - b)[:2]), np.hypot(*(goal - b)[:2])
-        if min(r0, r1) < 1e-6:
-            return goal
-        a0, a1 = np.arctan2(*(x - b)[1::-1]), np.arctan2(*(goal - b)[1::-1])
-        da = (a1 - a0 + np.pi) % (2 * np.pi) - np.pi
-        dr, dz = r1 - r0, goal[2] - x[2]
-        length = float(np.sqrt(dr**2 + (0.5 * (r0 + r1) * da) ** 2 + dz**2))
-        if length <= self.lookahead:
-            return goal
-        f = self.lookahead / length
-        r, a = r0 + f * dr, a0 + f * da
-        return np.array([b[0] + r * np.cos(a), b[1] + r * np.sin(a), x[2] + f * dz])
+    def __post_init__(self) -> None:
+        self.dynamics = isinstance(self.sim, DynamicsSim)  # once: a runtime protocol check costs ~15 us
 
     def torque(self, target: Sequence[float] | Array) -> Array:
+        """Joint torques towards `target` (one controller: a batch of one, `osc_torques`)."""
+        return osc_torques([self], [np.asarray(target, dtype=float)])[0]
+
+    def state(self) -> tuple[Array, Array, Array, Array, Array | None, Array | None]:
+        """What the controller reads from the backend: fingertip position, velocity and
+        Jacobian, joint velocities, and the inertia and bias torques (None without dynamics)."""
         sim = self.sim
         x, v = sim.site_position(self.tip), sim.site_velocity(self.tip)
-        jac = sim.site_jacobian(self.tip)
-        qd = sim.qvel()
-        kv = 2.0 * np.sqrt(self.gain)
-        goal = np.asarray(target, dtype=float)
-        heading = self.carrot(x, goal) - x
-        norm = float(np.linalg.norm(heading))
-        speed = min(self.max_speed, (self.gain / kv) * float(np.linalg.norm(goal - x)))
-        v_goal = heading * (speed / norm) if norm > 1e-9 else np.zeros(3)
-        accel = kv * (v_goal - v)
-        rows = np.abs(jac).sum(axis=1) > 1e-9  # a planar arm cannot move along z: drop that row
-        j = jac[rows]
-        pinv = j.T @ np.linalg.inv(j @ j.T + self.damping**2 * np.eye(len(j)))
-        qdd = pinv @ accel[rows] - (np.eye(len(qd)) - pinv @ j) @ (kv * qd)
-        if isinstance(sim, DynamicsSim):
-            tau = sim.mass_matrix() @ qdd + sim.bias_torques()
+        jac, qd = sim.site_jacobian(self.tip), sim.qvel()
+        if self.dynamics:
+            return x, v, jac, qd, sim.mass_matrix(), sim.bias_torques()
+        return x, v, jac, qd, None, None
+
+
+def osc_torques(oscs: Sequence[OperationalSpace], targets: Sequence[Array]) -> list[Array]:
+    """The torques of several operational-space controllers towards their targets.
+
+    Controllers of robots with the same joint count are computed together as
+    one set of batched array operations (the lockstep envs of a collection or
+    evaluation job are one world's, so usually all of them): the per-env cost
+    is then the backend's state queries, not a dozen small numpy calls each.
+    A Jacobian row that is zero (a planar arm's z) is zeroed rather than
+    dropped: the damped inverse gives it no weight either way."""
+    out: list[Array] = [np.empty(0)] * len(oscs)
+    groups: dict[tuple[int, bool], list[int]] = {}
+    states = [c.state() for c in oscs]
+    for i, st in enumerate(states):
+        groups.setdefault((st[2].shape[1], st[4] is not None), []).append(i)
+    for (_, dynamics), idx in groups.items():
+        cs = [oscs[i] for i in idx]
+        x, v, jac, qd = (np.stack([states[i][k] for i in idx]) for k in range(4))  # type: ignore[misc]
+        goal = np.stack([np.asarray(targets[i], dtype=float) for i in idx])
+        gain = np.array([c.gain for c in cs])
+        kv = 2.0 * np.sqrt(gain)
+        heading = _carrots(x, goal, np.stack([c.base for c in cs]), np.array([c.lookahead for c in cs])) - x
+        norm = np.sqrt(np.einsum("ij,ij->i", heading, heading))
+        dist = np.sqrt(np.einsum("ij,ij->i", goal - x, goal - x))
+        speed = np.minimum(np.array([c.max_speed for c in cs]), (gain / kv) * dist)
+        scale = np.divide(speed, norm, out=np.zeros_like(norm), where=norm > 1e-9)
+        accel = kv[:, None] * (heading * scale[:, None] - v)
+        j = jac * (np.abs(jac).sum(axis=2, keepdims=True) > 1e-9)  # a planar arm cannot move along z
+        damp = np.array([c.damping for c in cs]) ** 2
+        jjt = j @ j.transpose(0, 2, 1)
+        diag = np.arange(jjt.shape[1])
+        jjt[:, diag, diag] += damp[:, None]
+        pinv = j.transpose(0, 2, 1) @ np.linalg.inv(jjt)
+        n = qd.shape[1]
+        null = np.eye(n) - pinv @ j
+        qdd = (pinv @ accel[:, :, None])[..., 0] - (null @ (kv[:, None] * qd)[:, :, None])[..., 0]
+        if dynamics:
+            mass = np.stack([states[i][4] for i in idx])  # type: ignore[misc]
+            bias = np.stack([states[i][5] for i in idx])  # type: ignore[misc]
+            tau = (mass @ qdd[:, :, None])[..., 0] + bias
         else:  # a backend without dynamics queries: unit inertia, no compensation
             tau = qdd
-        return _scale_into(tau, self.low, self.high)
+        tau = _scale_into(tau, np.stack([c.low for c in cs]), np.stack([c.high for c in cs]))
+        for k, i in enumerate(idx):
+            out[i] = tau[k]
+    return out
+
+
+def _carrots(x: Array, goal: Array, base: Array, lookahead: Array) -> Array:
+    """Per row, the point `lookahead` metres along the path to the goal that
+    sweeps around the robot's base in polar coordinates: a straight line would
+    cross the base, where the arm is singular and folding it costs more torque
+    than it has. Rows already within `lookahead` of the goal (along that path),
+    or at the base, get the goal itself."""
+    p0, p1 = x - base, goal - base
+    r0, r1 = np.hypot(p0[:, 0], p0[:, 1]), np.hypot(p1[:, 0], p1[:, 1])
+    a0, a1 = np.arctan2(p0[:, 1], p0[:, 0]), np.arctan2(p1[:, 1], p1[:, 0])
+    da = (a1 - a0 + np.pi) % (2 * np.pi) - np.pi
+    dr, dz = r1 - r0, goal[:, 2] - x[:, 2]
+    length = np.sqrt(dr**2 + (0.5 * (r0 + r1) * da) ** 2 + dz**2)
+    f = np.divide(lookahead, length, out=np.ones_like(length), where=length > 0)
+    r, a = r0 + f * dr, a0 + f * da
+    out = np.stack([base[:, 0] + r * np.cos(a), base[:, 1] + r * np.sin(a), x[:, 2] + f * dz], axis=1)
+    keep = (np.minimum(r0, r1) < 1e-6) | (length <= lookahead)
+    out[keep] = goal[keep]
+    return out
 
 
 def _scale_into(tau: Array, low: Array, high: Array) -> Array:
-    """Scale `tau` uniformly so every entry lies in [low, high] (direction kept)."""
+    """Scale `tau` (or each row of it) uniformly so every entry lies in [low, high] (direction kept)."""
     over = np.maximum(tau / np.where(tau > 0, high, np.inf), tau / np.where(tau < 0, low, -np.inf))
-    k = float(over.max(initial=0.0))
-    return tau / k if k > 1.0 else tau
+    k = np.maximum(over.max(axis=-1, initial=0.0, keepdims=True), 1.0)
+    return tau / k
 
 
 def controller(scene: Scene, sim: Any, gain: float, damping: float) -> OperationalSpace:
@@ -181,8 +241,11 @@ class ReachExpert:
     def reset(self) -> None:
         pass
 
+    def aim(self) -> Array:
+        return self.sim.element_position(self.target)
+
     def act(self) -> Array:
-        return self.osc.torque(self.sim.element_position(self.target))
+        return self.osc.torque(self.aim())
 
 
 class WaypointExpert:
@@ -204,12 +267,16 @@ class WaypointExpert:
     def reset(self) -> None:
         self.stage = 0
 
-    def act(self) -> Array:
+    def aim(self) -> Array:
+        """This step's target for the controller (advancing the stage; may set its speed)."""
         points = self.waypoints()
         tip = self.sim.site_position(self.osc.tip)
         while self.stage < len(points) - 1 and np.linalg.norm(points[self.stage] - tip) < self.tolerance:
             self.stage += 1
-        return self.osc.torque(points[self.stage])
+        return points[self.stage]
+
+    def act(self) -> Array:
+        return self.osc.torque(self.aim())
 
 
 def _task_element(scene: Scene, *fields: str) -> str:
@@ -261,7 +328,7 @@ class PushExpert(WaypointExpert):
             point[2] = tip[2]
         return [side, far, behind, push]
 
-    def act(self) -> Array:
+    def aim(self) -> Array:
         points = self.waypoints()
         tip = self.sim.site_position(self.osc.tip)
         block, _, d = self._line()
@@ -272,7 +339,7 @@ class PushExpert(WaypointExpert):
         elif self.stage == 3 and self._slipped(tip):
             self.stage = 0
         self.osc.max_speed = self.push_speed if self.stage == 3 else self.approach_speed
-        return self.osc.torque(points[self.stage])
+        return points[self.stage]
 
     def _slipped(self, tip: Array) -> bool:
         """The tip is off the line through the block towards the goal, or level with the block."""
@@ -376,16 +443,16 @@ class DrawerExpert(WaypointExpert):
         out[2] = point[2]
         return out
 
-    def act(self) -> Array:
+    def aim(self) -> Array:
         points = self.waypoints()
         tip = self.sim.site_position(self.osc.tip)
         while self.stage < len(points) and np.linalg.norm(points[self.stage] - tip) < self.tolerance:
             self.stage += 1
         if self.stage < len(points):
             self.osc.max_speed = self.approach_speed
-            return self.osc.torque(points[self.stage])
+            return points[self.stage]
         self.osc.max_speed = self.push_speed
-        return self.osc.torque(self._push_target())
+        return self._push_target()
 
 
 @expert_impl("peg_insertion")
@@ -449,5 +516,5 @@ class PegExpert:
                                 [kp * self._heading_error() - kv * float(np.sum(qd))]])
         pinv = j.T @ np.linalg.inv(j @ j.T + osc.damping**2 * np.eye(len(j)))
         qdd = pinv @ accel - (np.eye(len(qd)) - pinv @ j) @ (kv * qd)
-        tau = sim.mass_matrix() @ qdd + sim.bias_torques() if isinstance(sim, DynamicsSim) else qdd
+        tau = sim.mass_matrix() @ qdd + sim.bias_torques() if osc.dynamics else qdd
         return _scale_into(tau, osc.low, osc.high)
