@@ -46,6 +46,8 @@ __all__ = ["PybulletBackend", "PybulletSim"]
 
 # (group, mask) per collision class; a pair collides if (g1 & m2) and (g2 & m1).
 COLLISION_BITS = {"none": (0, 0), "ground": (1, 4), "robot": (2, 4), "object": (4, 7)}
+#: `tip_cache` key prefix of a body's movable joint state (no link name starts with a NUL)
+MOVABLE_STATE = "\0movable:"
 
 # Kinds this backend refuses, with why; everything the core lowers is supported.
 REFUSED: dict[str, str] = {
@@ -158,7 +160,9 @@ class PybulletSim:
         self.force_high = np.array([a.force_range[1] for a in acts])
         self.kp = np.array([a.kp for a in acts])
         self.kv = np.array([a.kv for a in acts])
+        # per step: links' (position, velocity), and movable joints' (angles, velocities) under MOVABLE_STATE
         self.tip_cache: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self._movable_joints: dict[int, tuple[list[int], list[int]]] = {}
         self.joint_cache: tuple[np.ndarray, np.ndarray] | None = None
         self.root_link = {el.name: el.body.name for el in scene.elements if el.body is not None}
         self.static_pos: dict[str, tuple[float, float, float]] = {}
@@ -353,37 +357,48 @@ class PybulletSim:
     def site_velocity(self, site: str) -> np.ndarray:
         return self._link(site)[1].copy()
 
+    def _movable(self, uid: int) -> tuple[list[int], list[int]]:
+        """A body's non-fixed joints (the order PyBullet's dynamics calls take) and the
+        robot's joints' places among them (all of them for another body); looked up once
+        per body (the joints never change)."""
+        hit = self._movable_joints.get(uid)
+        if hit is None:
+            c = self.client
+            movable = [j for j in range(p.getNumJoints(uid, physicsClientId=c))
+                       if p.getJointInfo(uid, j, physicsClientId=c)[2] != p.JOINT_FIXED]
+            cols = [movable.index(j) for j in self.robot_joints] if uid == self.robot_uid else list(range(len(movable)))
+            hit = self._movable_joints[uid] = (movable, cols)
+        return hit
+
+    def _movable_state(self, uid: int) -> tuple[list[float], list[float]]:
+        """Angles and velocities of a body's movable joints, read once per step (`tip_cache`)."""
+        key = f"{MOVABLE_STATE}{uid}"
+        hit = self.tip_cache.get(key)
+        if hit is None:
+            states = p.getJointStates(uid, self._movable(uid)[0], physicsClientId=self.client)
+            hit = self.tip_cache[key] = (np.array([s[0] for s in states]), np.array([s[1] for s in states]))
+        return hit[0].tolist(), hit[1].tolist()
+
     def site_jacobian(self, site: str) -> np.ndarray:
         uid, li = self.links[site]
-        movable = [j for j in range(p.getNumJoints(uid, physicsClientId=self.client))
-                   if p.getJointInfo(uid, j, physicsClientId=self.client)[2] != p.JOINT_FIXED]
-        states = p.getJointStates(uid, movable, physicsClientId=self.client)
-        q = [s[0] for s in states]
+        q, _ = self._movable_state(uid)
         zero = [0.0] * len(q)
         jt, _ = p.calculateJacobian(uid, li, [0.0, 0.0, 0.0], q, zero, zero, physicsClientId=self.client)
-        jac = np.array(jt)
-        cols = [movable.index(j) for j in self.robot_joints]
-        return jac[:, cols]
-
-    def _movable_state(self) -> tuple[list[int], list[float], list[float]]:
-        uid, c = self.robot_uid, self.client
-        movable = [j for j in range(p.getNumJoints(uid, physicsClientId=c))
-                   if p.getJointInfo(uid, j, physicsClientId=c)[2] != p.JOINT_FIXED]
-        states = p.getJointStates(uid, movable, physicsClientId=c)
-        return movable, [s[0] for s in states], [s[1] for s in states]
+        return np.array(jt)[:, self._movable(uid)[1]]
 
     def mass_matrix(self) -> np.ndarray:
         """n x n joint-space inertia of the robot's joints (for experts)."""
-        movable, q, _ = self._movable_state()
-        m = np.array(p.calculateMassMatrix(self.robot_uid, q, physicsClientId=self.client))
-        cols = [movable.index(j) for j in self.robot_joints]
-        return m[np.ix_(cols, cols)]
+        uid = self.robot_uid
+        q, _ = self._movable_state(uid)
+        cols = self._movable(uid)[1]
+        return np.array(p.calculateMassMatrix(uid, q, physicsClientId=self.client))[np.ix_(cols, cols)]
 
     def bias_torques(self) -> np.ndarray:
         """Gravity and Coriolis/centrifugal torques on the robot's joints (for experts)."""
-        movable, q, qd = self._movable_state()
-        tau = np.array(p.calculateInverseDynamics(self.robot_uid, q, qd, [0.0] * len(q), physicsClientId=self.client))
-        return tau[[movable.index(j) for j in self.robot_joints]]
+        uid = self.robot_uid
+        q, qd = self._movable_state(uid)
+        tau = np.array(p.calculateInverseDynamics(uid, q, qd, [0.0] * len(q), physicsClientId=self.client))
+        return tau[self._movable(uid)[1]]
 
     def element_position(self, element: str) -> np.ndarray:
         return self._link(self.root_link[element])[0].copy()
@@ -431,7 +446,7 @@ class PybulletSim:
         if self.client >= 0:
             try:
                 p.disconnect(physicsClientId=self.client)
-            except p.error:
+            except Exception:  # p.error, or at interpreter exit a pybullet module already torn down
                 pass
             self.client = -1
 

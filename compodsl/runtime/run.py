@@ -21,7 +21,7 @@ import os
 import shutil
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
@@ -92,7 +92,17 @@ class Progress:
         def tick(n: int, note: str = "") -> None:
             bar.update(tid, advance=n, note=note)
 
+        tick.task_id = tid  # type: ignore[attr-defined]
         return tick
+
+    def collapse(self, ticks: Iterable[Callable[[int, str], None]], line: str) -> None:
+        """Replace finished bars by one printed line: a bar per world and round would
+        otherwise pile up (72 bars by the end of reach_positions' six rounds)."""
+        if self.bar is None:
+            return
+        for tick in ticks:
+            self.bar.remove_task(tick.task_id)  # type: ignore[attr-defined]
+        self.bar.console.print(line)
 
 
 def _nothing(n: int, note: str = "") -> None:
@@ -202,9 +212,12 @@ class Pipeline(Stages):
         policy = str(self.round_dir(r - 1) / "final") if r > 0 else None
         jobs = jobs_for(self.setup, self.train_worlds, r, plan.train.demos, self.opts.seed, plan.noise, self.experts,
                         policy, chunk=max(1, plan.train.demos // 4))
-        ticks = {w: self.bars.task(f"{'expert' if r == 0 else 'DAgger'} {r} {w}", plan.train.demos)
-                 for w in self.train_worlds}
+        label = f"{'expert' if r == 0 else 'DAgger'} {r}"
+        ticks = {w: self.bars.task(f"{label} {w}", plan.train.demos) for w in self.train_worlds}
+        t0 = time.perf_counter()
         parts = self.pool.map(collect, jobs, partial(_tick_job, jobs, ticks))
+        self.bars.collapse(ticks.values(), f"{label}: {len(self.train_worlds)} worlds x {plan.train.demos} "
+                                           f"episodes collected in {time.perf_counter() - t0:.1f} s")
         for w in self.train_worlds:
             merged = merge([p for j, p in zip(jobs, parts, strict=True) if j.world == w])
             merged["episode"] = merged["episode"] + r * 1_000_000  # episode ids unique across rounds
