@@ -302,8 +302,9 @@ class Pipeline(Stages):
                     "plan": {"rounds": plan.rounds, "epochs_per_round": plan.epochs_per_round,
                              "demos": plan.train.demos, "batch": plan.train.batch, "noise": plan.noise,
                              "lr": plan.lr, "weight_decay": plan.weight_decay, "validation": plan.validation,
-                             "patience": plan.patience, "workers": self.workers,
-                             "precision": self.precision},
+                             "patience": plan.patience, "updates": plan.train.updates,
+                             "updates_per_round": plan.updates_per_round, "workers": self.workers,
+                             "threads": self.opts.threads, "precision": self.precision},
                     "command": report.command_line(), "stages": self.state["done"]}
         metric = report.metric_name(plan.metric, plan.metric_last)
         wall["report"] = 0.0

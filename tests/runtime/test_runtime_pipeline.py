@@ -48,6 +48,10 @@ def test_quick_run_of_reach_positions(tmp_path: Path, backend: str) -> None:
     frames = sorted(p.name for p in (out / "frames" / "arm4_black").iterdir())
     assert frames == sorted(f"{m}_p{i}.png" for m in ("composed", "random", "wrong_task-red", "expert")
                             for i in range(1, 5))
+    # the manifest records the plan the run trained with (the quick budget has no step cap)
+    plan = json.loads((out / "manifest.json").read_text())["plan"]
+    assert plan["rounds"] == 3 and plan["demos"] == 2 and plan["batch"] == 25 and plan["threads"] == 1
+    assert plan["updates"] is None and plan["updates_per_round"] is None and plan["precision"] in ("fp32", "bf16")
     rows = list(csv.DictReader((out / "metrics.csv").open()))
     assert len(rows) == sum(r["episodes"] for r in rep["results"] + rep["reference"])
     bank = program.new_bank(5)
