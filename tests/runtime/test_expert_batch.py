@@ -76,3 +76,37 @@ def test_batched_torques_equal_one_robot_at_a_time(backend: str) -> None:
         np.testing.assert_allclose(osc_torques([osc], [target])[0], one_robot(osc, target), rtol=1e-9, atol=1e-12)
     for e in envs:
         e.close()
+
+
+@pytest.mark.parametrize("spec", ["specs/modular/visual_manipulation.compo", "specs/modular/manipulation.compo"])
+def test_act_all_equals_each_experts_own_act(spec: str) -> None:
+    """Reach, push, drawer and peg experts of one spec stepped side by side:
+    `act_all` over all of them gives each its own `act()` (twin envs, same seeds)."""
+    from compodsl.runtime.plan import make_plan
+
+    program = compodsl.compile(spec)
+    plan = make_plan(program, "full")
+
+    def twins() -> tuple[list, list]:  # type: ignore[type-arg]
+        envs, experts = [], []
+        for w in program.worlds:
+            choice, env = plan.expert_for(program, w), program.make_env(w.name, "mujoco")
+            env.reset(seed=7)
+            ex = build_expert(choice.kind, choice.params, env.scene, env.sim)
+            ex.reset()
+            envs.append(env)
+            experts.append(ex)
+        return envs, experts
+
+    (envs_a, experts_a), (envs_b, experts_b) = twins(), twins()
+    kinds = {type(ex).__name__ for ex in experts_a}
+    assert len(kinds) >= 2  # a mix of controllers in one call
+    for _ in range(60):
+        batch = act_all(experts_a)
+        for ex, env_a, env_b, tau in zip(experts_b, envs_a, envs_b, batch, strict=True):
+            own = ex.act()
+            np.testing.assert_allclose(tau, own, rtol=1e-9, atol=1e-12)
+            env_a.step(tau.astype(np.float32))
+            env_b.step(own.astype(np.float32))
+    for e in envs_a + envs_b:
+        e.close()
