@@ -46,8 +46,6 @@ __all__ = ["PybulletBackend", "PybulletSim"]
 
 # (group, mask) per collision class; a pair collides if (g1 & m2) and (g2 & m1).
 COLLISION_BITS = {"none": (0, 0), "ground": (1, 4), "robot": (2, 4), "object": (4, 7)}
-#: `tip_cache` key prefix of a body's movable joint state (no link name starts with a NUL)
-MOVABLE_STATE = "\0movable:"
 
 # Kinds this backend refuses, with why; everything the core lowers is supported.
 REFUSED: dict[str, str] = {
@@ -160,8 +158,9 @@ class PybulletSim:
         self.force_high = np.array([a.force_range[1] for a in acts])
         self.kp = np.array([a.kp for a in acts])
         self.kv = np.array([a.kv for a in acts])
-        # per step: links' (position, velocity), and movable joints' (angles, velocities) under MOVABLE_STATE
+        # per step (`_stale` clears them): links' (position, velocity); bodies' movable joints' (angles, velocities)
         self.tip_cache: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self.movable_cache: dict[int, tuple[list[float], list[float]]] = {}
         self._movable_joints: dict[int, tuple[list[int], list[int]]] = {}
         self.joint_cache: tuple[np.ndarray, np.ndarray] | None = None
         self.root_link = {el.name: el.body.name for el in scene.elements if el.body is not None}
@@ -227,7 +226,7 @@ class PybulletSim:
         for jname, q in state.qpos.items():
             uid, j = self.joints[jname]
             p.resetJointState(uid, j, q, 0.0, physicsClientId=c)
-        self.tip_cache.clear()
+        self._stale()
         self._fault = None
         self._refresh()
 
@@ -246,7 +245,7 @@ class PybulletSim:
                 p.setJointMotorControlArray(uid, self.act_joints, p.TORQUE_CONTROL, forces=ctrl.tolist(),
                                             physicsClientId=c)
             p.stepSimulation(physicsClientId=c)
-        self.tip_cache.clear()
+        self._stale()
         self._refresh()
 
     def _refresh(self) -> None:
@@ -333,7 +332,7 @@ class PybulletSim:
     def set_joint_positions(self, q: Sequence[float]) -> None:
         for j, v in zip(self.robot_joints, q, strict=True):
             p.resetJointState(self.robot_uid, j, float(v), 0.0, physicsClientId=self.client)
-        self.tip_cache.clear()
+        self._stale()
         self._refresh()
 
     def _link(self, name: str) -> tuple[np.ndarray, np.ndarray]:
@@ -371,13 +370,17 @@ class PybulletSim:
         return hit
 
     def _movable_state(self, uid: int) -> tuple[list[float], list[float]]:
-        """Angles and velocities of a body's movable joints, read once per step (`tip_cache`)."""
-        key = f"{MOVABLE_STATE}{uid}"
-        hit = self.tip_cache.get(key)
+        """Angles and velocities of a body's movable joints, read once per step."""
+        hit = self.movable_cache.get(uid)
         if hit is None:
             states = p.getJointStates(uid, self._movable(uid)[0], physicsClientId=self.client)
-            hit = self.tip_cache[key] = (np.array([s[0] for s in states]), np.array([s[1] for s in states]))
-        return hit[0].tolist(), hit[1].tolist()
+            hit = self.movable_cache[uid] = ([s[0] for s in states], [s[1] for s in states])
+        return hit
+
+    def _stale(self) -> None:
+        """Forget the per-step reads: the state moved (a step or a reset)."""
+        self.tip_cache.clear()
+        self.movable_cache.clear()
 
     def site_jacobian(self, site: str) -> np.ndarray:
         uid, li = self.links[site]
@@ -501,7 +504,7 @@ class PybulletBatch:
             else:
                 setm(uid, acts, torque, forces=row.tolist(), physicsClientId=c)
                 stepsim(physicsClientId=c)
-            s.tip_cache.clear()
+            s._stale()
             s.joint_cache = None
             rows.append(states(uid, joints, physicsClientId=c))
         q = [st[0] for r in rows for st in r]

@@ -65,17 +65,17 @@ def build_expert(kind: str, params: Any, scene: Scene, sim: Any) -> Expert:
 
 
 def act_all(experts: Sequence[Any]) -> list[Array]:
-    """Every expert's action this step. Those that drive an operational-space
-    controller towards a target (`aim()`) are computed together by
-    `osc_torques`; the others (`act()`) one by one."""
+    """Every expert's action this step: those that aim an operational-space
+    controller (`AimedExpert`) computed together by `osc_torques`, the others
+    (`act()`) one by one."""
     acts: list[Array] = [np.empty(0)] * len(experts)
-    aimed = [i for i, ex in enumerate(experts) if hasattr(ex, "aim")]
+    aimed = [i for i, ex in enumerate(experts) if isinstance(ex, AimedExpert)]
     if aimed:
         targets = [experts[i].aim() for i in aimed]
         for i, tau in zip(aimed, osc_torques([experts[i].osc for i in aimed], targets), strict=True):
             acts[i] = tau
     for i, ex in enumerate(experts):
-        if not hasattr(ex, "aim"):
+        if not isinstance(ex, AimedExpert):
             acts[i] = ex.act()
     return acts
 
@@ -229,8 +229,21 @@ def _target(scene: Scene) -> str:
     return task.target
 
 
+class AimedExpert:
+    """An expert that drives its operational-space controller `osc` towards a
+    target it chooses each step (`aim`); `act_all` batches these."""
+
+    osc: OperationalSpace
+
+    def aim(self) -> Array:
+        raise NotImplementedError
+
+    def act(self) -> Array:
+        return self.osc.torque(self.aim())
+
+
 @expert_impl("reach_osc")
-class ReachExpert:
+class ReachExpert(AimedExpert):
     """Reach the task's target with the fingertip (§3.4.3)."""
 
     def __init__(self, params: Any, scene: Scene, sim: Any) -> None:
@@ -244,11 +257,8 @@ class ReachExpert:
     def aim(self) -> Array:
         return self.sim.element_position(self.target)
 
-    def act(self) -> Array:
-        return self.osc.torque(self.aim())
 
-
-class WaypointExpert:
+class WaypointExpert(AimedExpert):
     """Follow waypoints (computed from privileged element positions at each
     step) on the operational-space controller; a waypoint is done when the
     fingertip is within `tolerance` of it."""
@@ -274,9 +284,6 @@ class WaypointExpert:
         while self.stage < len(points) - 1 and np.linalg.norm(points[self.stage] - tip) < self.tolerance:
             self.stage += 1
         return points[self.stage]
-
-    def act(self) -> Array:
-        return self.osc.torque(self.aim())
 
 
 def _task_element(scene: Scene, *fields: str) -> str:

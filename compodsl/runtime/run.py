@@ -84,16 +84,10 @@ class Progress:
             self.bar.__exit__(None, None, None)
 
     def task(self, description: str, total: int) -> Callable[[int, str], None]:
-        bar = self.bar
-        if bar is None:
+        """A bar; call what it returns to advance it (with a note beside it)."""
+        if self.bar is None:
             return _nothing
-        tid = bar.add_task(description, total=total, note="")
-
-        def tick(n: int, note: str = "") -> None:
-            bar.update(tid, advance=n, note=note)
-
-        tick.task_id = tid  # type: ignore[attr-defined]
-        return tick
+        return _Bar(self.bar, self.bar.add_task(description, total=total, note=""))
 
     def collapse(self, ticks: Iterable[Callable[[int, str], None]], line: str) -> None:
         """Replace finished bars by one printed line: a bar per world and round would
@@ -101,8 +95,20 @@ class Progress:
         if self.bar is None:
             return
         for tick in ticks:
-            self.bar.remove_task(tick.task_id)  # type: ignore[attr-defined]
+            if isinstance(tick, _Bar):
+                self.bar.remove_task(tick.task_id)
         self.bar.console.print(line)
+
+
+@dataclass(frozen=True)
+class _Bar:
+    """One rich progress bar (`task_id` in `bars`); calling it advances the bar."""
+
+    bars: Any
+    task_id: Any
+
+    def __call__(self, n: int, note: str = "") -> None:
+        self.bars.update(self.task_id, advance=n, note=note)
 
 
 def _nothing(n: int, note: str = "") -> None:
