@@ -2,22 +2,25 @@
 
 For the `reach_positions` (state) and `reach_colors` (image) module banks, at
 25 and 256 samples per training world, one full training step (forward,
-backward, Adam) is timed in one run, on the same data and the same bank:
+backward, Adam) is timed in one run, on the same data and the same initial
+weights:
 
 - baseline: the per-world loop, each training world's `WorldPolicy` on its
   own samples, losses summed;
 - candidates: grouped execution (`GroupedPolicy`) with its default
-  `strategy="gather"` (each bank module runs once on all samples routed to
-  it, gather/scatter by world), and with `strategy="auto"` (families of
-  linear layers run all their members as one padded batched call per layer,
-  `compodsl.lower.batched`, where that should pay; the others gather).
+  `strategy="auto"` (families of linear layers run all their members as one
+  padded batched call per layer, `compodsl.lower.batched`, where that should
+  pay, on weights homed as padded stacks in the optimiser's buffer; the other
+  families gather), and with `strategy="gather"` (each bank module runs once
+  on all samples routed to it, gather/scatter by world).
 
-Steps alternate between the methods so both see the same machine load.
-Both methods step the same optimiser: fused Adam over one flat buffer
-(`FlatParameters`), as the runtime trains. Prints one JSON line; `ratio` =
-loop time / default (`gather`) grouped time for the state bank at 25 samples
-per world (goal >= 2.5), `results` has every configuration (goal >= 1.0 for
-the image bank).
+The methods take turns so that all see the same machine load; on the state
+bank a turn is a few steps back to back after an untimed one, as training
+runs them (single interleaved steps are reported too, as `*_cold`). Every
+method steps fused Adam over one flat buffer (`FlatParameters`), as the
+runtime trains. Prints one JSON line; `ratio` = loop time / default (`auto`)
+grouped time for the state bank at 25 samples per world (goal >= 2.5),
+`results` has every configuration (goal >= 1.0 for the image bank).
 """
 
 from __future__ import annotations
@@ -55,31 +58,35 @@ def batch_for(p: Program, n: int, seed: int) -> tuple[dict[str, dict[str, torch.
 
 
 def make_steps(p: Program, n: int) -> tuple[dict[str, Callable[[], float]], list[str]]:
+    """One training step per method, each on the parameter layout it trains with:
+    the loop and `gather` on one bank in one flat buffer, `auto` on a second bank
+    with the same initial weights whose batched families' members live as
+    padded stacks in its buffer (`GroupedPolicy.parameter_blocks`), as the
+    runtime trains. Every method steps fused Adam over its one buffer."""
+    worlds = p.train_worlds()
+    obs, targets = batch_for(p, n, seed=1)
     torch.manual_seed(0)
     bank = p.new_bank(seed=0).train()
-    # the same optimiser for both, as the runtime trains: fused Adam over one flat buffer
     flat = FlatParameters(bank.parameters())
     opt = flat.adam(lr=1e-3, weight_decay=0.005)
-    obs, targets = batch_for(p, n, seed=1)
-    worlds = p.train_worlds()
     policies = [p.policy(w, bank=bank) for w in worlds]
-    grouped = {s: GroupedPolicy(p, worlds, bank, strategy=s) for s in ("gather", "auto")}
+    gather = GroupedPolicy(p, worlds, bank, strategy="gather")
+    bank_b = p.new_bank(seed=0).train()
+    auto = GroupedPolicy(p, worlds, bank_b, strategy="auto")
+    flat_b = FlatParameters(bank_b.parameters(), blocks=auto.parameter_blocks())
+    opt_b = flat_b.adam(lr=1e-3, weight_decay=0.005)
 
     def loss_of(out: dict[str, torch.Tensor]) -> torch.Tensor:
         return torch.stack([torch.nn.functional.mse_loss(out[w], targets[w]) for w in out]).sum()
 
-    def loop() -> float:
-        flat.zero_grad()
-        loss = loss_of({pol.world.name: pol(obs[pol.world.name]) for pol in policies})
-        loss.backward()
-        opt.step()
-        return float(loss.detach())
+    def loop_loss() -> torch.Tensor:
+        return loss_of({pol.world.name: pol(obs[pol.world.name]) for pol in policies})
 
-    def grouped_loss(strategy: str) -> torch.Tensor:
+    def grouped_loss(policy: GroupedPolicy) -> torch.Tensor:
         # the same loss, sum over worlds of each world's mean squared error, computed
         # per root member on its concatenated output (no scatter back to worlds)
         total = []
-        for names, sizes, y in grouped[strategy].forward_groups(obs):
+        for names, sizes, y in policy.forward_groups(obs):
             t = targets[names[0]] if len(names) == 1 else torch.cat([targets[w] for w in names])
             sq = (y - t).pow(2)
             if len(set(sizes)) == 1:
@@ -89,45 +96,57 @@ def make_steps(p: Program, n: int) -> tuple[dict[str, Callable[[], float]], list
                 total.append((sq.sum(1) * w).sum())
         return torch.stack(total).sum()
 
-    def run(strategy: str) -> Callable[[], float]:
-        def step() -> float:
-            flat.zero_grad()
-            loss = grouped_loss(strategy)
+    def step(loss_fn: Callable[[], torch.Tensor], f: FlatParameters, o: torch.optim.Optimizer) -> Callable[[], float]:
+        def run() -> float:
+            f.zero_grad()
+            loss = loss_fn()
             loss.backward()
-            opt.step()
+            o.step()
             return float(loss.detach())
-        return step
+        return run
 
-    with torch.no_grad():  # both methods compute the same loss on the same data
+    with torch.no_grad():  # every method computes the same loss on the same data and weights
         bank.eval()
-        a = float(loss_of({pol.world.name: pol(obs[pol.world.name]) for pol in policies}))
-        b = float(grouped_loss("gather"))
+        bank_b.eval()
+        a, b, c = float(loop_loss()), float(grouped_loss(gather)), float(grouped_loss(auto))
         bank.train()
-    assert abs(a - b) <= 1e-5 * max(1.0, abs(a)), (a, b)
+        bank_b.train()
+    assert abs(a - b) <= 1e-5 * max(1.0, abs(a)) and abs(a - c) <= 1e-5 * max(1.0, abs(a)), (a, b, c)
 
-    batched = sorted(f for f, b in grouped["auto"].batched.items() if b is not None)
-    return {"loop": loop, "gather": run("gather"), "auto": run("auto")}, batched
+    batched = sorted(f for f, bf in auto.batched.items() if bf is not None)
+    return {"loop": step(loop_loss, flat, opt), "gather": step(lambda: grouped_loss(gather), flat, opt),
+            "auto": step(lambda: grouped_loss(auto), flat_b, opt_b)}, batched
 
 
-def timed(steps: dict[str, Callable[[], float]], rounds: int, warmup: int = 2) -> dict[str, tuple[float, float]]:
-    """(fastest, median) seconds per step of each method. The fastest step is the
-    figure compared: other engineers' jobs share these cores, and the minimum over
-    interleaved rounds is the least disturbed by them; the median is reported too."""
+def timed(steps: dict[str, Callable[[], float]], rounds: int, chunk: int = 1, warm: bool = False,
+          warmup: int = 2) -> dict[str, tuple[float, float]]:
+    """(fastest, median) seconds per step of each method, over rounds in which the
+    methods take turns running `chunk` steps back to back (after one untimed step
+    where `warm`), each chunk's mean being one sample. Turns share the machine's
+    load between methods; the minimum is the sample least disturbed by other
+    jobs on these cores. Training runs a method's steps back to back; a single
+    step right after another method's finds the caches holding that method's
+    data, which costs a small step relatively more (`chunk=1`, `warm=False`:
+    every step cold, reported as `*_cold`)."""
     for _ in range(warmup):
         for f in steps.values():
             f()
     times: dict[str, list[float]] = {k: [] for k in steps}
     for _ in range(rounds):
-        for k, f in steps.items():  # interleaved: every method sees the same load
+        for k, f in steps.items():
+            if warm:
+                f()
             t = time.perf_counter()
-            f()
-            times[k].append(time.perf_counter() - t)
+            for _ in range(chunk):
+                f()
+            times[k].append((time.perf_counter() - t) / chunk)
     return {k: (min(v), statistics.median(v)) for k, v in times.items()}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--rounds", type=int, default=30, help="timed steps per method (state bank)")
+    ap.add_argument("--rounds", type=int, default=30, help="timed turns per method (state bank)")
+    ap.add_argument("--chunk", type=int, default=5, help="steps back to back per turn (state bank)")
     ap.add_argument("--image-rounds", type=int, default=6, help="timed steps per method (image bank)")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch threads (default 1: the cores are shared, more threads only add contention)")
@@ -144,27 +163,37 @@ def main() -> None:
         for n in (25, 256):
             rounds = args.rounds if bank == "state" else args.image_rounds
             steps, batched = make_steps(p, n)
-            t = timed(steps, rounds)
-            results.append({"bank": bank, "samples_per_world": n, "worlds": len(p.train_worlds()),
-                            "modules": p.module_count(),
-                            **{f"{k}_ms": round(v[0] * 1e3, 3) for k, v in t.items()},
-                            **{f"{k}_median_ms": round(v[1] * 1e3, 3) for k, v in t.items()},
-                            "ratio_gather": round(t["loop"][0] / t["gather"][0], 3),
-                            "ratio_auto": round(t["loop"][0] / t["auto"][0], 3),
-                            "ratio_auto_median": round(t["loop"][1] / t["auto"][1], 3),
-                            "batched_families": batched})
+            # image steps are compute-bound (100 ms and more): one cold step per turn is
+            # representative there, and chunks would take minutes
+            t = timed(steps, rounds, chunk=args.chunk, warm=True) if bank == "state" else timed(steps, rounds)
+            row = {"bank": bank, "samples_per_world": n, "worlds": len(p.train_worlds()),
+                   "modules": p.module_count(),
+                   **{f"{k}_ms": round(v[0] * 1e3, 3) for k, v in t.items()},
+                   **{f"{k}_median_ms": round(v[1] * 1e3, 3) for k, v in t.items()},
+                   "ratio_auto": round(t["loop"][0] / t["auto"][0], 3),
+                   "ratio_gather": round(t["loop"][0] / t["gather"][0], 3),
+                   "ratio_auto_median": round(t["loop"][1] / t["auto"][1], 3),
+                   "batched_families": batched}
+            if bank == "state":
+                cold = timed(steps, rounds * args.chunk)
+                row |= {f"{k}_cold_ms": round(v[0] * 1e3, 3) for k, v in cold.items()}
+                row["ratio_auto_cold"] = round(cold["loop"][0] / cold["auto"][0], 3)
+            results.append(row)
             print(json.dumps(results[-1]), flush=True)
     head = next((r for r in results if r["bank"] == "state" and r["samples_per_world"] == 25), results[0])
-    image_min = min((r["ratio_gather"] for r in results if r["bank"] == "image"), default=None)
+    image_min = min((r["ratio_auto"] for r in results if r["bank"] == "image"), default=None)
     load = os.getloadavg()[0]
     print(json.dumps({
-        "bench": "multiworld", "ratio": head["ratio_gather"],
+        "bench": "multiworld", "ratio": head["ratio_auto"],
         "baseline": "per-world loop of WorldPolicy (forward, backward, Adam), reach_positions, 25 samples/world",
-        "candidate": "GroupedPolicy, default strategy gather (auto: batched linear families, in results)",
+        "candidate": "GroupedPolicy, default strategy auto, members of batched families homed as padded stacks "
+                     "(gather: gather/scatter only, in results)",
         "goal": {"state": 2.5, "image": 1.0},
         "image_ratio_min": image_min,
         "threads": torch.get_num_threads(), "load_avg": round(load, 2), "cores": os.cpu_count(),
-        "timing": "fastest of interleaved steps (medians in results)",
+        "timing": f"state bank: fastest of turns of {args.chunk} steps back to back after a warm step "
+                  "(*_cold: single interleaved steps); image bank: fastest of single interleaved steps; "
+                  "medians in results",
         "results": results,
     }))
 

@@ -16,6 +16,13 @@ and zero bias, so it stays zero through the activations below (all map 0 to
 (up to the order of float summation). Padded rows (a member serving fewer
 samples than the busiest) compute values nobody reads.
 
+Where the members' weights live in `ParameterBlock`s of the optimiser's
+buffer (`FlatParameters(..., blocks=family.blocks())`), a layer reads the
+stack as one view instead of stacking and padding it, and its backward
+accumulates the weights' gradient into the gradient block in one call
+(`_BlockLinear`): about 150 fewer small operations per step for the two
+families of reach_positions (docs/compiler.md).
+
 Supported layers: dense / action (linear), bottleneck, relu / tanh / elu,
 dropout, normalize, and concat of vectors. A family with any other layer
 (convolutions, attention, spatial maps), or whose padding would cost more
@@ -30,12 +37,14 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from compodsl.lower.bank import BankModule
+from compodsl.lower.flat import ParameterBlock
 from compodsl.lower.layers import Apply, Bottleneck, Join, Normalize
 
 MAX_WASTE = 1.5  # padded work over real work above which a family runs by gather/scatter
@@ -51,6 +60,28 @@ class _Linear:
     layout: Layout  # the input's column segments
     out: tuple[int, ...]  # output width per member
     out_max: int
+
+    @property
+    def in_max(self) -> int:
+        return sum(pad for _, pad in self.layout)
+
+    def blocks(self) -> tuple[ParameterBlock, ParameterBlock] | None:
+        """Weight and bias blocks, where each member's weight is the leading
+        slice of the padded one and stays dense in the buffer: every column
+        segment but the last is equally wide in all members (the padding is on
+        the right), members narrower in columns agree in rows (the block is then
+        stored transposed), and all have biases."""
+        if any(lin.bias is None for lin in self.layers):
+            return None
+        if any(len(set(widths)) != 1 for widths, _ in self.layout[:-1]):
+            return None
+        narrow_cols = len(set(self.layout[-1][0])) != 1
+        if narrow_cols and len(set(self.out)) != 1:
+            return None  # padded in both dimensions: no dense slot
+        m = len(self.layers)
+        return (ParameterBlock(tuple(lin.weight for lin in self.layers), (m, self.out_max, self.in_max),
+                               transposed=narrow_cols),
+                ParameterBlock(tuple(lin.bias for lin in self.layers), (m, self.out_max)))
 
     def padded(self) -> bool:
         return (any(d != pad for widths, pad in self.layout for d in widths)
@@ -83,12 +114,54 @@ class _Linear:
     def work(self) -> tuple[int, int]:
         """(real, padded) multiply-adds per row of every member together."""
         real = sum(lin.in_features * lin.out_features for lin in self.layers)
-        width = sum(pad for _, pad in self.layout)
-        return real, len(self.layers) * width * self.out_max
+        return real, len(self.layers) * self.in_max * self.out_max
 
 
 def _bias(lin: nn.Linear) -> Tensor:
     return lin.bias if lin.bias is not None else lin.weight.new_zeros(lin.out_features)
+
+
+class _BlockLinear(torch.autograd.Function):
+    """One batched linear layer over resident weight and bias blocks, and the
+    ReLU after it where there is one.
+
+    Forward: `b + h @ w^T` per member (then ReLU, in place). Backward: the input's gradient as
+    autograd would compute it, and the weights' and biases' gradients added
+    straight into the gradient blocks (`baddbmm_`, `add_`), which are the
+    members' `.grad`s, instead of returned to autograd, which would hand each
+    member its slice through one accumulation per tensor. The member
+    parameters are passed only so that autograd runs this backward whenever
+    they require gradients; they get `None` back."""
+
+    @staticmethod
+    def forward(ctx: Any, h: Tensor, relu: bool, wb: ParameterBlock, bb: ParameterBlock, *params: Tensor) -> Tensor:
+        assert wb.data is not None and bb.data is not None
+        wt = wb.data if wb.transposed else wb.data.transpose(1, 2)  # (M, in, out)
+        y = torch.baddbmm(bb.data.unsqueeze(1), h, wt)
+        if relu:
+            y.clamp_min_(0.0)
+        ctx.save_for_backward(h, wt, y if relu else None)
+        ctx.blocks = (wb, bb)
+        return y
+
+    @staticmethod
+    def backward(ctx: Any, *grads: Tensor) -> tuple[Tensor | None, ...]:
+        (g,) = grads
+        h, wt, y = ctx.saved_tensors
+        wb, bb = ctx.blocks
+        if y is not None:
+            g = torch.ops.aten.threshold_backward(g, y, 0.0)
+        if any(ctx.needs_input_grad[4:]):
+            dtype = wb.grad.dtype
+            g32 = g if g.dtype == dtype else g.to(dtype)  # under autocast the product ran in bf16
+            h32 = h if h.dtype == dtype else h.to(dtype)
+            if wb.transposed:
+                wb.grad.baddbmm_(h32.transpose(1, 2), g32)
+            else:
+                wb.grad.baddbmm_(g32.transpose(1, 2), h32)
+            bb.grad.add_(g32.sum(1))
+        gh = torch.bmm(g, wt.transpose(1, 2).to(g.dtype)) if ctx.needs_input_grad[0] else None
+        return (gh, *([None] * (len(ctx.needs_input_grad) - 1)))
 
 
 Op = _Linear | nn.Module | int | None  # linear, elementwise module, join input index, normalize (None)
@@ -108,6 +181,16 @@ class BatchedFamily:
         linears = [op for op in ops if isinstance(op, _Linear)]
         real = sum(lin.work()[0] for lin in linears)
         self.column_waste = sum(lin.work()[1] for lin in linears) / max(real, 1)
+        self._blocks = {id(op): op.blocks() for op in linears}
+        self._all_blocks = [b for pair in self._blocks.values() if pair is not None for b in pair]
+
+    def blocks(self) -> list[ParameterBlock]:
+        """The weight and bias blocks this family can run on resident (for `FlatParameters`)."""
+        return list(self._all_blocks)
+
+    def resident(self) -> bool:
+        """Whether this family has blocks and every one is homed and still linked."""
+        return bool(self._all_blocks) and all(b.bound() for b in self._all_blocks)
 
     @classmethod
     def build(cls, members: Sequence[BankModule]) -> BatchedFamily | None:
@@ -172,8 +255,19 @@ class BatchedFamily:
     def __call__(self, inputs: list[Tensor]) -> Tensor:
         """Inputs (M, R, width_j padded), output (M, R, out_max)."""
         h = inputs[0]
-        for op in self.ops:
+        resident = self.resident()
+        ops, k = self.ops, 0
+        while k < len(ops):
+            op = ops[k]
+            k += 1
             if isinstance(op, _Linear):
+                pair = self._blocks[id(op)] if resident else None
+                if pair is not None:
+                    wb, bb = pair
+                    relu = k < len(ops) and isinstance(ops[k], nn.ReLU)  # fused: one autograd node, not two
+                    k += relu
+                    h = _BlockLinear.apply(h, relu, wb, bb, *wb.params, *bb.params)
+                    continue
                 w, b = op.stacked()
                 h = torch.baddbmm(b, h, w.transpose(1, 2))
             elif isinstance(op, int):

@@ -19,8 +19,11 @@ Two ways to run a family's members (`strategy`):
 - `auto`: `batch` where a family allows it and it should pay (small batches,
   little padding: `BatchedFamily.pays`), `gather` elsewhere.
 
-`gather` is the default: on these CPUs batching measured level with it at 25
-samples per world and slower beyond (docs/compiler.md, bench/multiworld.py).
+`auto` is the default. Batching pays when the members' weights live as padded
+stacks in the optimiser's buffer: build it with
+`FlatParameters(params, blocks=policy.parameter_blocks())`, as the runtime
+does. Without the blocks, batching stacks the weights every step and measured
+level with `gather` (docs/compiler.md, bench/multiworld.py).
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ from torch import Tensor, nn
 
 from compodsl.lower.bank import BankModule, ModuleBank
 from compodsl.lower.batched import BatchedFamily
+from compodsl.lower.flat import ParameterBlock
 from compodsl.lower.policy import InputPlan, gather_input, input_plans
 from compodsl.worlds import World
 
@@ -72,7 +76,7 @@ class Route(torch.autograd.Function):
 
 class GroupedPolicy(nn.Module):
     def __init__(self, program: Program, worlds: Sequence[World], bank: ModuleBank,
-                 strategy: Strategy = "gather") -> None:
+                 strategy: Strategy = "auto") -> None:
         super().__init__()
         c = program.compilation
         graph = c.need_graph()
@@ -100,6 +104,7 @@ class GroupedPolicy(nn.Module):
         self.per_world = {n: any(len(s) == 3 for m, _ in g for s in m.input_shapes) for n, g in self.groups.items()}
         self._rows: dict[tuple[str, tuple[int, ...]], _Rows] = {}
         self._routes: dict[tuple[str, str, tuple[int, ...]], tuple[Tensor, Tensor]] = {}
+        self._placement_cache: dict[tuple[Any, ...], list[tuple[str, int, int, Tensor, list[int]]]] = {}
 
     def forward(self, batch: dict[str, dict[str, Tensor]]) -> dict[str, Tensor]:
         """Each world's actions (B_w, A_w), as the per-world loop returns them."""
@@ -151,6 +156,11 @@ class GroupedPolicy(nn.Module):
                     outs[i][fam] = part
         return result
 
+    def parameter_blocks(self) -> list[ParameterBlock]:
+        """Where batched families want their members' weights homed as padded stacks:
+        pass to `FlatParameters(..., blocks=...)` (`compodsl.lower.flat`)."""
+        return [b for bf in self.batched.values() if bf is not None for b in bf.blocks()]
+
     # -- gather/scatter
     def _gather(self, p: InputPlan, idx: list[int], obs: list[dict[str, Tensor]],
                 outs: list[dict[str, Tensor]]) -> Tensor:
@@ -192,6 +202,27 @@ class GroupedPolicy(nn.Module):
             self._rows[key] = _Rows(r, tuple(counts), start)
         return self._rows[key]
 
+    def _placements(self, fam: str, j: int, fields: tuple[str, ...], rows: _Rows, bsz: tuple[int, ...],
+                    obs: list[dict[str, Tensor]]) -> list[tuple[str, int, int, Tensor, list[int]]]:
+        """(field, first column, width, destination rows, worlds) for laying out
+        observation input j of a batched family; cached per batch shape (a world's
+        field widths are fixed by its robot and scene)."""
+        key = (fam, j, bsz)
+        if key not in self._placement_cache:
+            col = dict.fromkeys(rows.start, 0)
+            plan = []
+            for f in fields:
+                same: dict[tuple[int, int], list[int]] = {}
+                for i in sorted(rows.start, key=rows.start.__getitem__):
+                    same.setdefault((col[i], obs[i][f].shape[1]), []).append(i)
+                for (c, w), worlds in same.items():
+                    dest = torch.cat([torch.arange(rows.start[i], rows.start[i] + bsz[i]) for i in worlds])
+                    plan.append((f, c, w, dest, worlds))
+                    for i in worlds:
+                        col[i] = c + w
+            self._placement_cache[key] = plan
+        return self._placement_cache[key]
+
     def _route(self, fam: str, producer: str, bsz: tuple[int, ...]) -> tuple[Tensor, Tensor]:
         """Row indices from the producer's batched output to this family's rows, and back.
 
@@ -227,14 +258,12 @@ class GroupedPolicy(nn.Module):
         self._world_views(fam, flat, bsz, outs)
         fields = p.fields if p.kind == "side" else (p.name,)
         if p.kind in ("field", "side") and not any(obs[i][f].requires_grad for i in rows.start for f in fields):
-            # observations: no gradient, so copy each world's rows into one zero buffer
+            # observations carry no gradient: per field, the worlds whose columns start at the
+            # same offset with the same width are concatenated and placed in one index_copy_
             buf = obs[0][fields[0]].new_zeros(total, width)
-            for i, at in rows.start.items():
-                col = 0
-                for f in fields:
-                    t = obs[i][f]
-                    buf[at:at + bsz[i], col:col + t.shape[1]] = t
-                    col += t.shape[1]
+            for f, col, w, rows_of, worlds in self._placements(fam, j, fields, rows, bsz, obs):
+                src = obs[worlds[0]][f] if len(worlds) == 1 else torch.cat([obs[i][f] for i in worlds])
+                buf[:, col:col + w].index_copy_(0, rows_of, src)
             return buf
         # anything that carries a gradient: a differentiable concatenation with zero padding
         parts: list[Tensor] = []

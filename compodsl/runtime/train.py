@@ -29,7 +29,9 @@ Resumable to the epoch: every epoch's shuffling and dropout are seeded from
 early-stopping state are checkpointed after each epoch, so a run resumed
 from the checkpoint computes exactly what the uninterrupted run would have.
 The bank's parameters live in one buffer while training (`FlatParameters`),
-so the optimiser steps one tensor with the fused kernel instead of ~40.
+so the optimiser steps one tensor with the fused kernel instead of ~40, and
+the members of each batched family live in it as one padded stack, which the
+family reads in one view per layer (`compodsl.lower.batched`).
 """
 
 from __future__ import annotations
@@ -209,7 +211,11 @@ def train_round(program: Any, bank: Any, data: dict[str, WorldData], cfg: TrainC
     last epoch); leaves the best epoch's weights in `bank`."""
     worlds = list(data)
     policy = program.grouped(worlds, bank)
-    flat = FlatParameters(p for p in bank.parameters() if p.requires_grad)
+    trainable = [p for p in bank.parameters() if p.requires_grad]
+    ids = {id(p) for p in trainable}
+    # batched families read their members' weights as padded stacks homed in the buffer
+    blocks = [b for b in policy.parameter_blocks() if all(id(p) in ids for p in b.params)]
+    flat = FlatParameters(trainable, blocks=blocks)
     params: list[Tensor] = [flat.flat]
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, betas=cfg.betas, fused=True)
     history = History()

@@ -96,7 +96,8 @@ def test_which_families_batch() -> None:
     image = GroupedPolicy(p, p.train_worlds(), p.bank, strategy="auto")
     assert image.batched["task"] is None  # convolutions
     assert image.per_world == {"task": True, "robot": False}  # images: one call per world's block
-    assert GroupedPolicy(p, p.train_worlds(), p.bank).batched == {"task": None, "robot": None}  # default: gather
+    assert GroupedPolicy(p, p.train_worlds(), p.bank, strategy="gather").batched == {"task": None, "robot": None}
+    assert GroupedPolicy(q, q.train_worlds(), q.bank).strategy == "auto"  # the default
 
 
 def test_torch_export_of_one_world() -> None:

@@ -1,0 +1,158 @@
+"""Batched families on resident parameter blocks: members' weights homed as
+padded stacks in the optimiser's buffer compute what the per-world loop
+computes, train as the unblocked bank trains, and keep their padding zero."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+from lower_helpers import program, random_obs
+
+from compodsl import checkpoint
+from compodsl.lower.flat import FlatParameters, ParameterBlock
+from compodsl.lower.grouped import GroupedPolicy
+
+SPEC = "specs/modular/reach_positions.compo"
+
+
+def _setup(n: int = 5, seed: int = 1):  # type: ignore[no-untyped-def]
+    p = program(SPEC)
+    worlds = p.train_worlds()
+    gen = torch.Generator().manual_seed(seed)
+    batch = {w.name: random_obs(p, w.name, n, gen) for w in worlds}
+    targets = {w.name: torch.randn(n, p.compilation.need_shapes().action_size(w), generator=gen) for w in worlds}
+    return p, worlds, batch, targets
+
+
+def _loss(out: dict[str, torch.Tensor], targets: dict[str, torch.Tensor]) -> torch.Tensor:
+    return torch.stack([((out[w] - targets[w]) ** 2).mean() for w in out]).sum()
+
+
+def _blocked(p, worlds, bank):  # type: ignore[no-untyped-def]
+    grouped = GroupedPolicy(p, worlds, bank, strategy="batch")
+    flat = FlatParameters(bank.parameters(), blocks=grouped.parameter_blocks())
+    return grouped, flat
+
+
+def test_both_layouts_are_used_and_resident() -> None:
+    """The task family's members are equal in shape (plain stacks); the robot
+    family's first layer is narrower for 3-joint arms in its columns only
+    (a transposed stack) and its last layer in its rows only (a plain stack)."""
+    p, worlds, _, _ = _setup()
+    grouped, _ = _blocked(p, worlds, p.new_bank(seed=0))
+    task, robot = grouped.batched["task"], grouped.batched["robot"]
+    assert task is not None and robot is not None
+    assert task.resident() and robot.resident()
+    weights = [b for b in robot.blocks() if b.params[0].dim() == 2]
+    assert [b.transposed for b in weights] == [True, False, False]
+    assert not any(b.transposed for b in task.blocks())
+    assert all(p.is_contiguous() or p.t().is_contiguous() for b in robot.blocks() for p in b.params)
+
+
+def test_resident_outputs_and_gradients_equal_the_loop() -> None:
+    p, worlds, batch, targets = _setup()
+    ref = p.new_bank(seed=0).eval()  # dropout off: masks are random in either execution
+    bank = copy.deepcopy(ref)
+    loop = {w.name: p.policy(w, bank=ref)(batch[w.name]) for w in worlds}
+    _loss(loop, targets).backward()
+    grouped, flat = _blocked(p, worlds, bank)
+    assert all(bf is not None and bf.resident() for bf in grouped.batched.values())
+    flat.zero_grad()
+    out = grouped(batch)
+    _loss(out, targets).backward()
+    for w in worlds:
+        assert torch.allclose(out[w.name], loop[w.name], atol=1e-6, rtol=0), w.name
+    for (k, a), (_, b) in zip(ref.named_parameters(), bank.named_parameters(), strict=True):
+        assert a.grad is not None and b.grad is not None, k
+        assert torch.allclose(b.grad, a.grad, atol=1e-6, rtol=1e-5), k
+
+
+def test_resident_training_equals_unblocked_training_and_padding_stays_zero() -> None:
+    """Four AdamW steps in train mode (dropout on, same seeds: the same masks,
+    since both run the same batched family) give the same weights."""
+    p, worlds, batch, targets = _setup()
+    ref = p.new_bank(seed=0).train()
+    bank = copy.deepcopy(ref)
+    plain = GroupedPolicy(p, worlds, ref, strategy="batch")
+    flat_ref = FlatParameters(ref.parameters())
+    grouped, flat = _blocked(p, worlds, bank)
+    opts = [torch.optim.AdamW([f.flat], lr=1e-2, weight_decay=0.005, fused=True) for f in (flat_ref, flat)]
+    for step in range(4):
+        for pol, f, opt in ((plain, flat_ref, opts[0]), (grouped, flat, opts[1])):
+            torch.manual_seed(step)
+            f.zero_grad()
+            _loss(pol(batch), targets).backward()
+            opt.step()
+    for (k, a), (_, b) in zip(ref.named_parameters(), bank.named_parameters(), strict=True):
+        assert torch.allclose(a, b, atol=1e-5), k
+    for block in flat.blocks:
+        assert block.data is not None
+        real = torch.zeros_like(block.data, dtype=torch.bool)
+        for m, prm in enumerate(block.params):
+            block._slot(real[m], prm).fill_(True)  # the member's slot, in either layout
+        assert (block.data[~real] == 0).all()
+        assert block.grad is not None and (block.grad[~real] == 0).all()
+
+
+def test_an_unlinked_member_falls_back_to_stacking() -> None:
+    """A member whose weight was re-homed elsewhere (here: replaced) no longer
+    reads from the block; the family stacks again and still equals the loop."""
+    p, worlds, batch, _ = _setup()
+    bank = p.new_bank(seed=0).eval()
+    grouped, _ = _blocked(p, worlds, bank)
+    red = bank.member("task", "red")
+    first = next(iter(red.parameters()))
+    with torch.no_grad():
+        first.data = first.data.clone() + 0.5
+    task = grouped.batched["task"]
+    assert task is not None and not task.resident()
+    out = grouped(batch)
+    for w in worlds:
+        assert torch.allclose(out[w.name], p.policy(w, bank=bank)(batch[w.name]), atol=1e-6, rtol=0), w.name
+
+
+def test_a_blocked_bank_checkpoints_and_loads(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    p, worlds, batch, _ = _setup()
+    bank = p.new_bank(seed=0).eval()
+    grouped, _ = _blocked(p, worlds, bank)
+    before = grouped(batch)
+    checkpoint.save(bank, p, tmp_path / "ck")
+    other = p.new_bank(seed=5).eval()
+    other_grouped, _ = _blocked(p, worlds, other)
+    checkpoint.load(other, tmp_path / "ck")  # copies into the blocks: they stay linked
+    assert all(bf is not None and bf.resident() for bf in other_grouped.batched.values())
+    after = other_grouped(batch)
+    for w in worlds:
+        assert torch.equal(before[w.name], after[w.name]), w.name
+
+
+def test_autocast_steps_on_blocks_close_to_float32() -> None:
+    p, worlds, batch, targets = _setup()
+    bank = p.new_bank(seed=0).eval()
+    grouped, flat = _blocked(p, worlds, bank)
+    flat.zero_grad()
+    _loss(grouped(batch), targets).backward()
+    assert flat.flat.grad is not None
+    ref = flat.flat.grad.clone()
+    flat.zero_grad()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = grouped(batch)
+    _loss({k: v.float() for k, v in out.items()}, targets).backward()
+    assert flat.flat.grad.dtype == torch.float32
+    assert torch.allclose(flat.flat.grad, ref, atol=0.05 * float(ref.abs().max()))
+
+
+def test_blocks_refuse_what_they_cannot_hold() -> None:
+    w = torch.nn.Parameter(torch.zeros(4, 3))
+    with pytest.raises(ValueError, match="does not fit"):
+        ParameterBlock((w,), (1, 3, 3))
+    with pytest.raises(ValueError, match="cannot hold"):
+        ParameterBlock((w, w), (1, 4, 3))
+    b = torch.nn.Parameter(torch.zeros(4))
+    with pytest.raises(ValueError, match="only a block of 2-d"):
+        ParameterBlock((b,), (1, 4), transposed=True)
+    other = torch.nn.Parameter(torch.zeros(4, 3))
+    with pytest.raises(ValueError, match="among the parameters"):
+        FlatParameters([w], blocks=[ParameterBlock((other,), (1, 4, 3))])
