@@ -252,15 +252,18 @@ class BatchedFamily:
         waste = self.column_waste * len(rows) * max(rows) / max(sum(rows), 1)
         return max(rows) <= MAX_ROWS and waste <= MAX_WASTE
 
-    def __call__(self, inputs: list[Tensor]) -> Tensor:
-        """Inputs (M, R, width_j padded), output (M, R, out_max)."""
+    def __call__(self, inputs: list[Tensor], counts: Sequence[int] | None = None) -> Tensor:
+        """Inputs (M, R, width_j padded), output (M, R, out_max). `counts`: the real
+        rows of each member, so that dropout draws what one call per member draws."""
         h = inputs[0]
+        widths: tuple[int, ...] | None = self.in_widths[0]  # members' real widths of h, when they are its leading columns
         resident = self.resident()
         ops, k = self.ops, 0
         while k < len(ops):
             op = ops[k]
             k += 1
             if isinstance(op, _Linear):
+                widths = op.out
                 pair = self._blocks[id(op)] if resident else None
                 if pair is not None:
                     wb, bb = pair
@@ -272,11 +275,36 @@ class BatchedFamily:
                 h = torch.baddbmm(b, h, w.transpose(1, 2))
             elif isinstance(op, int):
                 h = torch.cat([h, inputs[op]], dim=-1)
+                # the joined columns stay leading only where the columns before them were equally wide
+                widths = (tuple(a + b for a, b in zip(widths, self.in_widths[op], strict=True))
+                          if widths is not None and len(set(widths)) == 1 else None)
             elif op is None:
                 h = F.normalize(h, dim=-1)
+            elif isinstance(op, nn.Dropout):
+                h = self._dropout(h, op, counts, widths)
             else:
                 h = op(h)
         return h
+
+    @staticmethod
+    def _dropout(h: Tensor, op: nn.Dropout, counts: Sequence[int] | None, widths: Sequence[int] | None) -> Tensor:
+        """Dropout whose masks are the ones one call per member would draw: the
+        same random numbers, member by member, on each member's real rows and
+        columns (`F.dropout` is `x * bernoulli(1 - p) / (1 - p)`). So the
+        execution strategy changes how fast training runs, not which samples
+        it drops (where a member's real columns are not the leading ones, after
+        a join of unequal widths, the mask covers every column: still correct,
+        other draws)."""
+        if not op.training or op.p == 0.0:
+            return h
+        keep = 1.0 - op.p
+        if keep == 0.0:
+            return h * 0.0
+        m, r, _ = h.shape
+        mask = h.new_zeros(h.shape)
+        for k in range(m):
+            mask[k, : r if counts is None else counts[k], : h.shape[2] if widths is None else widths[k]].bernoulli_(keep)
+        return h * mask.div_(keep)
 
 
 def _linear(layers: list[nn.Linear], layout: Layout) -> _Linear | None:

@@ -131,7 +131,7 @@ class GroupedPolicy(nn.Module):
                 m, r = len(groups), rows.per_member
                 ins = [self._batched_input(fam, j, p, rows, bsz, obs, outs, flat).view(m, r, -1)
                        for j, p in enumerate(self.plans[fam])]
-                y = bf(ins)
+                y = bf(ins, rows.counts)
                 if fam == self.root:
                     for k, (_, idx) in enumerate(groups):
                         result.append(([self.names[i] for i in idx], [bsz[i] for i in idx],

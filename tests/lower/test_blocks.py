@@ -156,3 +156,28 @@ def test_blocks_refuse_what_they_cannot_hold() -> None:
     other = torch.nn.Parameter(torch.zeros(4, 3))
     with pytest.raises(ValueError, match="among the parameters"):
         FlatParameters([w], blocks=[ParameterBlock((other,), (1, 4, 3))])
+
+
+def test_training_follows_the_same_trajectory_under_every_strategy() -> None:
+    """Dropout in a batched family draws, member by member, the masks that one
+    call per member draws under gather/scatter: train-mode steps with
+    `gather` and with `auto` on resident blocks give the same weights. (SGD:
+    Adam's normalisation would turn float-order noise in near-zero gradients
+    into steps of the learning rate.)"""
+    p, worlds, batch, targets = _setup(n=25)  # large enough that one draw over all members differs
+    ref = p.new_bank(seed=0).train()
+    bank = copy.deepcopy(ref)
+    gather = GroupedPolicy(p, worlds, ref, strategy="gather")
+    flat_ref = FlatParameters(ref.parameters())
+    auto = GroupedPolicy(p, worlds, bank)
+    flat = FlatParameters(bank.parameters(), blocks=auto.parameter_blocks())
+    assert auto.batched["task"] is not None and auto.batched["task"].resident()
+    opts = [torch.optim.SGD([f.flat], lr=0.05) for f in (flat_ref, flat)]
+    for pol, f, opt in ((gather, flat_ref, opts[0]), (auto, flat, opts[1])):
+        torch.manual_seed(0)  # once: a draw of the wrong size would shift every later step's masks
+        for _ in range(4):
+            f.zero_grad()
+            _loss(pol(batch), targets).backward()
+            opt.step()
+    for (k, a), (_, b) in zip(ref.named_parameters(), bank.named_parameters(), strict=True):
+        assert torch.allclose(a, b, atol=1e-5), k
