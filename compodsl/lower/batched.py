@@ -129,12 +129,14 @@ class _BlockLinear(torch.autograd.Function):
     autograd would compute it, and the weights' and biases' gradients added
     straight into the gradient blocks (`baddbmm_`, `add_`), which are the
     members' `.grad`s, instead of returned to autograd, which would hand each
-    member its slice through one accumulation per tensor. The member
-    parameters are passed only so that autograd runs this backward whenever
-    they require gradients; they get `None` back."""
+    member its slice through one accumulation per tensor. One member
+    parameter that requires a gradient (`anchor`) is passed only so that
+    autograd runs this backward when the input does not require one; it gets
+    `None` back. (Passing every member parameter cost 80 µs a step in
+    `Function.apply`'s handling of its arguments.)"""
 
     @staticmethod
-    def forward(ctx: Any, h: Tensor, relu: bool, wb: ParameterBlock, bb: ParameterBlock, *params: Tensor) -> Tensor:
+    def forward(ctx: Any, h: Tensor, relu: bool, wb: ParameterBlock, bb: ParameterBlock, anchor: Tensor) -> Tensor:
         assert wb.data is not None and bb.data is not None
         wt = wb.data if wb.transposed else wb.data.transpose(1, 2)  # (M, in, out)
         y = torch.baddbmm(bb.data.unsqueeze(1), h, wt)
@@ -151,7 +153,7 @@ class _BlockLinear(torch.autograd.Function):
         wb, bb = ctx.blocks
         if y is not None:
             g = torch.ops.aten.threshold_backward(g, y, 0.0)
-        if any(ctx.needs_input_grad[4:]):
+        if ctx.needs_input_grad[4]:
             dtype = wb.grad.dtype
             g32 = g if g.dtype == dtype else g.to(dtype)  # under autocast the product ran in bf16
             h32 = h if h.dtype == dtype else h.to(dtype)
@@ -269,7 +271,8 @@ class BatchedFamily:
                     wb, bb = pair
                     relu = k < len(ops) and isinstance(ops[k], nn.ReLU)  # fused: one autograd node, not two
                     k += relu
-                    h = _BlockLinear.apply(h, relu, wb, bb, *wb.params, *bb.params)
+                    anchor = next((t for t in (*wb.params, *bb.params) if t.requires_grad), wb.params[0])
+                    h = _BlockLinear.apply(h, relu, wb, bb, anchor)
                     continue
                 w, b = op.stacked()
                 h = torch.baddbmm(b, h, w.transpose(1, 2))
