@@ -132,8 +132,10 @@ def timed(steps: dict[str, Callable[[], float]], rounds: int, chunk: int = 1, wa
         for f in steps.values():
             f()
     times: dict[str, list[float]] = {k: [] for k in steps}
-    for _ in range(rounds):
-        for k, f in steps.items():
+    names = list(steps)
+    for i in range(rounds):
+        for k in names[i % len(names):] + names[:i % len(names)]:  # each method leads in turn
+            f = steps[k]
             if warm:
                 f()
             t = time.perf_counter()
@@ -147,7 +149,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--rounds", type=int, default=30, help="timed turns per method (state bank)")
     ap.add_argument("--chunk", type=int, default=5, help="steps back to back per turn (state bank)")
-    ap.add_argument("--image-rounds", type=int, default=6, help="timed steps per method (image bank)")
+    ap.add_argument("--image-rounds", type=int, default=10, help="timed steps per method (image bank)")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch threads (default 1: the cores are shared, more threads only add contention)")
     ap.add_argument("--banks", nargs="+", choices=sorted(BANKS), default=list(BANKS))
