@@ -119,8 +119,8 @@ def make_steps(p: Program, n: int) -> tuple[dict[str, Callable[[], float]], list
 
 
 def timed(steps: dict[str, Callable[[], float]], rounds: int, chunk: int = 1, warm: bool = False,
-          warmup: int = 2) -> dict[str, tuple[float, float]]:
-    """(fastest, median) seconds per step of each method, over rounds in which the
+          warmup: int = 2) -> dict[str, list[float]]:
+    """Seconds per step of each method, one sample per round, over rounds in which the
     methods take turns running `chunk` steps back to back (after one untimed step
     where `warm`), each chunk's mean being one sample. Turns share the machine's
     load between methods; the minimum is the sample least disturbed by other
@@ -142,7 +142,13 @@ def timed(steps: dict[str, Callable[[], float]], rounds: int, chunk: int = 1, wa
             for _ in range(chunk):
                 f()
             times[k].append((time.perf_counter() - t) / chunk)
-    return {k: (min(v), statistics.median(v)) for k, v in times.items()}
+    return times
+
+
+def paired(times: dict[str, list[float]], a: str, b: str) -> float:
+    """Median over rounds of a's time over b's in the same round: the two ran
+    seconds apart, so a drift of the host's speed cancels out of each ratio."""
+    return statistics.median(x / y for x, y in zip(times[a], times[b], strict=True))
 
 
 def main() -> None:
@@ -167,7 +173,8 @@ def main() -> None:
             steps, batched = make_steps(p, n)
             # image steps are compute-bound (100 ms and more): one cold step per turn is
             # representative there, and chunks would take minutes
-            t = timed(steps, rounds, chunk=args.chunk, warm=True) if bank == "state" else timed(steps, rounds)
+            samples = timed(steps, rounds, chunk=args.chunk, warm=True) if bank == "state" else timed(steps, rounds)
+            t = {k: (min(v), statistics.median(v)) for k, v in samples.items()}
             row = {"bank": bank, "samples_per_world": n, "worlds": len(p.train_worlds()),
                    "modules": p.module_count(),
                    **{f"{k}_ms": round(v[0] * 1e3, 3) for k, v in t.items()},
@@ -175,11 +182,13 @@ def main() -> None:
                    "ratio_auto": round(t["loop"][0] / t["auto"][0], 3),
                    "ratio_gather": round(t["loop"][0] / t["gather"][0], 3),
                    "ratio_auto_median": round(t["loop"][1] / t["auto"][1], 3),
+                   "ratio_auto_paired": round(paired(samples, "loop", "auto"), 3),
+                   "ratio_gather_paired": round(paired(samples, "loop", "gather"), 3),
                    "batched_families": batched}
             if bank == "state":
                 cold = timed(steps, rounds * args.chunk)
-                row |= {f"{k}_cold_ms": round(v[0] * 1e3, 3) for k, v in cold.items()}
-                row["ratio_auto_cold"] = round(cold["loop"][0] / cold["auto"][0], 3)
+                row |= {f"{k}_cold_ms": round(min(v) * 1e3, 3) for k, v in cold.items()}
+                row["ratio_auto_cold"] = round(min(cold["loop"]) / min(cold["auto"]), 3)
             results.append(row)
             print(json.dumps(results[-1]), flush=True)
     head = next((r for r in results if r["bank"] == "state" and r["samples_per_world"] == 25), results[0])
@@ -195,7 +204,7 @@ def main() -> None:
         "threads": torch.get_num_threads(), "load_avg": round(load, 2), "cores": os.cpu_count(),
         "timing": f"state bank: fastest of turns of {args.chunk} steps back to back after a warm step "
                   "(*_cold: single interleaved steps); image bank: fastest of single interleaved steps; "
-                  "medians in results",
+                  "medians, and *_paired (median over rounds of the two methods' ratio within a round), in results",
         "results": results,
     }))
 
