@@ -125,11 +125,11 @@ class _BlockLinear(torch.autograd.Function):
     """One batched linear layer over resident weight and bias blocks, and the
     ReLU after it where there is one.
 
-    Forward: `b + h @ w^T` per member (then ReLU, in place). Backward: the input's gradient as
-    autograd would compute it, and the weights' and biases' gradients added
-    straight into the gradient blocks (`baddbmm_`, `add_`), which are the
-    members' `.grad`s, instead of returned to autograd, which would hand each
-    member its slice through one accumulation per tensor. One member
+    Forward: `b + h @ w^T` per member (then ReLU, in place). Backward: the
+    input's gradient as autograd would compute it, and the weights' and
+    biases' gradients added straight into the gradient blocks (`baddbmm_`,
+    `add_`), which are the members' `.grad`s, instead of returned to autograd,
+    which would hand each member its slice through one accumulation per tensor. One member
     parameter that requires a gradient (`anchor`) is passed only so that
     autograd runs this backward when the input does not require one; it gets
     `None` back. (Passing every member parameter cost 80 µs a step in
