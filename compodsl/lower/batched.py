@@ -132,8 +132,8 @@ class _BlockLinear(torch.autograd.Function):
     which would hand each member its slice through one accumulation per tensor. One member
     parameter that requires a gradient (`anchor`) is passed only so that
     autograd runs this backward when the input does not require one; it gets
-    `None` back. (Passing every member parameter cost 80 µs a step in
-    `Function.apply`'s handling of its arguments.)"""
+    `None` back. (Passing every member parameter cost 80 µs a step, under
+    cProfile, in `Function.apply`'s handling of its arguments.)"""
 
     @staticmethod
     def forward(ctx: Any, h: Tensor, relu: bool, wb: ParameterBlock, bb: ParameterBlock, anchor: Tensor) -> Tensor:
@@ -185,6 +185,17 @@ class BatchedFamily:
         self.column_waste = sum(lin.work()[1] for lin in linears) / max(real, 1)
         self._blocks = {id(op): op.blocks() for op in linears}
         self._all_blocks = [b for pair in self._blocks.values() if pair is not None for b in pair]
+        # each dropout's input: the members' real widths where they are its leading columns
+        self._drop_widths: dict[int, tuple[int, ...] | None] = {}
+        widths: tuple[int, ...] | None = in_widths[0]
+        for k, op in enumerate(ops):
+            if isinstance(op, _Linear):
+                widths = op.out
+            elif isinstance(op, int):  # joined columns stay leading only after equally wide ones
+                widths = (tuple(a + b for a, b in zip(widths, in_widths[op], strict=True))
+                          if widths is not None and len(set(widths)) == 1 else None)
+            elif isinstance(op, nn.Dropout):
+                self._drop_widths[k] = widths
 
     def blocks(self) -> list[ParameterBlock]:
         """The weight and bias blocks this family can run on resident (for `FlatParameters`)."""
@@ -258,14 +269,12 @@ class BatchedFamily:
         """Inputs (M, R, width_j padded), output (M, R, out_max). `counts`: the real
         rows of each member, so that dropout draws what one call per member draws."""
         h = inputs[0]
-        widths: tuple[int, ...] | None = self.in_widths[0]  # members' real widths of h, when they are its leading columns
         resident = self.resident()
         ops, k = self.ops, 0
         while k < len(ops):
             op = ops[k]
             k += 1
             if isinstance(op, _Linear):
-                widths = op.out
                 pair = self._blocks[id(op)] if resident else None
                 if pair is not None:
                     wb, bb = pair
@@ -278,13 +287,10 @@ class BatchedFamily:
                 h = torch.baddbmm(b, h, w.transpose(1, 2))
             elif isinstance(op, int):
                 h = torch.cat([h, inputs[op]], dim=-1)
-                # the joined columns stay leading only where the columns before them were equally wide
-                widths = (tuple(a + b for a, b in zip(widths, self.in_widths[op], strict=True))
-                          if widths is not None and len(set(widths)) == 1 else None)
             elif op is None:
                 h = F.normalize(h, dim=-1)
             elif isinstance(op, nn.Dropout):
-                h = self._dropout(h, op, counts, widths)
+                h = self._dropout(h, op, counts, self._drop_widths[k - 1])
             else:
                 h = op(h)
         return h

@@ -211,11 +211,9 @@ def train_round(program: Any, bank: Any, data: dict[str, WorldData], cfg: TrainC
     last epoch); leaves the best epoch's weights in `bank`."""
     worlds = list(data)
     policy = program.grouped(worlds, bank)
-    trainable = [p for p in bank.parameters() if p.requires_grad]
-    ids = {id(p) for p in trainable}
     # batched families read their members' weights as padded stacks homed in the buffer
-    blocks = [b for b in policy.parameter_blocks() if all(id(p) in ids for p in b.params)]
-    flat = FlatParameters(trainable, blocks=blocks)
+    blocks = [b for b in policy.parameter_blocks() if all(p.requires_grad for p in b.params)]
+    flat = FlatParameters((p for p in bank.parameters() if p.requires_grad), blocks=blocks)
     params: list[Tensor] = [flat.flat]
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, betas=cfg.betas, fused=True)
     history = History()
