@@ -20,7 +20,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from importlib.metadata import entry_points
 from pathlib import Path
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -89,30 +89,57 @@ class LiveState(Protocol):
     def live(self, kind: str, name: str | None = None) -> np.ndarray | None: ...
 
 
-@dataclass(frozen=True)
 class JointArrays:
     """The padded (worlds, width) joint arrays a backend's batch stepper fills in place
-    (rows as wide as the widest robot, padding left zero), shared with the env."""
+    (rows as wide as the widest robot, padding left zero), shared with the env.
 
-    width: int
-    q: np.ndarray
-    qd: np.ndarray
-    scatter: np.ndarray | None  # where each world's joint values land in the flat padded arrays; None: no padding
+    `write` takes every world's joint angles then every world's joint
+    velocities as one flat sequence, the order a batch gathers them in. When
+    the two arrays are views of one buffer (the multi-world env lays them out
+    so, and so does this class when the env gives neither) that is one
+    indexed assignment for both, else one per array."""
+
+    def __init__(self, q: np.ndarray, qd: np.ndarray, joint_counts: Sequence[int]) -> None:
+        self.q, self.qd, self.width = q, qd, q.shape[1]
+        cells = np.concatenate([j * self.width + np.arange(n) for j, n in enumerate(joint_counts)]).astype(np.intp)
+        base = q.base
+        if base is not None and base is qd.base and base.flags.c_contiguous and base.dtype == q.dtype == qd.dtype:
+            flat = base.reshape(-1)
+            self._targets = [(flat, np.concatenate([_cells_in(base, a, cells) for a in (q, qd)]), slice(None))]
+        else:
+            n = len(cells)
+            self._targets = [(q.reshape(-1), cells, slice(0, n)), (qd.reshape(-1), cells, slice(n, 2 * n))]
+        self.joined = len(self._targets) == 1
+
+    def write(self, values: Any) -> None:
+        """values: the worlds' joint angles, then their joint velocities, flat (a list or an array)."""
+        if self.joined:
+            flat, where, _ = self._targets[0]
+            flat[where] = values
+            return
+        for flat, where, part in self._targets:
+            flat[where] = values[part]
+
+
+def _cells_in(base: np.ndarray, view: np.ndarray, cells: np.ndarray) -> np.ndarray:
+    """Flat positions in `base` of a 2-D view's cells given as row * width + column."""
+    size = base.itemsize
+    start = (view.__array_interface__["data"][0] - base.__array_interface__["data"][0]) // size
+    rows, cols = np.divmod(cells, view.shape[1])
+    return start + rows * (view.strides[0] // size) + cols * (view.strides[1] // size)
 
 
 def joint_arrays(outputs: dict[str, np.ndarray], joint_counts: Sequence[int], owner: str) -> JointArrays:
     """The batch's joint arrays: the env's `outputs` where it gives them (checked to be
-    writable in place), zeros otherwise."""
+    writable in place), zeros otherwise (one buffer for both when it gives neither)."""
     for a in outputs.values():
         if not a.flags.c_contiguous:
             raise ValueError(f"a {owner} writes C-contiguous arrays in place")
     width = max([*joint_counts, *(outputs[key].shape[1] for key in ("joint_positions", "joint_velocities")
                                   if key in outputs)])
     k = len(joint_counts)
-    scatter = (None if all(n == width for n in joint_counts) else
-               np.concatenate([j * width + np.arange(n) for j, n in enumerate(joint_counts)]))
-    return JointArrays(width, outputs.get("joint_positions", np.zeros((k, width))),
-                       outputs.get("joint_velocities", np.zeros((k, width))), scatter)
+    spare = np.zeros((2, k, width))
+    return JointArrays(outputs.get("joint_positions", spare[0]), outputs.get("joint_velocities", spare[1]), joint_counts)
 
 
 @runtime_checkable

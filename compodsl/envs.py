@@ -648,23 +648,32 @@ def _plan_costs(env: CompoEnv) -> list[tuple[float, str, str]] | None:
     return plan
 
 
-def _planned_costs(plan: list[tuple[float, str, str]], arrays: dict[str, Array], ctrl: Array) -> Array:
-    """The cost of every row at once: `w * |a - b|` and `w * ctrl . ctrl` terms, summed."""
-    total: Array | None = None
-    for w, a, b in plan:
-        if a:
-            d = arrays[a] - arrays[b]
-            v = np.einsum("ij,ij->i", d, d)
-            np.sqrt(v, out=v)
-        else:
-            v = np.einsum("ij,ij->i", ctrl, ctrl)
-        if w != 1.0:
-            v *= w
-        if total is None:
-            total = v
-        else:
-            total += v
-    return total if total is not None else np.zeros(len(ctrl))
+class _PlannedCosts:
+    """The planned costs (`_plan_costs`) of a range of rows, bound to their
+    batch arrays: each term's value per row goes into one column of a buffer
+    (`w * |a - b|` as a row-wise dot product and a square root, `w *
+    ctrl . ctrl` as one dot product) and the rows' rewards are one
+    matrix-vector product with the negated weights; a fixed handful of numpy
+    calls however many rows there are."""
+
+    def __init__(self, plan: list[tuple[float, str, str]], arrays: dict[str, Array], ctrl: Array) -> None:
+        k = len(ctrl)
+        self.terms = np.zeros((k, len(plan)))
+        self.negated_weights = -np.array([w for w, _, _ in plan], dtype=float)
+        self.distances = [(arrays[a], arrays[b], np.zeros((k, arrays[a].shape[1])), self.terms[:, t])
+                          for t, (_, a, b) in enumerate(plan) if a]
+        self.efforts = [self.terms[:, t] for t, (_, a, _) in enumerate(plan) if not a]
+        self.ctrl = ctrl
+
+    def rewards(self) -> Array:
+        """Minus each row's cost, a fresh array."""
+        for a, b, d, out in self.distances:
+            np.subtract(a, b, out=d)
+            np.vecdot(d, d, out=out)
+            np.sqrt(out, out=out)
+        for out in self.efforts:
+            np.vecdot(self.ctrl, self.ctrl, out=out)
+        return self.terms @ self.negated_weights
 
 
 class MultiWorldEnv:
@@ -707,6 +716,11 @@ class MultiWorldEnv:
                                      f"{e.scene.world} but {shape} {np.dtype(dtype)} in another")
                 shapes[key] = (tuple(max(a, b) for a, b in zip(shape, src.shape, strict=True)), dtype)
         self.storage = {key: np.zeros((self.n, *shape), dtype=dtype) for key, (shape, dtype) in shapes.items()}
+        joints = [shapes.get(key) for key in ("joint_positions", "joint_velocities")]
+        if joints[0] is not None and joints[0] == joints[1]:
+            # one buffer for both, so a batch stepper writes them with one assignment (`JointArrays`)
+            both = np.zeros((2, self.n, *joints[0][0]), dtype=joints[0][1])
+            self.storage["joint_positions"], self.storage["joint_velocities"] = both[0], both[1]
         self.groups: list[_Group] = []
         start = 0
         for sig in signatures:
@@ -728,6 +742,7 @@ class MultiWorldEnv:
         else:
             self._clipped = np.zeros(sum(sizes))
             self._scatter = np.concatenate([r * width + np.arange(n) for r, n in enumerate(sizes)])
+        self._ctrl_flat = self.ctrl.reshape(-1)
         self._identity = self.order == list(range(self.n))
         segment: dict[str, _Segment] = {}  # backend -> its rows
         for b in backends:
@@ -742,7 +757,11 @@ class MultiWorldEnv:
         self._reads = [(g.buffers[key], j, e.sources[key].read) for g in self.groups for j, e in enumerate(g.envs)
                        for key in g.keys if key not in g.static and key not in segment[e.backend].gathered]
         plans = [g.cost_plan for g in self.groups]
-        self._plan = plans[0] if plans and all(p is not None and p == plans[0] for p in plans) else None
+        shared = plans[0] if plans and all(p is not None and p == plans[0] for p in plans) else None
+        self._rewards = None if shared is None else _PlannedCosts(shared, self.storage, self.ctrl)
+        self._group_rewards = [None if g.cost_plan is None or shared is not None else
+                               _PlannedCosts(g.cost_plan, g.buffers, self.ctrl[g.rows, :g.n_ctrl])
+                               for g in self.groups]
 
     def reset(self, seed: int | None = None) -> list[dict[str, Array]]:
         """Reset every world (world i with seed + i)."""
@@ -766,7 +785,7 @@ class MultiWorldEnv:
         clipped = self._clipped
         np.minimum(np.maximum(self._in, self._low, out=clipped), self._high, out=clipped)
         if self._scatter is not None:
-            self.ctrl.reshape(-1)[self._scatter] = clipped
+            self._ctrl_flat[self._scatter] = clipped
         faults: dict[int, str] = {}
         for seg in self.segments:
             f = seg.step()
@@ -774,11 +793,12 @@ class MultiWorldEnv:
                 faults.update({self.order[r]: why for r, why in f.items()})
         for buf, j, read in self._reads:
             buf[j] = read()
-        cost = self._costs()
-        reward = np.negative(cost[self.row], out=cost)
+        reward = self._rows_rewards()
+        if not self._identity:
+            reward = reward[self.row]
         self.t += 1
         truncated = self.t >= self.horizon
-        if faults or not math.isfinite(float(reward.sum())):
+        if faults or not math.isfinite(np.add.reduce(reward)):
             bad = ~np.isfinite(reward)
             reward[bad] = 0.0
             for i in np.nonzero(bad)[0].tolist():
@@ -789,20 +809,21 @@ class MultiWorldEnv:
                 truncated[i] = True
         return self.obs, reward, np.zeros(self.n, dtype=bool), truncated, {"faults": faults}
 
-    def _costs(self) -> Array:
-        """Every row's cost: one set of batch operations for all rows when every
-        group has the same planned costs, else group by group."""
-        if self._plan is not None:
-            return _planned_costs(self._plan, self.storage, self.ctrl)
-        total = np.zeros(self.n)
-        for g in self.groups:
-            ctrl = self.ctrl[g.rows, :g.n_ctrl]
-            if g.cost_plan is not None:
-                total[g.rows] = _planned_costs(g.cost_plan, g.buffers, ctrl)
+    def _rows_rewards(self) -> Array:
+        """Every row's reward (minus its cost), in row order: one set of batch
+        operations for all rows when every group has the same planned costs,
+        else group by group."""
+        if self._rewards is not None:
+            return self._rewards.rewards()
+        reward = np.zeros(self.n)
+        for g, planned in zip(self.groups, self._group_rewards, strict=True):
+            if planned is not None:
+                reward[g.rows] = planned.rewards()
             else:
+                ctrl = self.ctrl[g.rows, :g.n_ctrl]
                 for j in range(len(g.envs)):
-                    total[g.rows.start + j] = g.closure_cost(j, ctrl[j])
-        return total
+                    reward[g.rows.start + j] = -g.closure_cost(j, ctrl[j])
+        return reward
 
     def close(self) -> None:
         for e in self.envs:

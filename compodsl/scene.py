@@ -933,31 +933,60 @@ class PlanarChain:
 class PlanarBatch:
     """The fingertips of many planar chains (possibly of different lengths)
     from their padded joint arrays, written in place: the batch steppers' one
-    kinematics computation for all their worlds, a fixed dozen numpy calls
-    however many worlds there are. Link vectors are complex numbers x + iy, so
-    rotating by theta is multiplying by e^{i theta}; padding columns have zero
-    offsets and add nothing."""
+    kinematics computation for all their worlds, seven ufunc calls into
+    buffers allocated once, however many worlds there are (a numpy call on
+    arrays this small costs its dispatch, so fewer calls is what makes it fast).
+
+    Link vectors are complex numbers o = x + iy, so rotating by theta is
+    multiplying by e^{i theta}: the tip is base + sum_i o_i e^{i theta_i} and
+    its velocity i sum_i omega_i o_i e^{i theta_i} (d/dt e^{i theta} = i omega
+    e^{i theta}), each one row-wise dot product (`np.vecdot`, which conjugates
+    its first argument, hence the stored conjugates). The base rides along as
+    an extra link whose phase stays 0; padding columns have zero offsets and
+    add nothing."""
 
     def __init__(self, chains: Sequence[PlanarChain], width: int) -> None:
-        self.offsets = np.zeros((len(chains), width), dtype=complex)
+        k, w = len(chains), width
+        links = np.zeros((k, w + 1), dtype=complex)  # the links, then the base
         for j, c in enumerate(chains):
-            self.offsets[j, :len(c.offsets)] = c.offsets[:, 0] + 1j * c.offsets[:, 1]
-        self.base_xy = np.array([c.base[:2] for c in chains], dtype=float).reshape(len(chains), 2)
+            links[j, :len(c.offsets)] = c.offsets[:, 0] + 1j * c.offsets[:, 1]
+            links[j, w] = complex(c.base[0], c.base[1])
         self.height = np.array([c.base[2] + c.offsets[:, 2].sum() for c in chains], dtype=float)
+        self._links_conj = links.conj()
+        self._turned_conj = (1j * links[:, :w]).conj()  # conj(i o): the velocity's links
+        self._phase = np.zeros((k, w + 1), dtype=complex)  # i theta; the base's column stays 0
+        self._phase_angles = self._phase.imag[:, :w]
+        self._rotation = np.zeros((k, w + 1), dtype=complex)  # e^{i theta}
+        self._link_rotation = self._rotation[:, :w]
+        self._omega = np.zeros((k, w))
+        self._weighted = np.zeros((k, w), dtype=complex)
+        self._tip, self._velocity = np.zeros(k, dtype=complex), np.zeros(k, dtype=complex)
+        self._tip_xy = self._tip.view(np.float64).reshape(k, 2)
+        self._velocity_xy = self._velocity.view(np.float64).reshape(k, 2)
+        self._pos: np.ndarray | None = None
+        self._vel: np.ndarray | None = None
 
     def start(self, pos: np.ndarray, vel: np.ndarray) -> None:
-        """Set the columns that never change (the tip's height, its vertical velocity); `write` leaves them."""
+        """Bind the (k, 3) outputs that `write` fills and set the columns that
+        never change (the tip's height, its vertical velocity)."""
         pos[:, 2] = self.height
         vel[:, 2] = 0.0
+        self._pos, self._vel = pos[:, :2], vel[:, :2]
 
-    def write(self, q: np.ndarray, qd: np.ndarray, pos: np.ndarray, vel: np.ndarray) -> None:
-        """pos, vel (k, 3) <- fingertip positions and velocities in the plane for
-        joint angles and velocities q, qd (k, width)."""
-        z = np.exp(np.cumsum(q, axis=1) * 1j) * self.offsets  # each link's vector, rotated
-        np.add(z.sum(1).view(np.float64).reshape(-1, 2), self.base_xy, out=pos[:, :2])
-        u = np.einsum("ij,ij->i", np.cumsum(qd, axis=1), z)  # the tip velocity is i u: d/dt e^{i theta} = i omega e^{i theta}
-        np.negative(u.imag, out=vel[:, 0])
-        vel[:, 1] = u.real
+    def write(self, q: np.ndarray, qd: np.ndarray) -> None:
+        """The bound outputs <- fingertip positions and velocities in the plane
+        for joint angles and velocities q, qd (k, width)."""
+        assert self._pos is not None and self._vel is not None, "PlanarBatch.start binds the outputs first"
+        rotation = self._rotation
+        np.add.accumulate(q, axis=1, out=self._phase_angles)
+        with np.errstate(invalid="ignore"):  # a diverged world's angles: its faults are reported by the batch
+            np.exp(self._phase, out=rotation)
+        np.vecdot(self._links_conj, rotation, out=self._tip)
+        self._pos[...] = self._tip_xy
+        np.add.accumulate(qd, axis=1, out=self._omega)
+        np.multiply(self._omega, self._turned_conj, out=self._weighted)
+        np.vecdot(self._weighted, self._link_rotation, out=self._velocity)
+        self._vel[...] = self._velocity_xy
 
 
 def planar_chain(robot: SceneElement | None) -> PlanarChain | None:

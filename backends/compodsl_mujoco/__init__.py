@@ -409,6 +409,7 @@ class MujocoBatch:
         k = len(sims)
         nj = [len(s.dof_adr) for s in sims]
         joints = joint_arrays(outputs, nj, "MujocoBatch")
+        self.joints = joints
         width, self.q, self.qd = joints.width, joints.q, joints.qd
         self.tp = outputs.get("fingertip_position", np.zeros((k, 3)))
         self.tv = outputs.get("fingertip_velocity", np.zeros((k, 3)))
@@ -424,10 +425,9 @@ class MujocoBatch:
         chains = [planar_chain(s.scene.robot) for s in sims]
         self.planar = all(c is not None for c in chains) and all(v is not None for v in q_views + qd_views)
         if self.planar:
-            self._q_views = [v for v in q_views if v is not None]
-            self._qd_views = [v for v in qd_views if v is not None]
-            self._scatter = joints.scatter  # gathered joint states land in the padded rows through one index
-            self._qflat, self._qdflat = np.zeros(sum(nj)), np.zeros(sum(nj))
+            # every world's joint angles, then every world's joint velocities: one gather, one write
+            self._views = [v for v in q_views + qd_views if v is not None]
+            self._flat = np.zeros(2 * sum(nj))
             self.kinematics = PlanarBatch([c for c in chains if c is not None], width)
             self.kinematics.start(self.tp, self.tv)
         self._ctrl: np.ndarray | None = None
@@ -452,14 +452,8 @@ class MujocoBatch:
             c[:] = row
             step(m, d, n)
             s._fresh = False
-        q, qd = self.q, self.qd
-        if self._scatter is None:
-            np.concatenate(self._q_views, out=q.reshape(-1))
-            np.concatenate(self._qd_views, out=qd.reshape(-1))
-        else:
-            q.reshape(-1)[self._scatter] = np.concatenate(self._q_views, out=self._qflat)
-            qd.reshape(-1)[self._scatter] = np.concatenate(self._qd_views, out=self._qdflat)
-        self.kinematics.write(q, qd, self.tp, self.tv)
+        self.joints.write(np.concatenate(self._views, out=self._flat))
+        self.kinematics.write(self.q, self.qd)
 
     def _bind(self, ctrl: np.ndarray) -> None:
         """Views fixed for the loop: each world's control row and MjData (no indexing in the hot loop)."""

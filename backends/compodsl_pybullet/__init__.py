@@ -28,6 +28,8 @@ import json
 import math
 import tempfile
 from collections.abc import Sequence
+from itertools import chain
+from operator import itemgetter
 from pathlib import Path
 from typing import Any
 
@@ -158,11 +160,11 @@ class PybulletSim:
         self.force_high = np.array([a.force_range[1] for a in acts])
         self.kp = np.array([a.kp for a in acts])
         self.kv = np.array([a.kv for a in acts])
-        # per step (`_stale` clears them): links' (position, velocity); bodies' movable joints' (angles, velocities)
-        self.tip_cache: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-        self.movable_cache: dict[int, tuple[list[float], list[float]]] = {}
+        # The state's reads, made at most once per step (`_stale` forgets them; a batch
+        # step replaces the dict): ("link", name) -> (position, velocity); ("movable", uid)
+        # -> a body's movable joints' (angles, velocities); "joints" -> the robot's.
+        self._reads: dict[Any, Any] = {}
         self._movable_joints: dict[int, tuple[list[int], list[int]]] = {}
-        self.joint_cache: tuple[np.ndarray, np.ndarray] | None = None
         self.root_link = {el.name: el.body.name for el in scene.elements if el.body is not None}
         self.static_pos: dict[str, tuple[float, float, float]] = {}
         self._fault: str | None = None
@@ -251,7 +253,7 @@ class PybulletSim:
     def _refresh(self) -> None:
         """Read the robot's joints (one call) into the live arrays; the fingertip too when asked for."""
         if self.robot_uid < 0:
-            self.joint_cache = (self._live_q, self._live_qd)
+            self._reads["joints"] = (self._live_q, self._live_qd)
             return
         states = p.getJointStates(self.robot_uid, self.robot_joints, physicsClientId=self.client)
         q = [st[0] for st in states]
@@ -261,7 +263,7 @@ class PybulletSim:
             self._state[:] = q + qd + self._tip(q, qd)
         else:
             self._state[:len(q) + len(qd)] = q + qd
-        self.joint_cache = (self._live_q, self._live_qd)
+        self._reads["joints"] = (self._live_q, self._live_qd)
 
     def _tip(self, q: list[float], qd: list[float]) -> list[float]:
         """Fingertip position and velocity: planar kinematics where the arm is planar, else a link read."""
@@ -316,11 +318,11 @@ class PybulletSim:
 
     def _robot_state(self) -> tuple[np.ndarray, np.ndarray]:
         """The robot's joint angles and velocities, read once per step."""
-        hit = self.joint_cache
+        hit = self._reads.get("joints")
         if hit is None:
             states = p.getJointStates(self.robot_uid, self.robot_joints, physicsClientId=self.client)
             qq = np.array([st[:2] for st in states]).T
-            hit = self.joint_cache = (qq[0], qq[1])
+            hit = self._reads["joints"] = (qq[0], qq[1])
         return hit
 
     def qpos(self) -> np.ndarray:
@@ -336,7 +338,7 @@ class PybulletSim:
         self._refresh()
 
     def _link(self, name: str) -> tuple[np.ndarray, np.ndarray]:
-        hit = self.tip_cache.get(name)
+        hit = self._reads.get(("link", name))
         if hit is None:
             uid, li = self.links[name]
             if li < 0:
@@ -347,7 +349,7 @@ class PybulletSim:
                 s = p.getLinkState(uid, li, computeLinkVelocity=1, computeForwardKinematics=1,
                                    physicsClientId=self.client)
                 hit = (np.array(s[4]), np.array(s[6]))
-            self.tip_cache[name] = hit
+            self._reads["link", name] = hit
         return hit
 
     def site_position(self, site: str) -> np.ndarray:
@@ -371,16 +373,15 @@ class PybulletSim:
 
     def _movable_state(self, uid: int) -> tuple[list[float], list[float]]:
         """Angles and velocities of a body's movable joints, read once per step."""
-        hit = self.movable_cache.get(uid)
+        hit = self._reads.get(("movable", uid))
         if hit is None:
             states = p.getJointStates(uid, self._movable(uid)[0], physicsClientId=self.client)
-            hit = self.movable_cache[uid] = ([s[0] for s in states], [s[1] for s in states])
+            hit = self._reads["movable", uid] = ([s[0] for s in states], [s[1] for s in states])
         return hit
 
     def _stale(self) -> None:
         """Forget the per-step reads: the state moved (a step or a reset)."""
-        self.tip_cache.clear()
-        self.movable_cache.clear()
+        self._reads = {}
 
     def site_jacobian(self, site: str) -> np.ndarray:
         uid, li = self.links[site]
@@ -457,6 +458,9 @@ class PybulletSim:
         self.close()
 
 
+_ANGLE, _VELOCITY = itemgetter(0), itemgetter(1)  # of a getJointStates entry
+
+
 class PybulletBatch:
     """Several PybulletSims stepped together, their robot state written into the
     caller's batch arrays (`outputs`: robot-state kind -> C-contiguous
@@ -471,10 +475,10 @@ class PybulletBatch:
         k = len(sims)
         nj = [len(s.robot_joints) for s in sims]
         joints = joint_arrays(outputs, nj, "PybulletBatch")
+        self.joints = joints
         width, self.q, self.qd = joints.width, joints.q, joints.qd
         self.tp = outputs.get("fingertip_position")
         self.tv = outputs.get("fingertip_velocity")
-        self._scatter = joints.scatter  # every world's joint values, one flat list -> the padded arrays
         chains = [planar_chain(s.scene.robot) for s in sims]
         want_tips = self.tp is not None or self.tv is not None
         planar = all(c is not None for c in chains)
@@ -497,26 +501,22 @@ class PybulletBatch:
             self._bind(ctrl)
         setm, stepsim, states = p.setJointMotorControlArray, p.stepSimulation, p.getJointStates
         torque = p.TORQUE_CONTROL
-        rows = []
-        for s, c, uid, acts, joints, row, servo in self._loop:
+        forces = ctrl.tolist()  # one conversion for every world's torques
+        gathered = []
+        for s, c, uid, acts, joints, j, nu, servo in self._loop:
             if servo:
-                s.step(row)
+                s.step(ctrl[j, :nu])
             else:
-                setm(uid, acts, torque, forces=row.tolist(), physicsClientId=c)
+                setm(uid, acts, torque, forces=forces[j][:nu], physicsClientId=c)
                 stepsim(physicsClientId=c)
-            s._stale()
-            s.joint_cache = None
-            rows.append(states(uid, joints, physicsClientId=c))
-        q = [st[0] for r in rows for st in r]
-        qd = [st[1] for r in rows for st in r]
-        if self._scatter is None:
-            self.q.reshape(-1)[:] = q
-            self.qd.reshape(-1)[:] = qd
-        else:
-            self.q.reshape(-1)[self._scatter] = q
-            self.qd.reshape(-1)[self._scatter] = qd
+            s._reads = {}  # the sim's per-step reads are stale; its live arrays too, until its own next step
+            gathered.append(states(uid, joints, physicsClientId=c))
+        per_joint = list(chain.from_iterable(gathered))  # (angle, velocity, reaction, torque) per joint
+        values = list(map(_ANGLE, per_joint))
+        values.extend(map(_VELOCITY, per_joint))
+        self.joints.write(values)
         if self.kinematics is not None:
-            self.kinematics.write(self.q, self.qd, self.tp, self.tv)  # type: ignore[arg-type]
+            self.kinematics.write(self.q, self.qd)
         elif self.link_tips:
             assert self.tp is not None and self.tv is not None
             for j, s in enumerate(self.sims):
@@ -527,7 +527,7 @@ class PybulletBatch:
     def _bind(self, ctrl: np.ndarray) -> None:
         """Each world's client, ids and control row, fixed for the loop."""
         self._ctrl = ctrl
-        self._loop = [(s, s.client, s.robot_uid, s.act_joints, s.robot_joints, ctrl[j, :nu], s.servo)
+        self._loop = [(s, s.client, s.robot_uid, s.act_joints, s.robot_joints, j, nu, s.servo)
                       for j, (s, nu) in enumerate(zip(self.sims, self.n_ctrl, strict=True))]
 
     def faults(self) -> dict[int, str]:

@@ -117,6 +117,7 @@ def test_multi_world_stepping_equals_single_envs(backend: str) -> None:
     worlds = ["arm3/red", "arm4/green", "arm3/black", "arm3s/yellow", "arm4/red"]
     multi = make_multi_env(spec, worlds, backend)
     assert len(multi.groups) == 2  # 3-joint and 4-joint robots
+    assert multi.segments[0].batch.joints.joined  # angles and velocities written with one assignment
     singles = [make_multi_env(spec, [w], backend).envs[0] for w in worlds]
     for _, (obs, rew, truncated), (o, r, tr) in side_by_side(multi, singles, seed=3, steps=5, scale=3, rng_seed=0):
         assert set(obs) == set(o)
@@ -193,6 +194,7 @@ def test_multi_world_env_over_both_backends_equals_single_envs() -> None:
     cases = [("arm3/red", "pybullet"), ("arm4/green", "mujoco"), ("arm3s/black", "mujoco"), ("arm4/red", "pybullet")]
     multi = MultiWorldEnv([make_env(spec, w, b) for w, b in cases])
     assert len(multi.segments) == 2 and {len(s.envs) for s in multi.segments} == {2}
+    assert all(s.batch.joints.joined for s in multi.segments)  # each backend's rows of the one joint buffer
     singles = [make_env(spec, w, b) for w, b in cases]
     for i, (obs, rew, _), (o, r, _) in side_by_side(multi, singles, seed=4, steps=4, scale=3, rng_seed=4):
         for k in o:

@@ -186,6 +186,31 @@ def test_core_planar_kinematics_equal_both_engines(spec_file: str, world: str) -
         np.testing.assert_allclose(vel[0], mj.sim.site_jacobian(tip) @ qd, atol=1e-9)
 
 
+@pytest.mark.parametrize("layout", ["joined", "separate", "rows of a larger buffer"])
+def test_joint_arrays_write_each_world_into_its_padded_row(layout: str) -> None:
+    """Angles then velocities of worlds with 2, 3 and 1 joints land in their
+    rows of the padded arrays, whatever the layout; padding stays zero."""
+    from compodsl.backend import joint_arrays
+
+    counts = [2, 3, 1]
+    if layout == "joined":
+        outputs = {}  # the batch allocates one buffer for both
+    elif layout == "separate":
+        outputs = {"joint_positions": np.zeros((3, 3)), "joint_velocities": np.zeros((3, 3))}
+    else:
+        both = np.zeros((2, 5, 3))  # the env's buffer for 5 worlds; this batch owns rows 1..3
+        outputs = {"joint_positions": both[0, 1:4], "joint_velocities": both[1, 1:4]}
+    joints = joint_arrays(outputs, counts, "test")
+    assert joints.joined == (layout != "separate")
+    angles, velocities = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0], [-1.0, -2.0, -3.0, -4.0, -5.0, -6.0]
+    joints.write(angles + velocities)
+    expect = np.array([[1, 2, 0], [3, 4, 5], [6, 0, 0]], dtype=float)
+    np.testing.assert_array_equal(joints.q, expect)
+    np.testing.assert_array_equal(joints.qd, -expect)
+    if layout == "rows of a larger buffer":
+        assert not both[:, [0, 4]].any()  # rows outside the batch untouched
+
+
 def test_padded_planar_batch_equals_each_chain() -> None:
     """One PlanarBatch over arms of 3, 4 and 5 links (padded to 5 columns) gives
     each arm's own planar kinematics, and the engines' fingertips."""
@@ -204,7 +229,7 @@ def test_padded_planar_batch_equals_each_chain() -> None:
         qd[j, :len(c.offsets)] = rng.uniform(-2, 2, len(c.offsets))
     pos, vel = np.full((len(envs), 3), np.nan), np.full((len(envs), 3), np.nan)
     batch.start(pos, vel)
-    batch.write(q, qd, pos, vel)
+    batch.write(q, qd)
     for j, (c, env) in enumerate(zip(chains, envs, strict=True)):
         assert c is not None
         n = len(c.offsets)
