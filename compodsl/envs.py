@@ -73,7 +73,7 @@ class Context:
 
     scene: Scene
     sim: Sim
-    ctrl: Array  # the last (clipped) control, updated in place each step
+    ctrl: Sequence[float] | Array  # the last (clipped) control
     t: int = 0  # control steps since reset
     ctrl_sq: float = 0.0  # ctrl . ctrl, computed once per step: the action check and `torque_squared` share it
     start: dict[str, Any] = field(default_factory=dict)  # where placed elements started this episode
@@ -297,7 +297,8 @@ def _distance(c: CostCompiler, call: ir.Call) -> Scalar:
     a, b = (c.source(x) for x in (_arg(call, 0, "a"), _arg(call, 1, "b")))
     if all(len(c.sources[k].shape) == 1 for k in c.keys[-2:]):
         dist = math.dist  # on Python floats: a tenth of the cost of numpy for 3-vectors
-        return lambda: dist(a().tolist(), b().tolist())
+        la, lb = (_as_list(f, c.sources[k].static) for f, k in zip((a, b), c.keys[-2:], strict=True))
+        return lambda: dist(la(), lb())
     sqrt = math.sqrt
 
     def distance() -> float:
@@ -305,6 +306,22 @@ def _distance(c: CostCompiler, call: ir.Call) -> Scalar:
         return sqrt(float(np.vdot(v, v)))
 
     return distance
+
+
+def _as_list(read: Callable[[], Array], static: bool) -> Callable[[], list[float]]:
+    """A source's value as Python floats; a static source's list is made once
+    per episode (its value is a new array at every reset)."""
+    if not static:
+        return lambda: read().tolist()  # type: ignore[no-any-return]
+    memo: list[Any] = [None, []]
+
+    def once() -> list[float]:
+        v = read()
+        if v is not memo[0]:
+            memo[0], memo[1] = v, v.tolist()
+        return memo[1]  # type: ignore[no-any-return]
+
+    return once
 
 
 @cost("torque_squared")
@@ -385,7 +402,8 @@ class CompoEnv(gym.Env[dict[str, Array], Array]):
         high = np.array([a.ctrl_range[1] for a in acts], dtype=F32)
         self.action_space = gym.spaces.Box(low, high, dtype=F32)
         self._low, self._high = low.astype(np.float64), high.astype(np.float64)
-        self.ctx = Context(scene, sim, np.zeros(len(acts)))
+        self._bounds = list(zip(self._low.tolist(), self._high.tolist(), strict=True))
+        self.ctx = Context(scene, sim, [0.0] * len(acts))
         self.sources: dict[str, Source] = {}
         self.fields: list[tuple[str, str]] = []  # (field name, source key)
         self.groups: dict[str, list[str]] = {"intrinsic": [], "extrinsic": []}
@@ -428,6 +446,9 @@ class CompoEnv(gym.Env[dict[str, Array], Array]):
             else:
                 self._fields.append((name, None, key))
         self._per_step = {key for key, _ in self._read}
+        # every field a slice of the packed array: the observation is one comprehension
+        self._all_packed = [(name, sl) for name, sl, _ in self._fields] if all(
+            sl is not None for _, sl, _ in self._fields) else []
         self._parts: list[Array] | None = None  # the packed values, when none of them is re-read per step
         self.t = 0
         self._horizon = scene.settings.horizon
@@ -440,7 +461,7 @@ class CompoEnv(gym.Env[dict[str, Array], Array]):
         self.sim.reset(state)
         self.ctx.start = state.positions
         self.t = self.ctx.t = 0
-        self.ctx.ctrl[:] = 0
+        self.ctx.ctrl = [0.0] * len(self._bounds)
         self.ctx.ctrl_sq = 0.0
         for key, read in self._read_static:
             self._values[key] = read()
@@ -451,15 +472,21 @@ class CompoEnv(gym.Env[dict[str, Array], Array]):
 
     def step(self, action: Array) -> tuple[dict[str, Array], float, bool, bool, dict[str, Any]]:
         ctx = self.ctx
-        ctrl = ctx.ctrl
-        np.minimum(np.maximum(action, self._low, out=ctrl), self._high, out=ctrl)
-        sq = math.hypot(*ctrl.tolist()) ** 2  # ctrl . ctrl on Python floats: a third of a numpy dot here
+        # Clipped on Python floats: right after physics, numpy calls on a few numbers
+        # cost several times a `tolist` and a comprehension (bench/env_step.py).
+        values = action.tolist() if type(action) is np.ndarray else np.asarray(action, dtype=float).tolist()
+        try:
+            clipped = [lo if x < lo else hi if x > hi else x for x, (lo, hi) in zip(values, self._bounds, strict=True)]
+        except (TypeError, ValueError):
+            raise ValueError(f"action of shape {np.shape(action)}: expected {len(self._bounds)} numbers "
+                             f"(the action space is {self.action_space})") from None
+        sq = math.hypot(*clipped) ** 2  # NaN stays NaN through the clip
         action_fault = not math.isfinite(sq)
         if action_fault:
-            ctrl[~np.isfinite(ctrl)] = 0.0
-            sq = float(ctrl @ ctrl)
-        ctx.ctrl_sq = sq
-        self.sim.step(ctrl)
+            clipped = [x if math.isfinite(x) else 0.0 for x in clipped]
+            sq = math.hypot(*clipped) ** 2
+        ctx.ctrl, ctx.ctrl_sq = clipped, sq
+        self.sim.step(clipped)
         t = self.t = ctx.t = self.t + 1
         fault = self.sim.faulted()
         if self._read:
@@ -510,6 +537,8 @@ class CompoEnv(gym.Env[dict[str, Array], Array]):
             flat = np.concatenate(parts, dtype=F32)
             if sanitize:
                 np.nan_to_num(flat, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
+            if self._all_packed:
+                return {name: flat[sl] for name, sl in self._all_packed}
         out = {}
         for name, sl, key in self._fields:
             if sl is not None:
@@ -587,7 +616,7 @@ class _Group:
         saved = {key: values[key] for key in self.keys if key in values}
         for key in self.keys:
             values[key] = self.buffers[key][j]
-        e.ctx.ctrl[:] = ctrl
+        e.ctx.ctrl = ctrl
         e.ctx.ctrl_sq = float(ctrl @ ctrl)
         try:
             return float(sum(fn() for _, _, fn in e.costs))
@@ -615,8 +644,8 @@ class _Segment:
             return {self.start + j: why for j, why in faults.items()} if faults else {}
         out = {}
         for j, (e, nu) in enumerate(zip(self.envs, self.n_ctrl, strict=True)):
-            e.ctx.ctrl[:] = self.ctrl[j, :nu]
-            e.sim.step(e.ctx.ctrl)
+            e.ctx.ctrl = row = self.ctrl[j, :nu]
+            e.sim.step(row)
             f = e.sim.faulted()
             if f is not None:
                 out[self.start + j] = f

@@ -17,7 +17,9 @@ kind without one is reported by `compodsl.backend.check_scene` as unsupported.
 
 from __future__ import annotations
 
+import cmath
 import dataclasses
+import functools
 import math
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -929,6 +931,26 @@ class PlanarChain:
         vel = np.stack([-(omega * vy).sum(1), (omega * vx).sum(1), np.zeros(len(q))], axis=1)
         return pos, vel
 
+    @functools.cached_property
+    def _complex(self) -> tuple[complex, float, list[complex]]:
+        return (complex(self.base[0], self.base[1]), float(self.base[2] + self.offsets[:, 2].sum()),
+                [complex(x, y) for x, y, _ in self.offsets])
+
+    def fingertip(self, q: Sequence[float], qd: Sequence[float]) -> list[float]:
+        """One arm's fingertip position and velocity, six Python floats, from its
+        joint angles and velocities as Python floats: a single env's per-step
+        kinematics, with no numpy call (link vectors as complex numbers, as in PlanarBatch)."""
+        base, z, offsets = self._complex
+        tip, u, theta, omega = base, 0j, 0.0, 0.0
+        exp = cmath.exp
+        for qi, wi, o in zip(q, qd, offsets):
+            theta += qi
+            omega += wi
+            d = o * exp(1j * theta)
+            tip += d
+            u += omega * d  # the tip velocity is i u
+        return [tip.real, tip.imag, z, -u.imag, u.real, 0.0]
+
 
 class PlanarBatch:
     """The fingertips of many planar chains (possibly of different lengths)
@@ -973,14 +995,20 @@ class PlanarBatch:
         vel[:, 2] = 0.0
         self._pos, self._vel = pos[:, :2], vel[:, :2]
 
-    def write(self, q: np.ndarray, qd: np.ndarray) -> None:
+    def write(self, q: np.ndarray, qd: np.ndarray, finite: bool = False) -> None:
         """The bound outputs <- fingertip positions and velocities in the plane
-        for joint angles and velocities q, qd (k, width)."""
+        for joint angles and velocities q, qd (k, width). `finite`: the caller
+        has checked every value is finite, so numpy's invalid-value warning
+        (which a diverged world would raise; the batch reports its fault) need
+        not be silenced, which costs as much as a ufunc call."""
         assert self._pos is not None and self._vel is not None, "PlanarBatch.start binds the outputs first"
         rotation = self._rotation
         np.add.accumulate(q, axis=1, out=self._phase_angles)
-        with np.errstate(invalid="ignore"):  # a diverged world's angles: its faults are reported by the batch
+        if finite:
             np.exp(self._phase, out=rotation)
+        else:
+            with np.errstate(invalid="ignore"):
+                np.exp(self._phase, out=rotation)
         np.vecdot(self._links_conj, rotation, out=self._tip)
         self._pos[...] = self._tip_xy
         np.add.accumulate(qd, axis=1, out=self._omega)

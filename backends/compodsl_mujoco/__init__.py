@@ -12,6 +12,7 @@ offscreen buffer): MuJoCo's defaults render ~25 frames/s here, these ~2,000.
 
 from __future__ import annotations
 
+import math
 import re
 from collections.abc import Sequence
 from pathlib import Path
@@ -255,7 +256,7 @@ class MujocoSim:
         mujoco.mj_forward(m, d)
         self._fresh = True
 
-    def step(self, ctrl: np.ndarray) -> None:
+    def step(self, ctrl: Sequence[float] | np.ndarray) -> None:
         """`substeps` physics steps with `ctrl`, split so that no stage is computed
         twice: the previous call's trailing `mj_step1` already did this step's
         position/velocity stage, so `mj_step2` finishes it, `mj_step` does the
@@ -274,9 +275,11 @@ class MujocoSim:
 
     def faulted(self) -> str | None:
         """NaN or Inf anywhere in the dynamics ends up in the velocities (MuJoCo's
-        automatic reset is off), and so does divergence: one dot product."""
+        automatic reset is off), and so does divergence: one norm, on Python
+        floats (right after physics a numpy call on a few numbers costs ten
+        times a `tolist` and `math.hypot`: bench/env_step.py)."""
         qvel = self._qvel_view
-        if float(qvel @ qvel) < 1e8:
+        if math.hypot(*qvel.tolist()) < 1e4:  # NaN compares False
             return None
         if not (np.isfinite(self._qpos_view).all() and np.isfinite(qvel).all()):
             return "the state has NaN or Inf"
@@ -318,7 +321,9 @@ class MujocoSim:
         return jacp[:, self._qvel_sl].copy()
 
     def mass_matrix(self) -> np.ndarray:
-        """n x n joint-space inertia of the robot's joints (for experts; current after every step)."""
+        """n x n joint-space inertia of the robot's joints (for experts)."""
+        if not self._fresh:  # after a batch step
+            self._sync()
         full = self._full_m
         mujoco.mj_fullM(self.model, self.data, full)
         dofs = self._qvel_sl
@@ -326,6 +331,8 @@ class MujocoSim:
 
     def bias_torques(self) -> np.ndarray:
         """Gravity and Coriolis/centrifugal torques on the robot's joints (for experts)."""
+        if not self._fresh:
+            self._sync()
         return self._qfrc_bias[self._qvel_sl].copy()
 
     def element_position(self, element: str) -> np.ndarray:
@@ -432,6 +439,7 @@ class MujocoBatch:
             self.kinematics.start(self.tp, self.tv)
         self._ctrl: np.ndarray | None = None
         self._loop: list[tuple[Any, ...]] = []
+        self._quiet = True  # every joint value finite and |(q, qd)| < 1e4 after the last step
 
     def step(self, ctrl: np.ndarray) -> None:
         """Step every world with its row of `ctrl` (its first `n_ctrl` entries),
@@ -452,8 +460,11 @@ class MujocoBatch:
             c[:] = row
             step(m, d, n)
             s._fresh = False
-        self.joints.write(np.concatenate(self._views, out=self._flat))
-        self.kinematics.write(self.q, self.qd)
+        flat = np.concatenate(self._views, out=self._flat)
+        self.joints.write(flat)
+        # the batch's fault check, made here so that the kinematics knows the values are finite
+        self._quiet = float(np.vdot(flat, flat)) < 1e8
+        self.kinematics.write(self.q, self.qd, finite=self._quiet)
 
     def _bind(self, ctrl: np.ndarray) -> None:
         """Views fixed for the loop: each world's control row and MjData (no indexing in the hot loop)."""
@@ -466,8 +477,9 @@ class MujocoBatch:
                           for j, (s, nu, tip) in enumerate(zip(self.sims, self.n_ctrl, self.tips, strict=True))]
 
     def faults(self) -> dict[int, str]:
-        """One check over the batch's velocities; the worlds are looked at one by one only when it fails."""
-        if float(np.vdot(self.qd, self.qd)) < 1e8:
+        """One check over the batch's joint values (made by `step` for planar
+        arms); the worlds are looked at one by one only when it fails."""
+        if self._quiet if self.planar else float(np.vdot(self.qd, self.qd)) < 1e8:
             return {}
         return {j: f for j, s in enumerate(self.sims) if (f := s.faulted()) is not None}
 

@@ -23,7 +23,6 @@ Every place where Bullet's defaults differ from the core's conventions
 
 from __future__ import annotations
 
-import cmath
 import json
 import math
 import tempfile
@@ -99,6 +98,9 @@ class PybulletBackend:
         path = out / f"{stem}__scene.json"
         path.write_text(json.dumps(manifest, indent=2) + "\n")
         return [*files, path]
+
+
+_ANGLE, _VELOCITY = itemgetter(0), itemgetter(1)  # of a getJointStates entry
 
 
 class PybulletSim:
@@ -179,10 +181,7 @@ class PybulletSim:
         self._live_q, self._live_qd = self._state[:n], self._state[n:2 * n]
         self._live_tip, self._live_tip_vel = self._state[2 * n:2 * n + 3], self._state[2 * n + 3:]
         self._want_tip = False
-        chain = planar_chain(robot)
-        self._chain = None if chain is None else (
-            complex(chain.base[0], chain.base[1]), float(chain.base[2] + chain.offsets[:, 2].sum()),
-            [complex(x, y) for x, y, _ in chain.offsets])
+        self._chain = planar_chain(robot)
         self._norms = (0.0, 0.0)  # |q|, |qd| of the last read, for the fault check
 
     def _normalise(self, uid: int, el: SceneElement) -> None:
@@ -232,7 +231,7 @@ class PybulletSim:
         self._fault = None
         self._refresh()
 
-    def step(self, ctrl: np.ndarray) -> None:
+    def step(self, ctrl: Sequence[float] | np.ndarray) -> None:
         c, uid = self.client, self.robot_uid
         if self.servo:
             for _ in range(self.substeps):
@@ -244,10 +243,10 @@ class PybulletSim:
                 p.stepSimulation(physicsClientId=c)
         else:
             if self.n_ctrl:
-                p.setJointMotorControlArray(uid, self.act_joints, p.TORQUE_CONTROL, forces=ctrl.tolist(),
-                                            physicsClientId=c)
+                forces = ctrl if type(ctrl) is list else list(map(float, ctrl))
+                p.setJointMotorControlArray(uid, self.act_joints, p.TORQUE_CONTROL, forces=forces, physicsClientId=c)
             p.stepSimulation(physicsClientId=c)
-        self._stale()
+        self._reads = {}  # `_stale`, inlined: this is every control step
         self._refresh()
 
     def _refresh(self) -> None:
@@ -256,8 +255,7 @@ class PybulletSim:
             self._reads["joints"] = (self._live_q, self._live_qd)
             return
         states = p.getJointStates(self.robot_uid, self.robot_joints, physicsClientId=self.client)
-        q = [st[0] for st in states]
-        qd = [st[1] for st in states]
+        q, qd = list(map(_ANGLE, states)), list(map(_VELOCITY, states))
         self._norms = (math.hypot(*q), math.hypot(*qd))
         if self._want_tip:
             self._state[:] = q + qd + self._tip(q, qd)
@@ -273,16 +271,7 @@ class PybulletSim:
             st = p.getLinkState(uid, li, computeLinkVelocity=1, computeForwardKinematics=1,
                                 physicsClientId=self.client)
             return [*st[4], *st[6]]
-        base, z, offsets = self._chain
-        tip, u, theta, omega = base, 0j, 0.0, 0.0
-        exp = cmath.exp
-        for qi, wi, o in zip(q, qd, offsets):  # link vectors as complex numbers, as in PlanarBatch
-            theta += qi
-            omega += wi
-            d = o * exp(1j * theta)
-            tip += d
-            u += omega * d  # the tip velocity is i u
-        return [tip.real, tip.imag, z, -u.imag, u.real, 0.0]
+        return self._chain.fingertip(q, qd)
 
     def live(self, kind: str, name: str | None = None) -> np.ndarray | None:
         """Arrays refreshed after every `step` and `reset` (`compodsl.backend.LiveState`);
@@ -458,9 +447,6 @@ class PybulletSim:
         self.close()
 
 
-_ANGLE, _VELOCITY = itemgetter(0), itemgetter(1)  # of a getJointStates entry
-
-
 class PybulletBatch:
     """Several PybulletSims stepped together, their robot state written into the
     caller's batch arrays (`outputs`: robot-state kind -> C-contiguous
@@ -492,6 +478,7 @@ class PybulletBatch:
         self.n_ctrl = [s.n_ctrl for s in sims]
         self._ctrl: np.ndarray | None = None
         self._loop: list[tuple[Any, ...]] = []
+        self._quiet = True  # every joint value finite and |(q, qd)| < 1e4 after the last step
 
     def step(self, ctrl: np.ndarray) -> None:
         """Step every world with its row of `ctrl` (its first `n_ctrl` entries),
@@ -515,8 +502,10 @@ class PybulletBatch:
         values = list(map(_ANGLE, per_joint))
         values.extend(map(_VELOCITY, per_joint))
         self.joints.write(values)
+        # the batch's fault check, on Python floats, made here so that the kinematics knows the values are finite
+        self._quiet = math.hypot(*values) < 1e4
         if self.kinematics is not None:
-            self.kinematics.write(self.q, self.qd)
+            self.kinematics.write(self.q, self.qd, finite=self._quiet)
         elif self.link_tips:
             assert self.tp is not None and self.tv is not None
             for j, s in enumerate(self.sims):
@@ -531,7 +520,8 @@ class PybulletBatch:
                       for j, (s, nu) in enumerate(zip(self.sims, self.n_ctrl, strict=True))]
 
     def faults(self) -> dict[int, str]:
-        if float(np.vdot(self.qd, self.qd)) < 1e8 and math.isfinite(float(self.q.sum())):
+        """The check `step` made over every joint value; the worlds are looked at one by one only when it fails."""
+        if self._quiet:
             return {}
         out = {}
         for j, s in enumerate(self.sims):
