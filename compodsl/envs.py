@@ -297,7 +297,12 @@ def _distance(c: CostCompiler, call: ir.Call) -> Scalar:
     a, b = (c.source(x) for x in (_arg(call, 0, "a"), _arg(call, 1, "b")))
     if all(len(c.sources[k].shape) == 1 for k in c.keys[-2:]):
         dist = math.dist  # on Python floats: a tenth of the cost of numpy for 3-vectors
-        la, lb = (_as_list(f, c.sources[k].static) for f, k in zip((a, b), c.keys[-2:], strict=True))
+        ka, kb = c.keys[-2:]
+        values = c.values
+        if c.sources[kb].static and not c.sources[ka].static:  # the common case: a moving point to a fixed one
+            lb = _as_list(b, True)
+            return lambda: dist(values[ka].tolist(), lb())
+        la, lb = _as_list(a, c.sources[ka].static), _as_list(b, c.sources[kb].static)
         return lambda: dist(la(), lb())
     sqrt = math.sqrt
 

@@ -955,7 +955,7 @@ class PlanarChain:
 class PlanarBatch:
     """The fingertips of many planar chains (possibly of different lengths)
     from their padded joint arrays, written in place: the batch steppers' one
-    kinematics computation for all their worlds, seven ufunc calls into
+    kinematics computation for all their worlds, six ufunc calls into
     buffers allocated once, however many worlds there are (a numpy call on
     arrays this small costs its dispatch, so fewer calls is what makes it fast).
 
@@ -982,18 +982,16 @@ class PlanarBatch:
         self._link_rotation = self._rotation[:, :w]
         self._omega = np.zeros((k, w))
         self._weighted = np.zeros((k, w), dtype=complex)
-        self._tip, self._velocity = np.zeros(k, dtype=complex), np.zeros(k, dtype=complex)
-        self._tip_xy = self._tip.view(np.float64).reshape(k, 2)
-        self._velocity_xy = self._velocity.view(np.float64).reshape(k, 2)
-        self._pos: np.ndarray | None = None
-        self._vel: np.ndarray | None = None
+        self._tip: np.ndarray | None = None
+        self._velocity: np.ndarray | None = None
 
     def start(self, pos: np.ndarray, vel: np.ndarray) -> None:
-        """Bind the (k, 3) outputs that `write` fills and set the columns that
-        never change (the tip's height, its vertical velocity)."""
+        """Bind the (k, 3) float outputs that `write` fills, as complex views of
+        their (x, y) columns so that the sums land in them directly, and set
+        the columns that never change (the tip's height, its vertical velocity)."""
         pos[:, 2] = self.height
         vel[:, 2] = 0.0
-        self._pos, self._vel = pos[:, :2], vel[:, :2]
+        self._tip, self._velocity = (_complex_xy(a) for a in (pos, vel))
 
     def write(self, q: np.ndarray, qd: np.ndarray, finite: bool = False) -> None:
         """The bound outputs <- fingertip positions and velocities in the plane
@@ -1001,7 +999,7 @@ class PlanarBatch:
         has checked every value is finite, so numpy's invalid-value warning
         (which a diverged world would raise; the batch reports its fault) need
         not be silenced, which costs as much as a ufunc call."""
-        assert self._pos is not None and self._vel is not None, "PlanarBatch.start binds the outputs first"
+        assert self._tip is not None and self._velocity is not None, "PlanarBatch.start binds the outputs first"
         rotation = self._rotation
         np.add.accumulate(q, axis=1, out=self._phase_angles)
         if finite:
@@ -1010,11 +1008,16 @@ class PlanarBatch:
             with np.errstate(invalid="ignore"):
                 np.exp(self._phase, out=rotation)
         np.vecdot(self._links_conj, rotation, out=self._tip)
-        self._pos[...] = self._tip_xy
         np.add.accumulate(qd, axis=1, out=self._omega)
         np.multiply(self._omega, self._turned_conj, out=self._weighted)
         np.vecdot(self._weighted, self._link_rotation, out=self._velocity)
-        self._vel[...] = self._velocity_xy
+
+
+def _complex_xy(a: np.ndarray) -> np.ndarray:
+    """A (k, 3) float array's first two columns as one complex number per row (a view)."""
+    if a.dtype not in (np.float32, np.float64) or a.strides[1] != a.itemsize:
+        raise ValueError(f"PlanarBatch writes (k, 3) float arrays with contiguous rows, not {a.dtype} {a.strides}")
+    return a[:, :2].view(np.complex64 if a.dtype == np.float32 else np.complex128)[:, 0]
 
 
 def planar_chain(robot: SceneElement | None) -> PlanarChain | None:

@@ -183,6 +183,7 @@ class MujocoSim:
         self.data = mujoco.MjData(m)
         self.n_ctrl = m.nu
         self.substeps = scene.settings.substeps
+        self._rest = self.substeps - 1  # physics steps after the first, in `step`
         robot = scene.robot
         joints = robot.joints if robot is not None else []
         self.joint_ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j.name) for j in joints]
@@ -266,8 +267,8 @@ class MujocoSim:
         self._ctrl_view[:] = ctrl  # MuJoCo clamps to ctrlrange itself (ctrllimited)
         if self._fresh:
             mujoco.mj_step2(m, d)
-            if self.substeps > 1:
-                mujoco.mj_step(m, d, self.substeps - 1)
+            if self._rest:
+                mujoco.mj_step(m, d, self._rest)
         else:
             mujoco.mj_step(m, d, self.substeps)
         mujoco.mj_step1(m, d)
