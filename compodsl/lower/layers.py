@@ -150,11 +150,20 @@ class SpatialSoftmax(Layer):
         self.register_buffer("grid", torch.stack([xs.reshape(-1), ys.reshape(-1)], dim=1), persistent=False)
 
     def forward(self, x: Tensor, env: dict[str, Tensor]) -> Tensor:
-        b, c = x.shape[:2]
+        b, c, h, w = x.shape
+        grid = self.grid.to(x.dtype)
+        # The expectation is one matmul (the image bank's training step spent 15% of its
+        # time in the elementwise product and sum over H*W this replaces).
+        if c > 1 and x.is_contiguous(memory_format=torch.channels_last):
+            # channels_last (the convolutions' layout): (B, H*W, C) is a view, so the softmax
+            # runs over the pixels without copying, and its gradient comes back in the same
+            # layout, which keeps the ReLU and convolution backward passes on their fast
+            # path (on the image bank: 13% of a training step went to the copy and to a
+            # ReLU backward over mixed layouts)
+            p = torch.softmax(x.permute(0, 2, 3, 1).reshape(b, h * w, c), dim=1)  # (B, H*W, C)
+            return (grid.t() @ p).reshape(b, 2 * c)  # (B, 2, C): all x, then all y
         p = torch.softmax(x.reshape(b, c, -1), dim=-1)  # (B, C, H*W)
-        # the expectation as one matmul: the image bank's training step spent 15%
-        # of its time in the elementwise product and sum over H*W this replaces
-        return (p @ self.grid.to(p.dtype)).transpose(1, 2).reshape(b, 2 * c)
+        return (p @ grid).transpose(1, 2).reshape(b, 2 * c)
 
 
 @layer_impl("spatial_softmax")

@@ -80,3 +80,10 @@ def test_spatial_softmax_gives_each_channels_expected_pixel_position() -> None:
     want = torch.cat([(p * cols.repeat(h)).sum(-1), (p * rows.repeat_interleave(w)).sum(-1)], dim=-1)
     assert torch.allclose(layer(r, {}), want, atol=1e-6)
     assert torch.allclose(layer(r.contiguous(memory_format=torch.channels_last), {}), want, atol=1e-6)
+    # the channels_last path's gradient equals the plain one's and keeps the layout
+    plain = r.clone().requires_grad_()
+    cl = r.contiguous(memory_format=torch.channels_last).requires_grad_()
+    (g_plain,) = torch.autograd.grad(layer(plain, {}).square().sum(), plain)
+    (g_cl,) = torch.autograd.grad(layer(cl, {}).square().sum(), cl)
+    assert torch.allclose(g_cl, g_plain, atol=1e-7)
+    assert g_cl.is_contiguous(memory_format=torch.channels_last)
