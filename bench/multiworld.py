@@ -155,7 +155,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--rounds", type=int, default=30, help="timed turns per method (state bank)")
     ap.add_argument("--chunk", type=int, default=5, help="steps back to back per turn (state bank)")
-    ap.add_argument("--image-rounds", type=int, default=10, help="timed steps per method (image bank)")
+    ap.add_argument("--image-rounds", type=int, default=30,
+                    help="timed steps per method (image bank): its steps swing by a third on these cores, and with "
+                         "10 rounds the fastest-step ratio ranged 0.89-1.03 between runs")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch threads (default 1: the cores are shared, more threads only add contention)")
     ap.add_argument("--banks", nargs="+", choices=sorted(BANKS), default=list(BANKS))

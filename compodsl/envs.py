@@ -278,9 +278,8 @@ class CostCompiler:
             return lambda: -f()
         if isinstance(e, ir.BinOp):
             a, b = self.compile(e.left), self.compile(e.right)
-            op = {"+": lambda: a() + b(), "-": lambda: a() - b(), "*": lambda: a() * b(),
-                  "/": lambda: a() / b()}[e.op]
-            return op
+            op = ir.BINARY_OPS[e.op]
+            return lambda: op(a(), b())  # type: ignore[no-any-return]
         if isinstance(e, ir.Call) and e.fn in COSTS:
             return COSTS[e.fn](self, e)
         raise CompoError(Diagnostic("E422", f"cannot evaluate `{getattr(e, 'fn', type(e).__name__)}` in a cost",

@@ -12,7 +12,8 @@ Edit nodes with `model_copy(update=...)`.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import operator
+from collections.abc import Callable, Iterator
 from typing import Annotated, Any, Literal, Union
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -152,6 +153,12 @@ class BinOp(Node):
     op: Literal["+", "-", "*", "/"]
     left: Value
     right: Value
+
+
+# What each binary operator computes, for every stage that evaluates one
+# (constant folding, embedding arithmetic on tensors, cost expressions).
+BINARY_OPS: dict[str, Callable[[Any, Any], Any]] = {
+    "+": operator.add, "-": operator.sub, "*": operator.mul, "/": operator.truediv}
 
 
 class Neg(Node):

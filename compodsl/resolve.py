@@ -707,15 +707,9 @@ def fold_number(v: Any) -> int | float | None:
         return -x if x is not None else None
     if isinstance(v, ir.BinOp):
         a, b = fold_number(v.left), fold_number(v.right)
-        if a is None or b is None:
+        if a is None or b is None or (v.op == "/" and b == 0):
             return None
-        if v.op == "+":
-            return a + b
-        if v.op == "-":
-            return a - b
-        if v.op == "*":
-            return a * b
-        return a / b if b != 0 else None
+        return ir.BINARY_OPS[v.op](a, b)  # type: ignore[no-any-return]
     return None
 
 

@@ -26,14 +26,7 @@ def evaluate(v: ir.Value, read: Callable[[ir.Ref], Tensor], embeddings: nn.Modul
     if isinstance(v, ir.Neg):
         return -evaluate(v.operand, read, embeddings)
     if isinstance(v, ir.BinOp):
-        a, b = evaluate(v.left, read, embeddings), evaluate(v.right, read, embeddings)
-        if v.op == "+":
-            return a + b
-        if v.op == "-":
-            return a - b
-        if v.op == "*":
-            return a * b
-        return a / b
+        return ir.BINARY_OPS[v.op](evaluate(v.left, read, embeddings), evaluate(v.right, read, embeddings))  # type: ignore[no-any-return]
     if isinstance(v, ir.Call):
         args = [evaluate(a, read, embeddings) for a in v.args]
         if v.declared:
