@@ -157,7 +157,8 @@ def main() -> None:
     ap.add_argument("--chunk", type=int, default=5, help="steps back to back per turn (state bank)")
     ap.add_argument("--image-rounds", type=int, default=30,
                     help="timed steps per method (image bank): its steps swing by a third on these cores, and with "
-                         "10 rounds the fastest-step ratio ranged 0.89-1.03 between runs")
+                         "10 rounds the fastest-step ratio ranged 0.89-1.00 (25 samples per world) and 0.68-1.19 "
+                         "(256) between runs")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch threads (default 1: the cores are shared, more threads only add contention)")
     ap.add_argument("--banks", nargs="+", choices=sorted(BANKS), default=list(BANKS))

@@ -296,12 +296,7 @@ def _distance(c: CostCompiler, call: ir.Call) -> Scalar:
     a, b = (c.source(x) for x in (_arg(call, 0, "a"), _arg(call, 1, "b")))
     if all(len(c.sources[k].shape) == 1 for k in c.keys[-2:]):
         dist = math.dist  # on Python floats: a tenth of the cost of numpy for 3-vectors
-        ka, kb = c.keys[-2:]
-        values = c.values
-        if c.sources[kb].static and not c.sources[ka].static:  # the common case: a moving point to a fixed one
-            lb = _as_list(b, True)
-            return lambda: dist(values[ka].tolist(), lb())
-        la, lb = _as_list(a, c.sources[ka].static), _as_list(b, c.sources[kb].static)
+        la, lb = (_as_list(f, c.sources[k].static) for f, k in zip((a, b), c.keys[-2:], strict=True))
         return lambda: dist(la(), lb())
     sqrt = math.sqrt
 
@@ -477,7 +472,7 @@ class CompoEnv(gym.Env[dict[str, Array], Array]):
     def step(self, action: Array) -> tuple[dict[str, Array], float, bool, bool, dict[str, Any]]:
         ctx = self.ctx
         # Clipped on Python floats: right after physics, numpy calls on a few numbers
-        # cost several times a `tolist` and a comprehension (bench/env_step.py).
+        # cost about twice a `tolist` and a comprehension (docs/backends.md, session 8).
         values = action.tolist() if type(action) is np.ndarray else np.asarray(action, dtype=float).tolist()
         try:
             clipped = [lo if x < lo else hi if x > hi else x for x, (lo, hi) in zip(values, self._bounds, strict=True)]
@@ -748,12 +743,14 @@ class MultiWorldEnv:
                     raise ValueError(f"source `{key}` has shape {src.shape} {np.dtype(src.dtype)} in world "
                                      f"{e.scene.world} but {shape} {np.dtype(dtype)} in another")
                 shapes[key] = (tuple(max(a, b) for a, b in zip(shape, src.shape, strict=True)), dtype)
-        self.storage = {key: np.zeros((self.n, *shape), dtype=dtype) for key, (shape, dtype) in shapes.items()}
+        self.storage: dict[str, Array] = {}
         joints = [shapes.get(key) for key in ("joint_positions", "joint_velocities")]
         if joints[0] is not None and joints[0] == joints[1]:
             # one buffer for both, so a batch stepper writes them with one assignment (`JointArrays`)
             both = np.zeros((2, self.n, *joints[0][0]), dtype=joints[0][1])
             self.storage["joint_positions"], self.storage["joint_velocities"] = both[0], both[1]
+        self.storage |= {key: np.zeros((self.n, *shape), dtype=dtype) for key, (shape, dtype) in shapes.items()
+                         if key not in self.storage}
         self.groups: list[_Group] = []
         start = 0
         for sig in signatures:

@@ -914,9 +914,11 @@ def xyzw_to_wxyz(q: Any) -> Quat:
 @dataclass(frozen=True)
 class PlanarChain:
     """A serial chain of z-axis hinges with untilted bodies (a planar arm),
-    ending at its fingertip site: forward kinematics and fingertip velocity for
-    many worlds at once, in numpy. Exact (the engines compute the same sums),
-    and backend-neutral, so a batch of worlds needs no per-world kinematics call."""
+    ending at its fingertip site: forward kinematics and fingertip velocity,
+    exact (the engines compute the same sums) and backend-neutral, so no
+    kinematics call into an engine is needed. `tip` is the plain cos/sin form
+    in numpy, the reference the tests hold the engines, `PlanarBatch` (the
+    batch steppers') and `fingertip` (a single env's, on Python floats) to."""
 
     base: np.ndarray  # (3,) world position of the root body
     offsets: np.ndarray  # (n, 3): from joint i to joint i+1 in body i's frame; the last row ends at the site

@@ -183,7 +183,6 @@ class MujocoSim:
         self.data = mujoco.MjData(m)
         self.n_ctrl = m.nu
         self.substeps = scene.settings.substeps
-        self._rest = self.substeps - 1  # physics steps after the first, in `step`
         robot = scene.robot
         joints = robot.joints if robot is not None else []
         self.joint_ids = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j.name) for j in joints]
@@ -267,8 +266,8 @@ class MujocoSim:
         self._ctrl_view[:] = ctrl  # MuJoCo clamps to ctrlrange itself (ctrllimited)
         if self._fresh:
             mujoco.mj_step2(m, d)
-            if self._rest:
-                mujoco.mj_step(m, d, self._rest)
+            if self.substeps > 1:
+                mujoco.mj_step(m, d, self.substeps - 1)
         else:
             mujoco.mj_step(m, d, self.substeps)
         mujoco.mj_step1(m, d)
@@ -277,8 +276,9 @@ class MujocoSim:
     def faulted(self) -> str | None:
         """NaN or Inf anywhere in the dynamics ends up in the velocities (MuJoCo's
         automatic reset is off), and so does divergence: one norm, on Python
-        floats (right after physics a numpy call on a few numbers costs ten
-        times a `tolist` and `math.hypot`: bench/env_step.py)."""
+        floats (right after physics `float(qvel @ qvel)` took the single env
+        from 0.72 to 0.65 of the raw step's rate, this from 0.72 to 0.72:
+        docs/backends.md, session 8)."""
         qvel = self._qvel_view
         if math.hypot(*qvel.tolist()) < 1e4:  # NaN compares False
             return None
@@ -440,7 +440,7 @@ class MujocoBatch:
             self.kinematics.start(self.tp, self.tv)
         self._ctrl: np.ndarray | None = None
         self._loop: list[tuple[Any, ...]] = []
-        self._quiet = True  # every joint value finite and |(q, qd)| < 1e4 after the last step
+        self._quiet = True  # after the last step, every joint value finite and |(q, qd)| (planar; else |qd|) < 1e4
 
     def step(self, ctrl: np.ndarray) -> None:
         """Step every world with its row of `ctrl` (its first `n_ctrl` entries),
@@ -455,6 +455,7 @@ class MujocoBatch:
                 self.qd[j, :n] = s.qvel()
                 self.tp[j] = s.site_position(tip)
                 self.tv[j] = s.site_velocity(tip)
+            self._quiet = float(np.vdot(self.qd, self.qd)) < 1e8
             return
         step = mujoco.mj_step
         for s, m, d, c, row, n in self._loop:
@@ -478,9 +479,9 @@ class MujocoBatch:
                           for j, (s, nu, tip) in enumerate(zip(self.sims, self.n_ctrl, self.tips, strict=True))]
 
     def faults(self) -> dict[int, str]:
-        """One check over the batch's joint values (made by `step` for planar
-        arms); the worlds are looked at one by one only when it fails."""
-        if self._quiet if self.planar else float(np.vdot(self.qd, self.qd)) < 1e8:
+        """The check `step` made over the batch's joint values; the worlds are
+        looked at one by one only when it fails."""
+        if self._quiet:
             return {}
         return {j: f for j, s in enumerate(self.sims) if (f := s.faulted()) is not None}
 

@@ -162,8 +162,8 @@ class PybulletSim:
         self.force_high = np.array([a.force_range[1] for a in acts])
         self.kp = np.array([a.kp for a in acts])
         self.kv = np.array([a.kv for a in acts])
-        # The state's reads, made at most once per step (`_stale` forgets them; a batch
-        # step replaces the dict): ("link", name) -> (position, velocity); ("movable", uid)
+        # The state's reads, made at most once per step (`_stale` forgets them):
+        # ("link", name) -> (position, velocity); ("movable", uid)
         # -> a body's movable joints' (angles, velocities); "joints" -> the robot's.
         self._reads: dict[Any, Any] = {}
         self._movable_joints: dict[int, tuple[list[int], list[int]]] = {}
@@ -246,7 +246,7 @@ class PybulletSim:
                 forces = ctrl if type(ctrl) is list else list(map(float, ctrl))
                 p.setJointMotorControlArray(uid, self.act_joints, p.TORQUE_CONTROL, forces=forces, physicsClientId=c)
             p.stepSimulation(physicsClientId=c)
-        self._reads = {}  # `_stale`, inlined: this is every control step
+        self._stale()
         self._refresh()
 
     def _refresh(self) -> None:
@@ -496,7 +496,7 @@ class PybulletBatch:
             else:
                 setm(uid, acts, torque, forces=forces[j][:nu], physicsClientId=c)
                 stepsim(physicsClientId=c)
-            s._reads = {}  # the sim's per-step reads are stale; its live arrays too, until its own next step
+            s._stale()  # and its live arrays stay stale until its own next step
             gathered.append(states(uid, joints, physicsClientId=c))
         per_joint = list(chain.from_iterable(gathered))  # (angle, velocity, reaction, torque) per joint
         values = list(map(_ANGLE, per_joint))

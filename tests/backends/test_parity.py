@@ -179,6 +179,9 @@ def test_core_planar_kinematics_equal_both_engines(spec_file: str, world: str) -
         q = rng.uniform(-3, 3, len(chain.offsets))
         qd = rng.uniform(-2, 2, len(chain.offsets))
         pos, vel = chain.tip(q[None], qd[None])
+        # a single env's form of the same kinematics, on Python floats (PyBullet's live fingertip)
+        np.testing.assert_allclose(chain.fingertip(q.tolist(), qd.tolist()), np.concatenate([pos[0], vel[0]]),
+                                   atol=1e-12)
         for env in (mj, pb):
             env.reset(seed=0)
             env.sim.set_joint_positions(q)
