@@ -69,6 +69,8 @@ class Sim(Protocol):
     def site_jacobian(self, site: str) -> np.ndarray:
         """3 x n_joints positional Jacobian of a site w.r.t. the robot's joints."""
     def element_position(self, element: str) -> np.ndarray: ...
+    def element_orientation(self, element: str) -> np.ndarray:
+        """The world orientation of the element's root body, a (w, x, y, z) unit quaternion."""
     def set_joint_positions(self, q: Sequence[float]) -> None:
         """Set the robot's joint angles (zero velocity) and update kinematics."""
     def render(self, camera: Camera) -> np.ndarray:

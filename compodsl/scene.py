@@ -953,6 +953,15 @@ class PlanarChain:
             u += omega * d  # the tip velocity is i u
         return [tip.real, tip.imag, z, -u.imag, u.real, 0.0]
 
+    def joints(self, q: Sequence[float]) -> list[complex]:
+        """The joint origins, then the fingertip, in the plane (x + iy) for joint angles q."""
+        base, _, offsets = self._complex
+        points, theta = [base], 0.0
+        for qi, o in zip(q, offsets):
+            theta += qi
+            points.append(points[-1] + o * cmath.exp(1j * theta))
+        return points
+
 
 class PlanarBatch:
     """The fingertips of many planar chains (possibly of different lengths)

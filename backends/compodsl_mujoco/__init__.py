@@ -341,6 +341,11 @@ class MujocoSim:
             self._sync()
         return self._xpos[self.body_ids[element]].copy()
 
+    def element_orientation(self, element: str) -> np.ndarray:
+        if not self._fresh:
+            self._sync()
+        return self.data.xquat[self.body_ids[element]].copy()
+
     # -- images
     def _renderer(self, camera: Camera, segmentation: bool) -> mujoco.Renderer:
         key = (camera.width, camera.height, segmentation)

@@ -37,7 +37,16 @@ import numpy as np
 from compodsl.backend import Capabilities, joint_arrays, scene_elements
 from compodsl.envs import OBSERVATIONS
 from compodsl.errors import BackendError, Diagnostic
-from compodsl.scene import Camera, InitialState, PlanarBatch, Scene, SceneElement, planar_chain, wxyz_to_xyzw
+from compodsl.scene import (
+    Camera,
+    InitialState,
+    PlanarBatch,
+    Scene,
+    SceneElement,
+    planar_chain,
+    wxyz_to_xyzw,
+    xyzw_to_wxyz,
+)
 from compodsl_pybullet.quiet import import_pybullet
 from compodsl_pybullet.urdf import UrdfLinks, element_urdf
 
@@ -163,7 +172,7 @@ class PybulletSim:
         self.kp = np.array([a.kp for a in acts])
         self.kv = np.array([a.kv for a in acts])
         # The state's reads, made at most once per step (`_stale` forgets them):
-        # ("link", name) -> (position, velocity); ("movable", uid)
+        # ("link", name) -> (position, velocity, xyzw orientation); ("movable", uid)
         # -> a body's movable joints' (angles, velocities); "joints" -> the robot's.
         self._reads: dict[Any, Any] = {}
         self._movable_joints: dict[int, tuple[list[int], list[int]]] = {}
@@ -326,18 +335,19 @@ class PybulletSim:
         self._stale()
         self._refresh()
 
-    def _link(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+    def _link(self, name: str) -> tuple[np.ndarray, np.ndarray, Any]:
+        """A link's (or a body's base's) world position, velocity and (x, y, z, w) orientation, read once per step."""
         hit = self._reads.get(("link", name))
         if hit is None:
             uid, li = self.links[name]
             if li < 0:
-                pos, _ = p.getBasePositionAndOrientation(uid, physicsClientId=self.client)
+                pos, orn = p.getBasePositionAndOrientation(uid, physicsClientId=self.client)
                 vel, _ = p.getBaseVelocity(uid, physicsClientId=self.client)
-                hit = (np.array(pos), np.array(vel))
+                hit = (np.array(pos), np.array(vel), orn)
             else:
                 s = p.getLinkState(uid, li, computeLinkVelocity=1, computeForwardKinematics=1,
                                    physicsClientId=self.client)
-                hit = (np.array(s[4]), np.array(s[6]))
+                hit = (np.array(s[4]), np.array(s[6]), s[5])
             self._reads["link", name] = hit
         return hit
 
@@ -395,6 +405,9 @@ class PybulletSim:
 
     def element_position(self, element: str) -> np.ndarray:
         return self._link(self.root_link[element])[0].copy()
+
+    def element_orientation(self, element: str) -> np.ndarray:
+        return np.array(xyzw_to_wxyz(self._link(self.root_link[element])[2]))
 
     # -- images
     def _matrices(self, camera: Camera) -> tuple[list[float], list[float]]:

@@ -17,6 +17,7 @@ Implementations attach to the vocabulary's `expert` kinds by name with
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
@@ -25,7 +26,7 @@ import numpy as np
 
 from compodsl import registry
 from compodsl.errors import CompoError, Diagnostic
-from compodsl.scene import Scene
+from compodsl.scene import Scene, SceneElement, planar_chain
 
 Array = np.ndarray
 
@@ -72,7 +73,8 @@ def act_all(experts: Sequence[Any]) -> list[Array]:
     aimed = [i for i, ex in enumerate(experts) if isinstance(ex, AimedExpert)]
     if aimed:
         targets = [experts[i].aim() for i in aimed]
-        for i, tau in zip(aimed, osc_torques([experts[i].osc for i in aimed], targets), strict=True):
+        nulls = [experts[i].null_accel() for i in aimed]
+        for i, tau in zip(aimed, osc_torques([experts[i].osc for i in aimed], targets, nulls), strict=True):
             acts[i] = tau
     for i, ex in enumerate(experts):
         if not isinstance(ex, AimedExpert):
@@ -117,9 +119,9 @@ class OperationalSpace:
     def __post_init__(self) -> None:
         self.dynamics = isinstance(self.sim, DynamicsSim)  # once: a runtime protocol check costs ~15 us
 
-    def torque(self, target: Sequence[float] | Array) -> Array:
+    def torque(self, target: Sequence[float] | Array, null: Array | None = None) -> Array:
         """Joint torques towards `target` (one controller: a batch of one, `osc_torques`)."""
-        return osc_torques([self], [np.asarray(target, dtype=float)])[0]
+        return osc_torques([self], [np.asarray(target, dtype=float)], [null])[0]
 
     def state(self) -> tuple[Array, Array, Array, Array, Array | None, Array | None]:
         """What the controller reads from the backend: fingertip position, velocity and
@@ -132,8 +134,13 @@ class OperationalSpace:
         return x, v, jac, qd, None, None
 
 
-def osc_torques(oscs: Sequence[OperationalSpace], targets: Sequence[Array]) -> list[Array]:
+def osc_torques(oscs: Sequence[OperationalSpace], targets: Sequence[Array],
+                nulls: Sequence[Array | None] | None = None) -> list[Array]:
     """The torques of several operational-space controllers towards their targets.
+
+    `nulls` gives, per controller, joint accelerations it also wants where they
+    do not move the fingertip (projected into the Jacobian's null space; an
+    expert keeping its links clear of an object, say), or None.
 
     Controllers of robots with the same joint count are computed together as
     one set of batched array operations (the lockstep envs of a collection or
@@ -166,7 +173,12 @@ def osc_torques(oscs: Sequence[OperationalSpace], targets: Sequence[Array]) -> l
         pinv = j.transpose(0, 2, 1) @ np.linalg.inv(jjt)
         n = qd.shape[1]
         null = np.eye(n) - pinv @ j
-        qdd = (pinv @ accel[:, :, None])[..., 0] - (null @ (kv[:, None] * qd)[:, :, None])[..., 0]
+        wanted = -kv[:, None] * qd
+        if nulls is not None:
+            extra = [nulls[i] for i in idx]
+            if any(e is not None for e in extra):
+                wanted = wanted + np.stack([np.zeros(n) if e is None else e for e in extra])
+        qdd = (pinv @ accel[:, :, None])[..., 0] + (null @ wanted[:, :, None])[..., 0]
         if dynamics:
             mass = np.stack([states[i][4] for i in idx])  # type: ignore[misc]
             bias = np.stack([states[i][5] for i in idx])  # type: ignore[misc]
@@ -238,8 +250,13 @@ class AimedExpert:
     def aim(self) -> Array:
         raise NotImplementedError
 
+    def null_accel(self) -> Array | None:
+        """Joint accelerations wanted in the fingertip task's null space this step (after `aim`), or None."""
+        return None
+
     def act(self) -> Array:
-        return self.osc.torque(self.aim())
+        target = self.aim()
+        return self.osc.torque(target, self.null_accel())
 
 
 @expert_impl("reach_osc")
@@ -295,67 +312,185 @@ def _task_element(scene: Scene, *fields: str) -> str:
 
 
 @expert_impl("push_waypoints")
-class PushExpert(WaypointExpert):
-    """Push a block to its goal: around the block on the side the fingertip
-    is on, to a point well behind it on the goal line (so the arm does not
-    sweep the block away), at the approach speed; then close in to `offset`
-    behind it and push along the line from the block's current position to
-    the goal at `push_speed`, re-aimed every step. When the block slips
-    sideways off the fingertip (it is pushed by a round tip) the expert
-    backs off and lines up again rather than shoving it further off the line."""
+class PushExpert(AimedExpert):
+    """Push a block to its goal with the pushing force through the block's centre.
 
-    #: Lateral slip (metres off the block-goal line) that makes the expert line up again.
-    slip = 0.04
+    A box pushed by a round fingertip at a corner, or off the line through
+    its centre, turns and slides off the tip within a few steps (docs/results/
+    chapter3.md, session 9). So the tip pushes at the point where the ray from
+    the block's centre away from the goal leaves the box (its face, tip radius
+    out), recomputed every step from the block's position and yaw; with the
+    floor's friction of 1 the box then moves along the push, not along the
+    face's normal. The tip lines up `offset` metres behind that point, going
+    round the block through the side facing the robot's base (a path across
+    the far side drags the links over the block), then pushes towards a point
+    `LEAD` metres past it at up to `push_speed`, slowing as the block nears
+    the goal. It lines up again when it loses the contact point.
+
+    While it moves, the arm's links are pushed away from the block in the
+    fingertip task's null space (a folded arm's elbows otherwise sweep it).
+    Needs the backend's element orientation; the link clearance needs a planar
+    chain (`compodsl.scene.PlanarChain`) and is skipped for other robots."""
+
+    LEAD = 0.2  # push towards this far past the contact point (m)
+    TAPER = 4.0  # push speed per metre left to the goal (1/s)
+    MIN_PUSH_SPEED = 0.1
+    DONE = 0.02  # block this close to the goal: hold still
+    SLIP = 0.05  # tip this far off the push line: line up again
+    ENGAGE_ACROSS, ENGAGE_BACK = 0.03, 0.06  # how near the line-up point the push may begin
+    CLEARANCE = 0.25  # links nearer the block's centre than this are pushed away (m)
+    REPULSION = 2.0
 
     def __init__(self, params: Any, scene: Scene, sim: Any) -> None:
-        super().__init__(params, scene, sim)
+        self.osc = controller(scene, sim, float(params.gain), 0.05)
+        self.sim, self.scene = sim, scene
         self.block = _task_element(scene, "block", "object")
         self.goal = _task_element(scene, "goal", "target")
+        self.offset = float(params.offset)
         self.approach_speed, self.push_speed = float(params.speed), float(params.push_speed)
+        self.half = _planar_half_width(scene.element(self.block))
+        self.radius = _tip_radius(scene)
+        self.chain = planar_chain(scene.robot)
+        self.engaged = False
 
-    def _line(self) -> tuple[Array, Array, Array]:
-        """Block, goal and the unit direction from the block to the goal in the plane."""
-        block = self.sim.element_position(self.block)
-        goal = self.sim.element_position(self.goal)
-        d = goal - block
-        d[2] = 0.0
-        return block, goal, d / max(float(np.linalg.norm(d)), 1e-6)
+    def reset(self) -> None:
+        self.engaged = False
 
-    def waypoints(self) -> list[Array]:
-        block, goal, d = self._line()
-        tip = self.sim.site_position(self.osc.tip)
-        offset = float(self.params.offset)
-        side_sign = 1.0 if float(np.cross(d, tip - block)[2]) >= 0 else -1.0
-        n = side_sign * np.array([-d[1], d[0], 0.0])
-        side = block + 2.0 * offset * n
-        far = block - 2.0 * offset * d
-        behind = block - offset * d
-        push = goal - offset * d  # the tip `offset` behind the goal leaves the block on it
-        for point in (side, far, behind, push):
-            point[2] = tip[2]
-        return [side, far, behind, push]
+    def contact(self, block: Array, yaw: float, d: Array) -> tuple[Array, Array]:
+        """Where the tip's centre pushes the block (planar, at `block`, turned by `yaw`) along
+        the unit vector d with the force through its centre, and that face's outward normal."""
+        c, s = math.cos(yaw), math.sin(yaw)
+        rot = np.array([[c, -s], [s, c]])
+        db = rot.T @ d  # d in the block's frame
+        ray = -db * self.half / max(abs(db[0]), abs(db[1]), 1e-9)
+        normal = (np.array([-math.copysign(1.0, db[0]), 0.0]) if abs(db[0]) >= abs(db[1])
+                  else np.array([0.0, -math.copysign(1.0, db[1])]))
+        return block + rot @ (ray + self.radius * normal), rot @ normal
 
     def aim(self) -> Array:
-        points = self.waypoints()
-        tip = self.sim.site_position(self.osc.tip)
-        block, _, d = self._line()
-        if self.stage == 0 and float((tip - block)[:2] @ d[:2]) < -float(self.params.offset):
-            self.stage = 1  # already behind the block: no need to go round it
-        if self.stage < 3 and np.linalg.norm(points[self.stage] - tip) < self.tolerance:
-            self.stage += 1
-        elif self.stage == 3 and self._slipped(tip):
-            self.stage = 0
-        self.osc.max_speed = self.push_speed if self.stage == 3 else self.approach_speed
-        return points[self.stage]
+        sim = self.sim
+        block, goal = sim.element_position(self.block)[:2], sim.element_position(self.goal)[:2]
+        tip3 = sim.site_position(self.osc.tip)
+        tip = tip3[:2]
+        gap = goal - block
+        dist = float(np.hypot(*gap))
+        if dist < self.DONE:
+            self.engaged = False
+            self.osc.max_speed = self.push_speed
+            return tip3
+        d = gap / dist
+        point, _ = self.contact(block, _yaw(sim.element_orientation(self.block)), d)
+        rel = tip - point
+        along, across = float(rel @ d), abs(float(rel[0] * d[1] - rel[1] * d[0]))
+        if self.engaged and (across > self.SLIP or not -self.offset - 0.04 < along < 0.03):
+            self.engaged = False
+        elif not self.engaged and across < self.ENGAGE_ACROSS and -self.offset - self.ENGAGE_BACK < along < 0.01:
+            self.engaged = True
+        if self.engaged:
+            self.osc.max_speed = min(max(self.TAPER * dist, self.MIN_PUSH_SPEED), self.push_speed)
+            target = point + self.LEAD * d
+        else:
+            self.osc.max_speed = self.approach_speed
+            target = self._route(block, tip, point - self.offset * d)
+        return np.array([target[0], target[1], tip3[2]])
 
-    def _slipped(self, tip: Array) -> bool:
-        """The tip is off the line through the block towards the goal, or level with the block."""
-        block, goal, d = self._line()
-        if float(np.linalg.norm((goal - block)[:2])) < self.tolerance:
-            return False  # at the goal: nothing left to line up
-        rel = (tip - block)[:2]
-        along, across = float(rel @ d[:2]), float(abs(rel[0] * d[1] - rel[1] * d[0]))
-        return across > self.slip or along > 0.0
+    def _route(self, block: Array, tip: Array, line_up: Array) -> Array:
+        """The next point towards the line-up point that keeps the tip clear of the block and
+        the links off it: far from the block, straight there unless the tip's sweep round the
+        base would cross the block's bearing outside it (then first to the block's base side);
+        near it, round an octagon about the block through the base side."""
+        base = self.osc.base[:2]
+        keep = self.half * math.sqrt(2) + self.radius + 0.01  # the tip's closest pass of the block's centre
+        ring = keep + 0.04
+        out = block - base
+        ub = out / max(float(np.hypot(*out)), 1e-6)
+        if float(np.hypot(*(tip - block))) > ring + 0.05:
+            if _clear(tip, line_up, block, keep) and not _sweeps(base, tip, line_up, block, ring):
+                return line_up
+            near = block - ring * ub
+            return near if _clear(tip, near, block, keep) else _round(block, tip, near, ring, ub)
+        return line_up if _clear(tip, line_up, block, keep) else _round(block, tip, line_up, ring, ub)
+
+    def null_accel(self) -> Array | None:
+        """Joint accelerations pushing the arm's links (not the tip's own end) away from the block."""
+        if self.chain is None:
+            return None
+        q = self.sim.qpos().tolist()
+        joints = self.chain.joints(q)
+        tip = joints[-1]
+        b = self.sim.element_position(self.block)
+        block = complex(b[0], b[1])
+        gen = np.zeros(len(q))
+        for j in range(len(q)):
+            for f in (0.25, 0.5, 0.75, 1.0):
+                point = joints[j] + f * (joints[j + 1] - joints[j])
+                r = point - block
+                dist = abs(r)
+                if abs(point - tip) < 0.15 or not 1e-6 < dist < self.CLEARANCE:
+                    continue
+                force = self.REPULSION * (1 / dist - 1 / self.CLEARANCE) / dist**2 * (r / dist)
+                for i in range(j + 1):  # joint i's torque from a planar force at the point: (z x lever) . force
+                    lever = point - joints[i]
+                    gen[i] += -lever.imag * force.real + lever.real * force.imag
+        return gen
+
+
+def _yaw(quat: Array) -> float:
+    """Rotation about z of a (w, x, y, z) quaternion."""
+    w, x, y, z = (float(v) for v in quat)
+    return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def _planar_half_width(element: SceneElement) -> float:
+    """Half the width of an element's first geom in the plane (a box's larger half extent, a sphere's radius)."""
+    if element.body is None or not element.body.geoms:
+        raise CompoError(Diagnostic("E604", f"`{element.name}` has no shape for the push expert", element.span))
+    g = element.body.geoms[0]
+    return float(max(g.size[:2])) if g.shape == "box" else float(g.size[0])
+
+
+def _tip_radius(scene: Scene) -> float:
+    """The radius of the geom the fingertip site sits on (a link's capsule)."""
+    robot = scene.robot
+    assert robot is not None and robot.body is not None
+    for body in robot.body.walk():
+        if any(s.name == robot.fingertip for s in body.sites) and body.geoms:
+            return float(body.geoms[0].size[0])
+    return 0.0
+
+
+def _clear(a: Array, b: Array, centre: Array, keep: float) -> bool:
+    """Whether the segment a-b stays at least `keep` from `centre`."""
+    ab = b - a
+    length2 = float(ab @ ab)
+    f = 0.0 if length2 < 1e-12 else min(1.0, max(0.0, float((centre - a) @ ab) / length2))
+    return float(np.hypot(*(centre - (a + f * ab)))) >= keep
+
+
+def _sweeps(base: Array, tip: Array, to: Array, block: Array, ring: float) -> bool:
+    """Whether the tip, moving from `tip` to `to` round the base (as the controller's carrots go),
+    crosses the block's bearing farther out than `ring` inside the block."""
+    bearing = [math.atan2(p[1] - base[1], p[0] - base[0]) for p in (tip, to, block)]
+    span = (bearing[1] - bearing[0] + math.pi) % (2 * math.pi) - math.pi
+    off = (bearing[2] - bearing[0] + math.pi) % (2 * math.pi) - math.pi
+    if abs(span) < 1e-9 or not min(0.0, span) <= off <= max(0.0, span):
+        return False
+    r0, r1 = float(np.hypot(*(tip - base))), float(np.hypot(*(to - base)))
+    return r0 + off / span * (r1 - r0) > float(np.hypot(*(block - base))) - ring
+
+
+def _round(block: Array, tip: Array, to: Array, ring: float, outward: Array) -> Array:
+    """The next vertex, 45 degrees on, of an octagon of radius `ring` about the block, turning from
+    the tip towards `to` the way that does not pass the block's far side (along `outward`)."""
+    at = math.atan2(tip[1] - block[1], tip[0] - block[0])
+    goal = math.atan2(to[1] - block[1], to[0] - block[0])
+    far = math.atan2(outward[1], outward[0])
+    turn = (goal - at) % (2 * math.pi)  # counter-clockwise
+    if 0 < (far - at) % (2 * math.pi) < turn:
+        turn -= 2 * math.pi  # clockwise instead
+    step = math.copysign(math.pi / 4, turn)
+    angle = at + step if abs(turn) > abs(step) else goal
+    return block + ring * np.array([math.cos(angle), math.sin(angle)])
 
 
 @expert_impl("drawer_waypoints")

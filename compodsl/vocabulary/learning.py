@@ -37,9 +37,10 @@ class ReachOsc(ExpertParams):
 
 @register("expert", "push_waypoints")
 class PushWaypoints(ExpertParams):
-    """Push a block to its goal through waypoints on the reach controller:
-    go `offset` metres behind the block on the goal line at up to `speed`
-    m/s, then push along it at up to `push_speed` m/s (§3.4.4, §3.4.5)."""
+    """Push a block to its goal on the reach controller, the force through the
+    block's centre: line up `offset` metres behind the contact point that
+    pushes it towards the goal, going round it on the robot's side at up to
+    `speed` m/s, then push at up to `push_speed` m/s (§3.4.4, §3.4.5)."""
 
     handles = ("push",)
     gain: Positive = 8.0

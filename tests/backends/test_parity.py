@@ -32,6 +32,28 @@ def test_same_seed_same_initial_positions(spec_file: str, world: str, seed: int)
     for el in mj.scene.bodies:
         np.testing.assert_allclose(mj.sim.element_position(el.name), pb.sim.element_position(el.name), atol=1e-9,
                                    err_msg=el.name)
+        np.testing.assert_allclose(mj.sim.element_orientation(el.name), pb.sim.element_orientation(el.name),
+                                   atol=1e-9, err_msg=el.name)
+
+
+def test_a_turned_block_reads_the_same_orientation_in_both_engines() -> None:
+    """`element_orientation` is (w, x, y, z) in both (PyBullet's own order is x, y, z, w)."""
+    mj, pb = pair("specs/modular/manipulation.compo", "arm3/block")
+    mj.reset(seed=0)
+    pb.reset(seed=0)
+    yaw = 0.7
+    quat = np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
+    adr = mj.sim.model.jnt_qposadr[mj.sim.model.body_jntadr[mj.sim.body_ids["white_block"]]]
+    mj.sim.data.qpos[adr + 3:adr + 7] = quat
+    mujoco.mj_forward(mj.sim.model, mj.sim.data)
+    mj.sim._fresh = False  # the sim re-reads its state after a write behind its back
+    uid, _ = pb.sim.links[pb.sim.root_link["white_block"]]
+    pos, _ = p.getBasePositionAndOrientation(uid, physicsClientId=pb.sim.client)
+    p.resetBasePositionAndOrientation(uid, pos, [0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)],
+                                      physicsClientId=pb.sim.client)
+    pb.sim._stale()
+    for env in (mj, pb):
+        np.testing.assert_allclose(env.sim.element_orientation("white_block"), quat, atol=1e-9)
 
 
 def planar_fk(links: list[float], q: np.ndarray) -> np.ndarray:

@@ -4,7 +4,8 @@ specs/modular/manipulation.compo.
 The drawer expert must bring every drawer world's drawer to within a few
 centimetres of its goal (the slide task's own tolerance is 0.05 m; on
 pybullet the 5-link arm's pull overshoots by up to ~0.09 m); the push
-expert must not knock the block away from its goal. `object_distance` is
+expert must not knock the block away from its goal and must bring it most of
+the way on average. `object_distance` is
 the task's own error, the same number as the `task_distance()` cost. The peg expert (a first
 version) ends near the slot's bottom on visual_manipulation's arm4.
 """
@@ -66,6 +67,24 @@ def test_push_expert_does_not_knock_the_block_away(program: compodsl.program.Pro
     for seed in (11, 12, 13):
         errors, _ = _episode(program, "arm4/block", "mujoco", seed)
         assert np.mean(errors[-5:]) < errors[0], (seed, errors[0], errors[-5:])
+
+
+#: Mean final block error over arm3/block and arm4/block, seeds 11-18 (start 0.51 m). The
+#: expert that pushed towards the goal from behind the block's centre ended at 0.325 (mujoco)
+#: and 0.274 (pybullet); the centre-line pusher at 0.208 and 0.135 (docs/results/chapter3.md).
+PUSH_BOUND = {"mujoco": 0.25, "pybullet": 0.2}
+
+
+@pytest.mark.parametrize("backend", ["mujoco", "pybullet"])
+def test_push_expert_brings_blocks_most_of_the_way(program: compodsl.program.Program, backend: str) -> None:
+    finals, starts = [], []
+    for world in ("arm3/block", "arm4/block"):
+        for seed in range(11, 19):
+            errors, _ = _episode(program, world, backend, seed)
+            starts.append(errors[0])
+            finals.append(float(np.mean(errors[-5:])))
+    assert np.mean(starts) == pytest.approx(0.507, abs=0.005)
+    assert np.mean(finals) <= PUSH_BOUND[backend], finals
 
 
 def test_object_distance_is_the_task_error(program: compodsl.program.Program) -> None:
