@@ -1,0 +1,36 @@
+"""Evaluate a finished `compodsl run` of a Chapter 3 spec on worlds its `evaluate` block does not list
+(e.g. the training worlds of `visual_manipulation`, whose report covers only the held-out world), with
+the run's own checkpoint, metric, test positions and experts: is a failed composition a failed fit?
+
+    MUJOCO_GL=egl python docs/results/chapter3/probes/eval_worlds.py SPEC RUN_DIR WORLD [WORLD ...]
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+import compodsl
+from compodsl.runtime.collect import Setup
+from compodsl.runtime.evaluate import EvalJob, evaluate_world
+from compodsl.runtime.plan import make_plan
+
+
+def main(spec: str, run: Path, worlds: list[str]) -> None:
+    program = compodsl.compile(spec)
+    plan = make_plan(program, "full")
+    ev = plan.evaluate
+    setup = Setup(spec, program.universe.name, "mujoco")
+    methods = (("composed", "composed", None, None), ("random", "random", None, None),
+               ("expert", "expert", None, None))
+    for w in worlds:
+        job = EvalJob(setup, w, str(sorted((run / "train").glob("round*"))[-1] / "final"), 1, methods, tuple(ev.seeds), ev.positions, ev.episodes,
+                      plan.metric_last, plan.expert_for(program, program.world(w)).as_job(), plan.metric)
+        values = evaluate_world(job)["values"]
+        print(f"{w:12s} " + "  ".join(f"{m} {np.mean(v):.3f}" for m, v in values.items()), flush=True)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1], Path(sys.argv[2]), sys.argv[3:])
