@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 from collections.abc import Iterable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -20,6 +21,7 @@ from compodsl_grid.state import GridState
 from numpy.typing import NDArray
 from torch import nn
 
+from compodsl import cpv
 from compodsl.datasets import load_or_build
 from compodsl.program import compile
 from compodsl.sequences import TaskProgram, progress
@@ -107,3 +109,27 @@ def tower(kind: str, in_ch: int) -> nn.Sequential:
     first = nn.Conv2d(in_ch, 16, 3, stride=3) if kind.startswith("rgb") else nn.Conv2d(in_ch, 16, 3, 1, 1)
     return nn.Sequential(first, nn.ReLU(), nn.Conv2d(16, 32, 5, 2, 2), nn.ReLU(), nn.Conv2d(32, 64, 3, 2, 1),
                          nn.ReLU(), nn.Flatten(), nn.LazyLinear(512))
+
+
+def full_trainer(seed: int, steps: int) -> tuple[Any, cpv.PlanPolicy, cpv.Trainer, float]:
+    """CPV-Full's module bank (seed `seed`), its policy, its trainer as `--budget full` sets it up (trainer seed
+    `seed`, up to `steps` batches) and the frames' pixel peak: what run seed 0's model `seed` trains with."""
+    spec = PROGRAM.spec
+    settings, peak = cpv.train_settings(spec, "full"), cpv.image_peak(spec)
+    bank = PROGRAM.new_bank(seed)
+    policy = cpv.PlanPolicy(PROGRAM, bank=bank)
+    return bank, policy, cpv.Trainer(policy, M, DATA, settings, seed, steps, peak), peak
+
+
+def success(policy: cpv.PlanPolicy, peak: float, seed: int, names: list[str] | None = None) -> dict[str, float]:
+    """Success % on the run's own 100 episodes of each Table 6.1 case (those in `names`, or all)."""
+    out = {}
+    policy.eval()
+    for i, c in enumerate(TP.settings):
+        if names is not None and c.name not in names:
+            continue
+        eps = cpv.episodes(M, c, 100, seed=10_000 + seed + 100 * i)
+        ok = cpv.rollout(M, eps, cpv.policy_actor(policy, getattr(c, "combine", "sum"), seed=seed), c.horizon, peak)
+        out[c.name] = round(100 * float(ok.mean()), 1)
+    policy.train()
+    return out

@@ -14,42 +14,28 @@ import time
 from pathlib import Path
 
 import torch
-from common import DATA, PROGRAM, M
+from common import full_trainer, success
 from safetensors.torch import load_file
 
 from compodsl import checkpoint as ckpt
-from compodsl import cpv
 
 
 def main(run: Path, seed: int, stops: list[int]) -> None:
     torch.set_num_threads(1)
-    spec = PROGRAM.spec
-    settings, peak = cpv.train_settings(spec, "full"), cpv.image_peak(spec)
-    bank = PROGRAM.new_bank(seed)
-    policy = cpv.PlanPolicy(PROGRAM, bank=bank)
-    trainer = cpv.Trainer(policy, M, DATA, settings, seed, max(stops), peak)
+    bank, policy, trainer, peak = full_trainer(seed, max(stops))
     latest = run / "train" / f"seed{seed}" / "latest"
     ckpt.load(bank, latest)
     trainer.load_state(load_file(str(latest / "trainer.safetensors")),
                        json.loads((latest / "trainer.json").read_text())["trainer"])
-    from compodsl.sequences import TaskProgram
-    cases = {s.name: (i, s) for i, s in enumerate(TaskProgram.from_spec(spec).settings)}
     print(f"resumed seed {seed} at batch {trainer.step}", flush=True)
     for stop in stops:
         t0 = time.process_time()
         trainer.run(stop)
         val = trainer.validate()
-        policy.eval()
-        row = []
-        for name in ("four_skills", "one_plus_one"):
-            i, c = cases[name]
-            eps = cpv.episodes(M, c, 100, seed=10_000 + seed + 100 * i)  # the run's own episodes
-            combine = getattr(c, "combine", "sum")
-            ok = cpv.rollout(M, eps, cpv.policy_actor(policy, combine, seed=seed), c.horizon, peak)
-            row.append(f"{name} {100 * ok.mean():.0f}%")
-        policy.train()
+        rates = success(policy, peak, seed, ["four_skills", "one_plus_one"])
         print(f"batch {trainer.step}: held-out " + " ".join(f"{k} {v:.3f}" for k, v in val.items())
-              + " | " + ", ".join(row) + f" | {time.process_time() - t0:.0f} s cpu", flush=True)
+              + " | " + ", ".join(f"{k} {v:.0f}%" for k, v in rates.items())
+              + f" | {time.process_time() - t0:.0f} s cpu", flush=True)
 
 
 if __name__ == "__main__":

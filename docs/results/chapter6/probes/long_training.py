@@ -15,36 +15,15 @@ import time
 from pathlib import Path
 
 import torch
-from common import DATA, PROGRAM, M
+from common import PROGRAM, full_trainer, success
 from safetensors.torch import save_file
 
 from compodsl import checkpoint as ckpt
-from compodsl import cpv
-from compodsl.sequences import TaskProgram
-
-
-def success(policy: cpv.PlanPolicy, peak: float, seed: int, names: list[str] | None) -> dict[str, float]:
-    """Success % on the run's own 100 episodes of each case (all cases when `names` is None)."""
-    spec = PROGRAM.spec
-    out = {}
-    policy.eval()
-    for i, c in enumerate(TaskProgram.from_spec(spec).settings):
-        if names is not None and c.name not in names:
-            continue
-        eps = cpv.episodes(M, c, 100, seed=10_000 + seed + 100 * i)
-        ok = cpv.rollout(M, eps, cpv.policy_actor(policy, getattr(c, "combine", "sum"), seed=seed), c.horizon, peak)
-        out[c.name] = round(100 * float(ok.mean()), 1)
-    policy.train()
-    return out
 
 
 def main(out: Path, seed: int, stops: list[int]) -> None:
     torch.set_num_threads(1)
-    spec = PROGRAM.spec
-    settings, peak = cpv.train_settings(spec, "full"), cpv.image_peak(spec)
-    bank = PROGRAM.new_bank(seed)
-    policy = cpv.PlanPolicy(PROGRAM, bank=bank)
-    trainer = cpv.Trainer(policy, M, DATA, settings, seed, max(stops), peak)
+    bank, policy, trainer, peak = full_trainer(seed, max(stops))
     log = out / f"seed{seed}.jsonl"
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.process_time()
