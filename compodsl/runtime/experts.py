@@ -26,7 +26,7 @@ import numpy as np
 
 from compodsl import registry
 from compodsl.errors import CompoError, Diagnostic
-from compodsl.scene import Scene, SceneElement, planar_chain
+from compodsl.scene import PlanarChain, Scene, SceneElement, planar_chain
 
 Array = np.ndarray
 
@@ -352,6 +352,7 @@ class PushExpert(AimedExpert):
         self.radius = _tip_radius(scene)
         self.chain = planar_chain(scene.robot)
         self.engaged = False
+        self._block = np.zeros(2)
 
     def reset(self) -> None:
         self.engaged = False
@@ -370,6 +371,7 @@ class PushExpert(AimedExpert):
     def aim(self) -> Array:
         sim = self.sim
         block, goal = sim.element_position(self.block)[:2], sim.element_position(self.goal)[:2]
+        self._block = block  # for `null_accel`, which runs after `aim`
         tip3 = sim.site_position(self.osc.tip)
         tip = tip3[:2]
         gap = goal - block
@@ -415,24 +417,30 @@ class PushExpert(AimedExpert):
         """Joint accelerations pushing the arm's links (not the tip's own end) away from the block."""
         if self.chain is None:
             return None
-        q = self.sim.qpos().tolist()
-        joints = self.chain.joints(q)
-        tip = joints[-1]
-        b = self.sim.element_position(self.block)
-        block = complex(b[0], b[1])
-        gen = np.zeros(len(q))
-        for j in range(len(q)):
-            for f in (0.25, 0.5, 0.75, 1.0):
-                point = joints[j] + f * (joints[j + 1] - joints[j])
-                r = point - block
-                dist = abs(r)
-                if abs(point - tip) < 0.15 or not 1e-6 < dist < self.CLEARANCE:
-                    continue
-                force = self.REPULSION * (1 / dist - 1 / self.CLEARANCE) / dist**2 * (r / dist)
-                for i in range(j + 1):  # joint i's torque from a planar force at the point: (z x lever) . force
-                    lever = point - joints[i]
-                    gen[i] += -lever.imag * force.real + lever.real * force.imag
-        return gen
+        return link_clearance(self.chain, self.sim.qpos().tolist(), complex(*self._block), self.CLEARANCE,
+                              self.REPULSION)
+
+
+def link_clearance(chain: PlanarChain, q: list[float], block: complex, clearance: float,
+                   gain: float) -> Array:
+    """Generalised forces of a repulsive potential, `gain (1/d - 1/clearance)`-shaped, between
+    points along a planar chain's links and a point in the plane (`block`), for points nearer
+    than `clearance`; the last 0.15 m before the fingertip is left out (it must touch)."""
+    joints = chain.joints(q)
+    tip = joints[-1]
+    gen = np.zeros(len(q))
+    for j in range(len(q)):
+        for f in (0.25, 0.5, 0.75, 1.0):
+            point = joints[j] + f * (joints[j + 1] - joints[j])
+            r = point - block
+            dist = abs(r)
+            if abs(point - tip) < 0.15 or not 1e-6 < dist < clearance:
+                continue
+            force = gain * (1 / dist - 1 / clearance) / dist**2 * (r / dist)
+            for i in range(j + 1):  # joint i's torque from a planar force at the point: (z x lever) . force
+                lever = point - joints[i]
+                gen[i] += -lever.imag * force.real + lever.real * force.imag
+    return gen
 
 
 def _yaw(quat: Array) -> float:

@@ -6,19 +6,20 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
 
 import compodsl
-from compodsl.runtime.experts import PushExpert, _clear, _round, _yaw, build_expert
+from compodsl.runtime.experts import PushExpert, _clear, _round, _yaw, build_expert, link_clearance
 from compodsl.runtime.plan import make_plan
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 @pytest.fixture(scope="module")
-def expert() -> PushExpert:
+def expert() -> Iterator[PushExpert]:
     program = compodsl.compile("specs/modular/manipulation.compo")
     plan = make_plan(program, "quick")
     choice = plan.expert_for(program, program.world("arm4/block"))
@@ -26,7 +27,8 @@ def expert() -> PushExpert:
     env.reset(seed=11)
     ex = build_expert(choice.kind, choice.params, env.scene, env.sim)
     assert isinstance(ex, PushExpert)
-    return ex
+    yield ex
+    env.close()
 
 
 def _rot(a: float) -> np.ndarray:
@@ -85,26 +87,19 @@ def test_round_the_block_through_the_base_side() -> None:
 
 
 def test_links_are_pushed_away_from_the_block(expert: PushExpert) -> None:
-    """A folded arm with an elbow near the block: a small step along the null-space
-    acceleration increases the nearest link point's distance to the block."""
-    sim = expert.sim
+    """A folded arm with an elbow near the block: a small step along the clearance term
+    increases the nearest link point's distance to the block."""
     chain = expert.chain
     assert chain is not None
-    sim.set_joint_positions([0.9, 1.6, 1.6, 1.0])
-    joints = chain.joints(sim.qpos().tolist())
-    elbow = joints[2]
-    block = np.array([elbow.real + 0.08, elbow.imag + 0.05])
+    q = np.array([0.9, 1.6, 1.6, 1.0])
+    elbow = chain.joints(q.tolist())[2]
+    block = elbow + complex(0.08, 0.05)
 
     def nearest(q: list[float]) -> float:
         pts = chain.joints(q)
-        return min(abs(pts[j] + f * (pts[j + 1] - pts[j]) - complex(*block))
+        return min(abs(pts[j] + f * (pts[j + 1] - pts[j]) - block)
                    for j in range(len(q)) for f in (0.25, 0.5, 0.75) if abs(pts[j + 1] - pts[-1]) > 0.15)
 
-    expert.sim.element_position = lambda name: np.array([block[0], block[1], 0.05])  # type: ignore[method-assign]
-    try:
-        gen = expert.null_accel()
-    finally:
-        del expert.sim.element_position
-    assert gen is not None and np.abs(gen).max() > 0
-    q = sim.qpos()
+    gen = link_clearance(chain, q.tolist(), block, expert.CLEARANCE, expert.REPULSION)
+    assert np.abs(gen).max() > 0
     assert nearest((q + 1e-3 * gen / np.abs(gen).max()).tolist()) > nearest(q.tolist())
