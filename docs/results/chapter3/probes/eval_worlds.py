@@ -1,12 +1,14 @@
 """Evaluate a finished `compodsl run` of a Chapter 3 spec on worlds its `evaluate` block does not list
-(e.g. the training worlds of `visual_manipulation`, whose report covers only the held-out world), with
-the run's own checkpoint, metric, test positions and experts: is a failed composition a failed fit?
+(the training worlds of a run made while `visual_manipulation` evaluated only its held-out world), with
+the run's own final checkpoint, backend, metric, test positions and experts: is a failed composition a
+failed fit? The random network is the run's (seed = run seed + 1).
 
     MUJOCO_GL=egl python docs/results/chapter3/probes/eval_worlds.py SPEC RUN_DIR WORLD [WORLD ...]
 """
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -19,15 +21,17 @@ from compodsl.runtime.plan import make_plan
 
 
 def main(spec: str, run: Path, worlds: list[str]) -> None:
+    identity = json.loads((run / "state.json").read_text())["identity"]
     program = compodsl.compile(spec)
-    plan = make_plan(program, "full")
+    plan = make_plan(program, identity["budget"])
     ev = plan.evaluate
-    setup = Setup(spec, program.universe.name, "mujoco")
+    setup = Setup(spec, program.universe.name, identity["backend"])
+    final = run / "train" / f"round{plan.rounds - 1}" / "final"  # as `compodsl run` evaluates
     methods = (("composed", "composed", None, None), ("random", "random", None, None),
                ("expert", "expert", None, None))
     for w in worlds:
-        job = EvalJob(setup, w, str(sorted((run / "train").glob("round*"))[-1] / "final"), 1, methods, tuple(ev.seeds), ev.positions, ev.episodes,
-                      plan.metric_last, plan.expert_for(program, program.world(w)).as_job(), plan.metric)
+        job = EvalJob(setup, w, str(final), identity["seed"] + 1, methods, tuple(ev.seeds), ev.positions,
+                      ev.episodes, plan.metric_last, plan.expert_for(program, program.world(w)).as_job(), plan.metric)
         values = evaluate_world(job)["values"]
         print(f"{w:12s} " + "  ".join(f"{m} {np.mean(v):.3f}" for m, v in values.items()), flush=True)
 
