@@ -201,6 +201,46 @@ def test_each_block_colour_is_found_at_its_projected_position(backend: str, seed
         assert nearest == name, f"{name}: mean colour {mean} is closest to {nearest}"
 
 
+def contrast(rgb: np.ndarray, seg: np.ndarray, idx: int, floor: int, margin: int = 3) -> float:
+    """Mean absolute difference (grey levels, over RGB) between an element's pixels
+    and the floor's pixels within `margin` of them."""
+    rows, cols = np.nonzero(seg == idx)
+    box = (slice(max(rows.min() - margin, 0), rows.max() + margin + 1),
+           slice(max(cols.min() - margin, 0), cols.max() + margin + 1))
+    around = rgb[box][seg[box] == floor]
+    return float(np.abs(rgb[seg == idx].mean(axis=0) - around.mean(axis=0)).mean())
+
+
+IMAGE_TASKS = [(REACH_COLORS, f"arm3/{c}") for c in ("red", "green", "yellow", "black")] + [
+    ("specs/modular/visual_manipulation.compo", f"arm3/{t}") for t in ("reach", "push", "peg")]
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize(("spec_file", "world"), IMAGE_TASKS, ids=[w for _, w in IMAGE_TASKS])
+def test_every_task_object_stands_out_from_the_floor(spec_file: str, world: str, backend: str) -> None:
+    """An image policy can only learn what it can see: each task object (the
+    reach target, the pushed block and its goal, the hole's marker) differs from
+    the floor around it by at least 40 grey levels, in both renderers. A white
+    target on the default near-white floor differed by 14-24 and its task module
+    never learnt to find it (docs/results/chapter3.md, Table 3.2, session 10)."""
+    env = env_for(spec_file, world, backend)
+    cam = env.scene.cameras[0]
+    names = [e.name for e in env.scene.elements]
+    floor = 1 + next(i for i, e in enumerate(env.scene.elements) if e.kind == "floor")
+    assert env.scene.task is not None
+    objects = [n for n in env.scene.task.elements.values()
+               if next(e for e in env.scene.elements if e.name == n).mount is None]  # not the peg on the tip
+    assert objects
+    seen: dict[str, list[float]] = {n: [] for n in objects}
+    for seed in range(4):
+        env.reset(seed=seed)
+        rgb, seg = env.sim.render(cam).astype(float), env.sim.segmentation(cam)
+        for n in objects:
+            seen[n].append(contrast(rgb, seg, names.index(n) + 1, floor))
+    low = {n: round(float(np.mean(v)), 1) for n, v in seen.items() if np.mean(v) < 40}
+    assert not low, f"{world} on {backend}: task objects hardly differ from the floor: {low}"
+
+
 def test_render_cli_writes_a_grid(tmp_path: Path) -> None:
     out = tmp_path / "grid.png"
     r = cli("render", REACH_COLORS, "--world", "arm3/red", "--world", "arm4/black", "--backend", "pybullet",
