@@ -55,7 +55,7 @@ p = import_pybullet()  # `import pybullet`, without its banner in the CLI's outp
 __all__ = ["PybulletBackend", "PybulletSim"]
 
 # (group, mask) per collision class; a pair collides if (g1 & m2) and (g2 & m1).
-COLLISION_BITS = {"none": (0, 0), "ground": (1, 4), "robot": (2, 4), "object": (4, 7)}
+COLLISION_BITS = {"none": (0, 0), "ground": (1, 4), "robot": (2, 4), "object": (4, 7), "slider": (4, 6)}
 
 # Kinds this backend refuses, with why; everything the core lowers is supported.
 REFUSED: dict[str, str] = {
@@ -207,8 +207,12 @@ class PybulletSim:
         names = {li: ln for ln, (u, li) in self.links.items() if u == uid}
         for li, ln in names.items():
             gs = [g for g in geoms.get(ln, ()) if g.collision != "none"]
-            p.changeDynamics(uid, li, linearDamping=0.0, angularDamping=0.0,
-                             lateralFriction=gs[0].friction if gs else 1.0, physicsClientId=c)
+            # Two calls: given linearDamping or angularDamping, changeDynamics silently
+            # ignores lateralFriction on every link but the base (pybullet 3.2.7), and
+            # the links kept Bullet's default of 0.5. Damping is the multibody's, set once.
+            if li == -1:
+                p.changeDynamics(uid, li, linearDamping=0.0, angularDamping=0.0, physicsClientId=c)
+            p.changeDynamics(uid, li, lateralFriction=gs[0].friction if gs else 1.0, physicsClientId=c)
             cls = max((g.collision for g in gs), key=lambda k: COLLISION_BITS[k][0], default="none")
             group, mask = COLLISION_BITS[cls]
             p.setCollisionFilterGroupMask(uid, li, group, mask, physicsClientId=c)
