@@ -17,6 +17,7 @@ from compodsl import backend as backends
 from compodsl import registry
 from compodsl.envs import make_env
 from compodsl.errors import BackendError
+from compodsl.images import contrast
 from compodsl.scene import lower
 
 GOLDEN = Path(__file__).parent / "golden" / "reach_colors_arm3_red.xml"
@@ -201,16 +202,6 @@ def test_each_block_colour_is_found_at_its_projected_position(backend: str, seed
         assert nearest == name, f"{name}: mean colour {mean} is closest to {nearest}"
 
 
-def contrast(rgb: np.ndarray, seg: np.ndarray, idx: int, floor: int, margin: int = 3) -> float:
-    """Mean absolute difference (grey levels, over RGB) between an element's pixels
-    and the floor's pixels within `margin` of them."""
-    rows, cols = np.nonzero(seg == idx)
-    box = (slice(max(rows.min() - margin, 0), rows.max() + margin + 1),
-           slice(max(cols.min() - margin, 0), cols.max() + margin + 1))
-    around = rgb[box][seg[box] == floor]
-    return float(np.abs(rgb[seg == idx].mean(axis=0) - around.mean(axis=0)).mean())
-
-
 IMAGE_TASKS = [(REACH_COLORS, f"arm3/{c}") for c in ("red", "green", "yellow", "black")] + [
     ("specs/modular/visual_manipulation.compo", f"arm3/{t}") for t in ("reach", "push", "peg")]
 
@@ -234,7 +225,7 @@ def test_every_task_object_stands_out_from_the_floor(spec_file: str, world: str,
     seen: dict[str, list[float]] = {n: [] for n in objects}
     for seed in range(4):
         env.reset(seed=seed)
-        rgb, seg = env.sim.render(cam).astype(float), env.sim.segmentation(cam)
+        rgb, seg = env.sim.render(cam), env.sim.segmentation(cam)
         for n in objects:
             seen[n].append(contrast(rgb, seg, names.index(n) + 1, floor))
     low = {n: round(float(np.mean(v)), 1) for n, v in seen.items() if np.mean(v) < 40}
@@ -284,6 +275,23 @@ def test_mujoco_models_use_fast_render_settings() -> None:
     assert m.vis.quality.shadowsize == 0 and m.vis.quality.offsamples == 0
     assert (m.vis.global_.offwidth, m.vis.global_.offheight) == (640, 480)
     assert m.opt.timestep == 0.01 and tuple(m.opt.gravity) == (0.0, 0.0, 0.0)
+
+
+@pytest.mark.parametrize("world", ["arm3/block", "arm4/horizontal"])
+def test_pybullet_links_carry_the_scenes_friction(world: str) -> None:
+    """Every link of every body gets its geoms' friction, robot links included: PyBullet's
+    `changeDynamics` drops `lateralFriction` on links other than the base when damping is
+    given in the same call, which had left every arm link at Bullet's default of 0.5."""
+    import pybullet as p
+
+    env = env_for("specs/modular/manipulation.compo", world, "pybullet")
+    sim = env.sim
+    friction = {b.name: b.geoms[0].friction for el in env.scene.elements if el.body is not None
+                for b in el.body.walk() if any(g.collision != "none" for g in b.geoms)}
+    assert len(friction) >= 5  # the floor, the block or drawer, three or four arm links
+    for name, want in friction.items():
+        uid, link = sim.links[name]
+        assert p.getDynamicsInfo(uid, link, physicsClientId=sim.client)[1] == pytest.approx(want), name
 
 
 def test_program_make_env_delegates_here(reach_colors: compodsl.ir.Spec) -> None:
