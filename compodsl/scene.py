@@ -46,8 +46,10 @@ DENSITY = 1000.0  # kg/m^3, for masses the spec does not give
 
 # Collision classes. Ground touches objects; robot links touch objects (not the
 # ground they hover over, not each other); objects touch everything solid;
-# "none" is visual only. Each backend turns these into its own filter bits.
-Collision = Literal["none", "ground", "robot", "object"]
+# sliders (objects whose height their joints hold, such as a block that slides
+# without turning) touch robots and objects but not the ground; "none" is
+# visual only. Each backend turns these into its own filter bits.
+Collision = Literal["none", "ground", "robot", "object", "slider"]
 
 
 # ---- primitives ------------------------------------------------------------------
@@ -77,8 +79,11 @@ class Inertial:
 
 @dataclass(frozen=True)
 class Joint:
+    """A body's joint to its parent. `planar`: two slides, along the body frame's x
+    and then y (no rotation), that backends name `<name>/x` and `<name>/y`."""
+
     name: str
-    type: Literal["hinge", "slide", "free"]
+    type: Literal["hinge", "slide", "planar", "free"]
     axis: Vec3 = (0.0, 0.0, 1.0)
     range: tuple[float, float] | None = None  # radians (hinge) or metres (slide)
     damping: float = 0.0
@@ -684,13 +689,18 @@ def _floor(path: str, p: Any) -> dict[str, Any]:
 @lowering("block")
 def _block(path: str, p: Any) -> dict[str, Any]:
     """A box. Fixed blocks are landmarks the arm moves over (no contact, as in the
-    colour-reach models); free blocks collide and can be pushed."""
+    colour-reach models); free blocks collide and can be pushed: on a free joint
+    (resting on the floor, slowed by its friction) or, with `rotate = false`, on a
+    planar joint that slides without turning, slowed by its damping (the GPS
+    models' two slide joints)."""
     half = _half(p.size)
     free = bool(p.free)
-    geom = Geom(f"{path}/geom", "box", half, rgba=tuple(p.color), collision="object" if free else "none",
-                friction=float(p.friction))
-    body = Body(path, geoms=(geom,), joint=Joint(f"{path}/free", "free") if free else None,
-                inertial=box_inertial(float(p.mass), half) if free else None)
+    turns = free and bool(p.rotate)
+    collision: Collision = "none" if not free else "object" if turns else "slider"
+    geom = Geom(f"{path}/geom", "box", half, rgba=tuple(p.color), collision=collision, friction=float(p.friction))
+    joint = (None if not free else Joint(f"{path}/free", "free") if turns
+             else Joint(f"{path}/planar", "planar", damping=float(p.damping)))
+    body = Body(path, geoms=(geom,), joint=joint, inertial=box_inertial(float(p.mass), half) if free else None)
     return {"body": body, "placement": placement_of(p.place, half[2] if free else 0.0)}
 
 

@@ -29,7 +29,7 @@ from compodsl.scene import Body, Camera, Geom, InitialState, Scene, SceneElement
 __all__ = ["MujocoBackend", "MujocoSim"]
 
 # (contype, conaffinity) per collision class; see compodsl.scene.Collision.
-CONTACT_BITS = {"none": (0, 0), "ground": (1, 1), "robot": (2, 0), "object": (1, 3)}
+CONTACT_BITS = {"none": (0, 0), "ground": (1, 1), "robot": (2, 0), "object": (1, 3), "slider": (2, 2)}
 SHAPES = {"box": mujoco.mjtGeom.mjGEOM_BOX, "sphere": mujoco.mjtGeom.mjGEOM_SPHERE,
           "capsule": mujoco.mjtGeom.mjGEOM_CAPSULE, "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER}
 # Smallest offscreen buffer: enough for the cameras and for `render()` figures.
@@ -147,6 +147,10 @@ def _add_body(parent: Any, body: Body, el: SceneElement, pos: Any) -> Any:
     if j is not None:
         if j.type == "free":
             b.add_freejoint(name=j.name)
+        elif j.type == "planar":  # two slides on the same body, as in the GPS models
+            for suffix, axis in (("x", [1.0, 0.0, 0.0]), ("y", [0.0, 1.0, 0.0])):
+                b.add_joint(name=f"{j.name}/{suffix}", axis=axis, damping=j.damping, type=mujoco.mjtJoint.mjJNT_SLIDE,
+                            limited=mujoco.mjtLimited.mjLIMITED_FALSE)
         else:
             jt = b.add_joint(name=j.name, axis=list(j.axis), damping=j.damping,
                              type=mujoco.mjtJoint.mjJNT_HINGE if j.type == "hinge" else mujoco.mjtJoint.mjJNT_SLIDE)

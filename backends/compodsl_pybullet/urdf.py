@@ -2,8 +2,9 @@
 
 Each element's body tree becomes one URDF robot. A root body on a hinge or
 slide joint (an arm, a drawer) hangs from a massless `base` link that is
-loaded with a fixed base; a free root is the URDF's floating base; a jointless
-root is a static link. Tools mounted on an element's body (a peg on the
+loaded with a fixed base; a root on a planar joint hangs from it through a
+massless link between its x and y slides (a URDF joint has one axis); a free
+root is the URDF's floating base; a jointless root is a static link. Tools mounted on an element's body (a peg on the
 fingertip) are welded into that element's URDF with fixed joints.
 
 Normalisations made here, explicitly: quaternions (the core's wxyz) become
@@ -76,12 +77,13 @@ def _link(name: str, body: Body | None) -> str:
     return "".join(parts)
 
 
-def _joint(name: str, kind: str, parent: str, child: str, body: Body) -> str:
+def _joint(name: str, kind: str, parent: str, child: str, body: Body,
+           axis: tuple[float, float, float] | None = None) -> str:
     j = body.joint
     parts = [f"<joint name={quoteattr(name)} type={quoteattr(kind)}>",
              f"<parent link={quoteattr(parent)}/><child link={quoteattr(child)}/>", _origin(body.pos, body.quat)]
     if j is not None and kind != "fixed":
-        parts.append(f'<axis xyz="{" ".join(_f(x) for x in j.axis)}"/>')
+        parts.append(f'<axis xyz="{" ".join(_f(x) for x in (axis or j.axis))}"/>')
         lo, hi = j.range if j.range is not None else (0.0, -1.0)  # lower > upper: unlimited in Bullet
         parts.append(f'<limit lower="{_f(lo)}" upper="{_f(hi)}" effort="0" velocity="0"/>')
         parts.append(f'<dynamics damping="{_f(j.damping)}" friction="0"/>')
@@ -124,7 +126,7 @@ def element_urdf(scene: Scene, el: SceneElement) -> UrdfLinks:
             index += 1
             add_children(c, who)
 
-    if root.joint is not None and root.joint.type in ("hinge", "slide"):
+    if root.joint is not None and root.joint.type in ("hinge", "slide", "planar"):
         base = el.path + "/base"
         links.append(_link(base, None))
         out.links[base] = -1
@@ -132,13 +134,25 @@ def element_urdf(scene: Scene, el: SceneElement) -> UrdfLinks:
         # the root body hangs from the base at the origin: the loader places the base at the root's position
         shifted = Body(root.name, (0.0, 0.0, 0.0), root.quat, root.joint, root.geoms, root.sites, root.children,
                        root.inertial)
+        parent, axis = base, None
+        if root.joint.type == "planar":  # base -x slide-> massless link -y slide-> the root body
+            between, jx = root.name + "/x", root.joint.name + "/x"
+            links.append(_link(between, None))
+            joints.append(_joint(jx, "prismatic", base, between, Body(between, quat=root.quat, joint=root.joint),
+                                 (1.0, 0.0, 0.0)))
+            out.links[between], out.joints[jx], out.owner[index] = index, index, el.name
+            index += 1
+            parent, axis = between, (0.0, 1.0, 0.0)
+            shifted = Body(root.name, (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), root.joint, root.geoms, root.sites,
+                           root.children, root.inertial)
         kind = "revolute" if root.joint.type == "hinge" else "prismatic"
         if kind == "revolute" and root.joint.range is None:
             kind = "continuous"
+        jname = root.joint.name + "/y" if root.joint.type == "planar" else root.joint.name
         links.append(_link(root.name, root))
-        joints.append(_joint(root.joint.name, kind, base, root.name, shifted))
+        joints.append(_joint(jname, kind, parent, root.name, shifted, axis))
         out.links[root.name] = index
-        out.joints[root.joint.name] = index
+        out.joints[jname] = index
         out.owner[index] = el.name
         index += 1
         add_children(root, el.name)

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import AfterValidator, BeforeValidator, Field, ValidationInfo, field_validator
+from pydantic import AfterValidator, BeforeValidator, Field, ValidationInfo, field_validator, model_validator
 
 from compodsl.registry import Params, register
 from compodsl.vocabulary.types import Calls, Color, DataFile, Decl, IntRange, Positive, Vec2, Vec3, int_range
@@ -157,7 +157,10 @@ class Camera(Params):
 class Block(Params):
     """A box-shaped block: `size` is the edge of a cube or (x, y, z) extents in
     metres; fixed in place unless `free = true` (then it can be pushed).
-    `mass` in kg, `friction` the sliding coefficient (§3.4.3, §3.4.5)."""
+    `mass` in kg, `friction` the sliding coefficient (§3.4.3, §3.4.5). A free
+    block rests on the floor and may turn; with `rotate = false` it slides in
+    the plane without turning or touching the floor, slowed by `damping`
+    (N s/m), as the block of the thesis' push models (two slide joints)."""
 
     size: Positive | PositiveVec3 = 0.2
     color: Color = (0.5, 0.5, 0.5, 1.0)
@@ -165,6 +168,14 @@ class Block(Params):
     free: bool = False
     mass: Positive = 1.0
     friction: Positive = 1.0
+    rotate: bool = True
+    damping: float = Field(default=0.5, ge=0)
+
+    @model_validator(mode="after")
+    def _rotate_needs_free(self) -> Block:
+        if not self.rotate and not self.free:
+            raise ValueError("`rotate = false` is for a free block: add `free = true` (a fixed block never turns)")
+        return self
 
 
 @register("element", "cube")

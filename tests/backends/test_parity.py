@@ -15,7 +15,8 @@ ROBOT_WORLDS = [(REACH_COLORS, "arm3/red"), (REACH_COLORS, "arm3s/red"), (REACH_
                 ("specs/modular/manipulation.compo", "arm5/block")]
 PLACED_WORLDS = [(REACH_COLORS, "arm4/black"), ("specs/modular/manipulation.compo", "arm3/horizontal"),
                  ("specs/modular/manipulation.compo", "arm4/vertical"), ("specs/modular/manipulation.compo", "arm5/block"),
-                 ("specs/modular/visual_manipulation.compo", "arm3/peg")]
+                 ("specs/modular/visual_manipulation.compo", "arm3/peg"),
+                 ("specs/modular/visual_manipulation.compo", "arm4/push")]
 
 
 def pair(spec_file: str, world: str):  # type: ignore[no-untyped-def]
@@ -148,6 +149,35 @@ def test_the_arm_pushes_free_blocks_and_passes_over_fixed_ones(backend: str) -> 
         np.testing.assert_allclose(reach.sim.element_position(name), pos, atol=1e-12)
     if backend == "mujoco":
         assert reach.sim.data.ncon == 0  # no contact with fixed blocks or the floor
+
+
+@pytest.mark.parametrize("backend", ["mujoco", "pybullet"])
+def test_a_block_that_does_not_rotate_slides_level_and_stops(backend: str) -> None:
+    """visual_manipulation's block (`rotate = false`: a planar joint) keeps its yaw and
+    height when the arm strikes it, moves, and comes to rest by its damping; it never
+    touches the floor it slides over."""
+    from compodsl.scene import InitialState
+
+    env = env_for("specs/modular/visual_manipulation.compo", "arm3/push", backend)
+    env.reset(seed=0)
+    env.sim.reset(InitialState({"white_block": (0.3 * math.cos(0.4), 0.3 * math.sin(0.4), 0.05),
+                                "red_goal": (0.0, 0.8, 0.0)}))
+    p0 = env.sim.element_position("white_block")
+    for _ in range(15):
+        env.step(np.array([2.0, 0.0, 0.0], dtype=np.float32))
+        np.testing.assert_allclose(env.sim.element_orientation("white_block"), [1.0, 0.0, 0.0, 0.0], atol=1e-9)
+        assert env.sim.element_position("white_block")[2] == pytest.approx(0.05, abs=1e-9)
+    moved = env.sim.element_position("white_block")
+    assert np.linalg.norm(moved[:2] - p0[:2]) > 0.1
+    for _ in range(30):  # the arm brakes; the block slides on alone and stops
+        env.step(np.clip(-1.0 * env.sim.qvel(), -2.0, 2.0).astype(np.float32))
+    a = env.sim.element_position("white_block")
+    env.step(np.array([0.0, 0.0, 0.0], dtype=np.float32))
+    assert np.linalg.norm(env.sim.element_position("white_block")[:2] - a[:2]) < 1e-3
+    if backend == "mujoco":
+        m, d = env.sim.model, env.sim.data
+        ground = {g for g in range(m.ngeom) if m.geom(g).name.endswith("ground/geom")}
+        assert not any({int(d.contact[i].geom1), int(d.contact[i].geom2)} & ground for i in range(d.ncon))
 
 
 SERVO_SPEC = """compodsl 1
