@@ -732,11 +732,14 @@ def _param_diagnostic(schema: type[registry.Params], param: str, errs: list[Any]
     msgs = []
     for e in errs:
         m = str(e["msg"])
-        m = m.removeprefix("Value error, ")
-        if not m.startswith("expected"):
+        if e["type"] == "value_error":  # a validator's own sentence, kept as written
+            m = m.removeprefix("Value error, ")
+        elif not m.startswith("expected"):
             m = _pydantic_words(e)
         if m not in msgs:
             msgs.append(m)
+    if not param:  # a rule across parameters (a model validator): no one parameter is at fault
+        return Diagnostic("E204", f"{what}: {'; '.join(msgs)}", span, None)
     found = describe(first.get("input"))
     if len(msgs) == 1:
         message = f"{noun} `{param}` of {what}: {msgs[0]}"
