@@ -338,6 +338,11 @@ class PushExpert(AimedExpert):
     DONE = 0.02  # block this close to the goal: hold still
     SLIP = 0.05  # tip this far off the push line: line up again
     ENGAGE_ACROSS, ENGAGE_BACK = 0.03, 0.06  # how near the line-up point the push may begin
+    ENGAGE_AHEAD = 0.01  # ... and how far past the contact point the tip may already be
+    HOLD_BACK, HOLD_AHEAD = 0.04, 0.03  # a push goes on while the tip is this near its line (behind, ahead)
+    PASS_MARGIN = 0.01  # the tip passes the block's corner this far out
+    RING_MARGIN = 0.04  # the octagon it goes round on lies this far beyond that
+    NEAR = 0.05  # within this of the ring, the tip is near the block
     CLEARANCE = 0.25  # links nearer the block's centre than this are pushed away (m)
     REPULSION = 2.0
 
@@ -384,9 +389,10 @@ class PushExpert(AimedExpert):
         point, _ = self.contact(block, _yaw(sim.element_orientation(self.block)), d)
         rel = tip - point
         along, across = float(rel @ d), abs(float(rel[0] * d[1] - rel[1] * d[0]))
-        if self.engaged and (across > self.SLIP or not -self.offset - 0.04 < along < 0.03):
+        if self.engaged and (across > self.SLIP or not -self.offset - self.HOLD_BACK < along < self.HOLD_AHEAD):
             self.engaged = False
-        elif not self.engaged and across < self.ENGAGE_ACROSS and -self.offset - self.ENGAGE_BACK < along < 0.01:
+        elif (not self.engaged and across < self.ENGAGE_ACROSS
+              and -self.offset - self.ENGAGE_BACK < along < self.ENGAGE_AHEAD):
             self.engaged = True
         if self.engaged:
             self.osc.max_speed = min(max(self.TAPER * dist, self.MIN_PUSH_SPEED), self.push_speed)
@@ -402,11 +408,11 @@ class PushExpert(AimedExpert):
         base would cross the block's bearing outside it (then first to the block's base side);
         near it, round an octagon about the block through the base side."""
         base = self.osc.base[:2]
-        keep = self.half * math.sqrt(2) + self.radius + 0.01  # the tip's closest pass of the block's centre
-        ring = keep + 0.04
+        keep = self.half * math.sqrt(2) + self.radius + self.PASS_MARGIN  # the tip's closest pass of the centre
+        ring = keep + self.RING_MARGIN
         out = block - base
         ub = out / max(float(np.hypot(*out)), 1e-6)
-        if float(np.hypot(*(tip - block))) > ring + 0.05:
+        if float(np.hypot(*(tip - block))) > ring + self.NEAR:
             if _clear(tip, line_up, block, keep) and not _sweeps(base, tip, line_up, block, ring):
                 return line_up
             near = block - ring * ub
