@@ -129,17 +129,26 @@ def test_fingertip_jacobians_agree(spec_file: str, world: str) -> None:
     np.testing.assert_allclose(mj.sim.site_jacobian(tip), pb.sim.site_jacobian(tip), atol=1e-6)
 
 
-@pytest.mark.parametrize("backend", ("mujoco", "pybullet"))
-def test_the_arm_pushes_free_blocks_and_passes_over_fixed_ones(backend: str) -> None:
+def block_in_the_arms_sweep(spec_file: str, world: str, backend: str):  # type: ignore[no-untyped-def]
+    """The world's env with its `white_block` 0.3 m out at 0.4 rad, in the sweep of a
+    first joint driven at +2 N m, and the block's start position."""
     from compodsl.scene import InitialState
 
-    env = env_for("specs/modular/manipulation.compo", "arm3/block", backend)
+    env = env_for(spec_file, world, backend)
     env.reset(seed=0)
     env.sim.reset(InitialState({"white_block": (0.3 * math.cos(0.4), 0.3 * math.sin(0.4), 0.05),
                                 "red_goal": (0.0, 0.8, 0.0)}))
-    p0 = env.sim.element_position("white_block")
+    return env, env.sim.element_position("white_block")
+
+
+SWEEP = np.array([2.0, 0.0, 0.0], dtype=np.float32)
+
+
+@pytest.mark.parametrize("backend", ("mujoco", "pybullet"))
+def test_the_arm_pushes_free_blocks_and_passes_over_fixed_ones(backend: str) -> None:
+    env, p0 = block_in_the_arms_sweep("specs/modular/manipulation.compo", "arm3/block", backend)
     for _ in range(20):
-        env.step(np.array([2.0, 0.0, 0.0], dtype=np.float32))
+        env.step(SWEEP)
     assert np.linalg.norm(env.sim.element_position("white_block")[:2] - p0[:2]) > 0.1
     reach = env_for(REACH_COLORS, "arm3/red", backend)
     _, info = reach.reset(seed=0)
@@ -156,15 +165,9 @@ def test_a_block_that_does_not_rotate_slides_level_and_stops(backend: str) -> No
     """visual_manipulation's block (`rotate = false`: a planar joint) keeps its yaw and
     height when the arm strikes it, moves, and comes to rest by its damping; it never
     touches the floor it slides over."""
-    from compodsl.scene import InitialState
-
-    env = env_for("specs/modular/visual_manipulation.compo", "arm3/push", backend)
-    env.reset(seed=0)
-    env.sim.reset(InitialState({"white_block": (0.3 * math.cos(0.4), 0.3 * math.sin(0.4), 0.05),
-                                "red_goal": (0.0, 0.8, 0.0)}))
-    p0 = env.sim.element_position("white_block")
+    env, p0 = block_in_the_arms_sweep("specs/modular/visual_manipulation.compo", "arm3/push", backend)
     for _ in range(15):
-        env.step(np.array([2.0, 0.0, 0.0], dtype=np.float32))
+        env.step(SWEEP)
         np.testing.assert_allclose(env.sim.element_orientation("white_block"), [1.0, 0.0, 0.0, 0.0], atol=1e-9)
         assert env.sim.element_position("white_block")[2] == pytest.approx(0.05, abs=1e-9)
     moved = env.sim.element_position("white_block")
