@@ -4,8 +4,9 @@ Each element's body tree becomes one URDF robot. A root body on a hinge or
 slide joint (an arm, a drawer) hangs from a massless `base` link that is
 loaded with a fixed base; a root on a planar joint hangs from it through a
 massless link between its x and y slides (a URDF joint has one axis); a free
-root is the URDF's floating base; a jointless root is a static link. Tools mounted on an element's body (a peg on the
-fingertip) are welded into that element's URDF with fixed joints.
+root is the URDF's floating base; a jointless root is a static link. Tools
+mounted on an element's body (a peg on the fingertip) are welded into that
+element's URDF with fixed joints.
 
 Normalisations made here, explicitly: quaternions (the core's wxyz) become
 URDF roll-pitch-yaw; inertia is written in full and loaded with
@@ -131,24 +132,21 @@ def element_urdf(scene: Scene, el: SceneElement) -> UrdfLinks:
         links.append(_link(base, None))
         out.links[base] = -1
         out.owner[-1] = el.name
-        # the root body hangs from the base at the origin: the loader places the base at the root's position
-        shifted = Body(root.name, (0.0, 0.0, 0.0), root.quat, root.joint, root.geoms, root.sites, root.children,
-                       root.inertial)
-        parent, axis = base, None
-        if root.joint.type == "planar":  # base -x slide-> massless link -y slide-> the root body
+        parent, axis, jname, quat = base, None, root.joint.name, root.quat
+        if root.joint.type == "planar":  # base -x slide-> massless link -y slide-> the root body; the first slide takes the root's turn
             between, jx = root.name + "/x", root.joint.name + "/x"
             links.append(_link(between, None))
             joints.append(_joint(jx, "prismatic", base, between, Body(between, quat=root.quat, joint=root.joint),
                                  (1.0, 0.0, 0.0)))
             out.links[between], out.joints[jx], out.owner[index] = index, index, el.name
             index += 1
-            parent, axis = between, (0.0, 1.0, 0.0)
-            shifted = Body(root.name, (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), root.joint, root.geoms, root.sites,
-                           root.children, root.inertial)
+            parent, axis, jname, quat = between, (0.0, 1.0, 0.0), root.joint.name + "/y", (1.0, 0.0, 0.0, 0.0)
+        # the root body hangs from its parent at the origin: the loader places the base at the root's position
+        shifted = Body(root.name, (0.0, 0.0, 0.0), quat, root.joint, root.geoms, root.sites, root.children,
+                       root.inertial)
         kind = "revolute" if root.joint.type == "hinge" else "prismatic"
         if kind == "revolute" and root.joint.range is None:
             kind = "continuous"
-        jname = root.joint.name + "/y" if root.joint.type == "planar" else root.joint.name
         links.append(_link(root.name, root))
         joints.append(_joint(jname, kind, parent, root.name, shifted, axis))
         out.links[root.name] = index
