@@ -8,25 +8,19 @@ failed fit? The random network is the run's (seed = run seed + 1).
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
+from common import finished_run
 
-import compodsl
-from compodsl.runtime.collect import Setup
 from compodsl.runtime.evaluate import EvalJob, evaluate_world
-from compodsl.runtime.plan import make_plan
 
 
 def main(spec: str, run: Path, worlds: list[str]) -> None:
-    identity = json.loads((run / "state.json").read_text())["identity"]
-    program = compodsl.compile(spec)
-    plan = make_plan(program, identity["budget"])
+    r = finished_run(spec, run)
+    identity, program, plan, setup, final = r.identity, r.program, r.plan, r.setup, r.final
     ev = plan.evaluate
-    setup = Setup(spec, program.universe.name, identity["backend"])
-    final = run / "train" / f"round{plan.rounds - 1}" / "final"  # as `compodsl run` evaluates
     methods = (("composed", "composed", None, None), ("random", "random", None, None),
                ("expert", "expert", None, None))
     for w in worlds:

@@ -9,27 +9,22 @@ world, 0 a perfect fit. The episodes are reset seeds 777... (outside training an
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 import torch
+from common import finished_run
 
-import compodsl
 from compodsl import registry
-from compodsl.runtime.collect import Setup, env_of, policy_of, stack_obs
+from compodsl.runtime.collect import env_of, policy_of, stack_obs
 from compodsl.runtime.experts import build_expert
-from compodsl.runtime.plan import make_plan
 
 
 def main(spec: str, run: Path, episodes: int) -> None:
     torch.set_num_threads(1)
-    identity = json.loads((run / "state.json").read_text())["identity"]
-    program = compodsl.compile(spec)
-    plan = make_plan(program, identity["budget"])
-    setup = Setup(spec, program.universe.name, identity["backend"])
-    final = str(run / "train" / f"round{plan.rounds - 1}" / "final")
+    r = finished_run(spec, run)
+    identity, program, plan, setup, final = r.identity, r.program, r.plan, r.setup, str(r.final)
     random_bank = program.new_bank(identity["seed"] + 1)  # the run's random baseline
     held_out = {w.name for w in program.holdout_worlds()}
     for world in program.train_worlds() + program.holdout_worlds():

@@ -1,0 +1,29 @@
+"""Shared by the Chapter 3 probes that read a finished `compodsl run` (eval_worlds, fit_worlds)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import compodsl
+from compodsl.runtime.collect import Setup
+from compodsl.runtime.plan import RunPlan, make_plan
+
+
+@dataclass(frozen=True)
+class FinishedRun:
+    identity: dict[str, Any]  # spec, backend, seed, budget, as `state.json` records them
+    program: Any
+    plan: RunPlan
+    setup: Setup
+    final: Path  # the last round's final checkpoint, the one `compodsl run` evaluates
+
+
+def finished_run(spec: str, run: Path) -> FinishedRun:
+    identity = json.loads((run / "state.json").read_text())["identity"]
+    program = compodsl.compile(spec)
+    plan = make_plan(program, identity["budget"])
+    return FinishedRun(identity, program, plan, Setup(spec, program.universe.name, identity["backend"]),
+                       run / "train" / f"round{plan.rounds - 1}" / "final")
