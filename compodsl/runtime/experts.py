@@ -325,7 +325,11 @@ class PushExpert(AimedExpert):
     round the block through the side facing the robot's base (a path across
     the far side drags the links over the block), then pushes towards a point
     `LEAD` metres past it at up to `push_speed`, slowing as the block nears
-    the goal. It lines up again when it loses the contact point.
+    the goal. It pushes while the tip is near the push line (`SLIP` across,
+    from `HOLD_BACK` behind the line-up point to `HOLD_AHEAD` past the
+    contact point) and lines up otherwise: a function of the positions
+    alone, with no phase flag, so a policy that sees the positions can
+    regress its actions (docs/results/chapter3.md, Table 3.2, session 11).
 
     While it moves, the arm's links are pushed away from the block in the
     fingertip task's null space (a folded arm's elbows otherwise sweep it).
@@ -336,10 +340,8 @@ class PushExpert(AimedExpert):
     TAPER = 4.0  # push speed per metre left to the goal (1/s)
     MIN_PUSH_SPEED = 0.1
     DONE = 0.02  # block this close to the goal: hold still
-    SLIP = 0.05  # tip this far off the push line: line up again
-    ENGAGE_ACROSS, ENGAGE_BACK = 0.03, 0.06  # how near the line-up point the push may begin
-    ENGAGE_AHEAD = 0.01  # ... and how far past the contact point the tip may already be
-    HOLD_BACK, HOLD_AHEAD = 0.04, 0.03  # a push goes on while the tip is this near its line (behind, ahead)
+    SLIP = 0.05  # the tip pushes while this near the push line (across) ...
+    HOLD_BACK, HOLD_AHEAD = 0.04, 0.03  # ... and this near its ends (behind the line-up point, past the contact)
     PASS_MARGIN = 0.01  # the tip passes the block's corner this far out
     RING_MARGIN = 0.04  # the octagon it goes round on lies this far beyond that
     NEAR = 0.05  # within this of the ring, the tip is near the block
@@ -356,11 +358,10 @@ class PushExpert(AimedExpert):
         self.half = _planar_half_width(scene.element(self.block))
         self.radius = _tip_radius(scene)
         self.chain = planar_chain(scene.robot)
-        self.engaged = False
         self._block = np.zeros(2)
 
     def reset(self) -> None:
-        self.engaged = False
+        pass
 
     def contact(self, block: Array, yaw: float, d: Array) -> tuple[Array, Array]:
         """Where the tip's centre pushes the block (planar, at `block`, turned by `yaw`) along
@@ -382,19 +383,13 @@ class PushExpert(AimedExpert):
         gap = goal - block
         dist = float(np.hypot(*gap))
         if dist < self.DONE:
-            self.engaged = False
             self.osc.max_speed = self.push_speed
             return tip3
         d = gap / dist
         point, _ = self.contact(block, _yaw(sim.element_orientation(self.block)), d)
         rel = tip - point
         along, across = float(rel @ d), abs(float(rel[0] * d[1] - rel[1] * d[0]))
-        if self.engaged and (across > self.SLIP or not -self.offset - self.HOLD_BACK < along < self.HOLD_AHEAD):
-            self.engaged = False
-        elif (not self.engaged and across < self.ENGAGE_ACROSS
-              and -self.offset - self.ENGAGE_BACK < along < self.ENGAGE_AHEAD):
-            self.engaged = True
-        if self.engaged:
+        if across < self.SLIP and -self.offset - self.HOLD_BACK < along < self.HOLD_AHEAD:
             self.osc.max_speed = min(max(self.TAPER * dist, self.MIN_PUSH_SPEED), self.push_speed)
             target = point + self.LEAD * d
         else:

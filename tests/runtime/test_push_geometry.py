@@ -103,3 +103,28 @@ def test_links_are_pushed_away_from_the_block(expert: PushExpert) -> None:
     gen = link_clearance(chain, q.tolist(), block, expert.CLEARANCE, expert.REPULSION)
     assert np.abs(gen).max() > 0
     assert nearest((q + 1e-3 * gen / np.abs(gen).max()).tolist()) > nearest(q.tolist())
+
+
+def test_the_push_expert_acts_on_the_state_alone() -> None:
+    """A policy regresses the expert's actions from what it observes, so the expert may not
+    remember its phase: at every state of an episode a fresh expert aims where the running
+    one does (a phase flag kept while pushing fails this as soon as the push begins)."""
+    program = compodsl.compile("specs/modular/visual_manipulation.compo")
+    plan = make_plan(program, "quick")
+    choice = plan.expert_for(program, program.world("arm4/push"))
+    env = program.make_env("arm4/push", "mujoco")
+    env.reset(seed=1011)
+    running = build_expert(choice.kind, choice.params, env.scene, env.sim)
+    running.reset()
+    start = env.sim.element_position("white_block").copy()
+    pushes = 0
+    for _ in range(60):
+        aim = running.aim()  # type: ignore[attr-defined]
+        fresh = build_expert(choice.kind, choice.params, env.scene, env.sim)
+        np.testing.assert_allclose(fresh.aim(), aim)  # type: ignore[attr-defined]
+        assert fresh.osc.max_speed == running.osc.max_speed  # type: ignore[attr-defined]
+        pushes += running.osc.max_speed != choice.params.speed  # type: ignore[attr-defined]
+        env.step(running.act().astype(np.float32))
+    assert pushes >= 5  # the episode got to pushing
+    assert np.linalg.norm(env.sim.element_position("white_block") - start) > 0.05
+    env.close()
