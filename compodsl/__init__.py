@@ -36,13 +36,20 @@ def parse(text: str, filename: str = "<string>") -> ir.Spec:
 
 
 def load(path: str | Path, lib: list[str | Path] | None = None) -> ir.Spec:
-    """Load a spec file with all its imports; raise CompoError listing every problem."""
+    """Load a spec file with all its imports; raise CompoError listing every error.
+    Warnings (`W...` diagnostics) are issued as `CompoWarning`s and the spec is returned."""
+    import warnings
+
+    from compodsl.errors import CompoWarning
     from compodsl.resolve import Loader, env_lib_paths
 
     loader = Loader(lib_paths=[Path(p) for p in (lib or [])] + env_lib_paths())
     spec = loader.load(Path(path))
-    if loader.diagnostics or spec is None:
-        raise CompoError(loader.diagnostics or [Diagnostic("E103", f"cannot load {path}")])
+    errors = [d for d in loader.diagnostics if d.severity == "error"]
+    if errors or spec is None:
+        raise CompoError(errors or [Diagnostic("E103", f"cannot load {path}")])
+    for d in loader.diagnostics:
+        warnings.warn(d.render(loader.sources), CompoWarning, stacklevel=2)
     return spec
 
 

@@ -98,7 +98,8 @@ def check(
         for d in diagnostics:
             typer.echo(d.render(sources), err=False)
         n = sum(d.severity == "error" for d in diagnostics)
-        summary = f"{len(paths)} file(s) checked, {n} error(s)"
+        w = len(diagnostics) - n
+        summary = f"{len(paths)} file(s) checked, {n} error(s)" + (f", {w} warning(s)" if w else "")
         typer.echo(summary, err=True)
     raise typer.Exit(1 if any(d.severity == "error" for d in diagnostics) else 0)
 
@@ -115,7 +116,10 @@ def _compile_or_exit(spec: Path, lib: list[Path] | None, universe: str | None) -
     sources = SourceMap()
     loader = Loader(lib_paths=list(lib or []) + env_lib_paths(), sources=sources)
     ir_spec = loader.load(spec)
-    diagnostics = list(loader.diagnostics)
+    diagnostics = [d for d in loader.diagnostics if d.severity == "error"]
+    for d in loader.diagnostics:
+        if d.severity != "error":
+            typer.echo(d.render(sources), err=True)
     if not diagnostics and ir_spec is not None:
         try:
             return run_passes(ir_spec, universe=universe)
@@ -272,9 +276,9 @@ def _scene_spec_or_exit(spec: Path, lib: list[Path] | None) -> tuple[object, Sou
     sources = SourceMap()
     loader = Loader(lib_paths=list(lib or []) + env_lib_paths(), sources=sources)
     ir_spec = loader.load(spec)
-    if loader.diagnostics or ir_spec is None:
-        for d in loader.diagnostics:
-            typer.echo(d.render(sources), err=True)
+    for d in loader.diagnostics:
+        typer.echo(d.render(sources), err=True)
+    if any(d.severity == "error" for d in loader.diagnostics) or ir_spec is None:
         raise typer.Exit(1)
     return ir_spec, sources
 

@@ -93,6 +93,11 @@ class ResolveError(CompoError):
     stage = "resolve"
 
 
+class CompoWarning(UserWarning):
+    """A warning diagnostic (`W...`) met by the Python API, which goes on past it; the CLI
+    prints the same diagnostic in place."""
+
+
 class SchemaError(CompoError):
     """A spec loaded from JSON does not match the IR models."""
 

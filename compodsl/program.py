@@ -11,12 +11,14 @@ from __future__ import annotations
 
 import hashlib
 import json
+import warnings
 from collections.abc import Iterator, Sequence
 from functools import cached_property
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, overload
 
 from compodsl import ir
+from compodsl.errors import CompoWarning
 from compodsl.passes import run
 from compodsl.passes.state import Compilation
 from compodsl.worlds import Split, World
@@ -142,9 +144,13 @@ class Program:
 
 
 def compile(spec: ir.Spec | str | Path, universe: str | None = None, seed: int = 0) -> Program:  # noqa: A001
-    """Check a spec with every pass and return its Program (no torch yet)."""
+    """Check a spec with every pass and return its Program (no torch yet); the passes'
+    warnings are issued as `CompoWarning`s (and kept in `Program.compilation.warnings`)."""
     if not isinstance(spec, ir.Spec):
         import compodsl
 
         spec = compodsl.load(spec)
-    return Program(run(spec, universe=universe), seed=seed)
+    compilation = run(spec, universe=universe)
+    for w in compilation.warnings:
+        warnings.warn(w.render(), CompoWarning, stacklevel=2)
+    return Program(compilation, seed=seed)

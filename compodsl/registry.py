@@ -35,6 +35,11 @@ class Params(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True, arbitrary_types_allowed=True)
 
+    def no_effect(self) -> dict[str, str]:
+        """Parameters these values make meaningless, each with why: given in a spec, each is
+        a warning (W209), since a value the lowering ignores silently misleads its reader."""
+        return {}
+
 
 P = TypeVar("P", bound=type[Params])
 

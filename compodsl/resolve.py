@@ -643,7 +643,7 @@ class FileResolver:
     def _validate_schema(self, schema: type[registry.Params], data: dict[str, Any], spans: dict[str, Span],
                          whole: Span, what: str) -> None:
         try:
-            schema.model_validate(data)
+            model = schema.model_validate(data)
         except ValidationError as err:
             by_param: dict[str, list[Any]] = {}
             for e in err.errors():
@@ -651,6 +651,11 @@ class FileResolver:
                 by_param.setdefault(str(loc[0]) if loc else "", []).append(e)
             for param, errs in by_param.items():
                 self.sink.items.append(_param_diagnostic(schema, param, errs, spans.get(param, whole), what))
+            return
+        for param, why in model.no_effect().items():
+            if param in data:
+                self.sink.items.append(Diagnostic("W209", f"parameter `{param}` of {what} has no effect: {why}",
+                                                  spans.get(param, whole), "delete it", severity="warning"))
 
     def settings(self, items: Sequence[ast.Setting], block: str, owner: ast.Node, partial: bool = False) -> tuple[ir.Setting, ...]:
         out = []
@@ -858,7 +863,7 @@ class Loader:
         missing = {d.alias or import_alias(d.path) for d in src.decls if isinstance(d, ast.Import)} - set(library)
         errors = list(dict.fromkeys(x for x in r.sink.items if not _mentions_alias(x, missing)))
         self.diagnostics.extend(_chained(errors, chain))
-        if errors:
+        if any(x.severity == "error" for x in errors):
             self.failed.add(path)
             return None
         self.cache[path] = spec

@@ -177,6 +177,15 @@ class Block(Params):
             raise ValueError("`rotate = false` is for a free block: add `free = true` (a fixed block never turns)")
         return self
 
+    def no_effect(self) -> dict[str, str]:
+        if not self.free:
+            fixed = "a fixed block neither moves nor touches anything; add `free = true` to push it"
+            return {"mass": fixed, "friction": fixed, "damping": fixed}
+        if self.rotate:
+            return {"damping": "it slows a block that slides without turning (`rotate = false`); "
+                               "a block that turns is slowed by its friction on the floor"}
+        return {}
+
 
 @register("element", "cube")
 class Cube(Params):

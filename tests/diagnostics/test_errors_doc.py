@@ -19,9 +19,9 @@ from compodsl.resolve import Loader
 
 ROOT = Path(__file__).resolve().parents[2]
 DOC = ROOT / "docs" / "errors.md"
-ENTRY = re.compile(r"^### (E\d{3}) (.+)$", re.M)
+ENTRY = re.compile(r"^### ([EW]\d{3}) (.+)$", re.M)
 BLOCK = re.compile(r"^(Wrong|Fix):\n```([^\n]*)\n(.*?)^```$", re.M | re.S)
-CODE_IN_SOURCE = re.compile(r"\"(E\d{3})\"")
+CODE_IN_SOURCE = re.compile(r"\"([EW]\d{3})\"")
 FILE_MARK = re.compile(r"^# --- file: (\S+)\n", re.M)
 RUNNABLE = ("compo", "compo compile", "json")
 
@@ -65,7 +65,7 @@ def write_files(example: Example, folder: Path) -> Path:
 
 
 def codes_of(example: Example, folder: Path, monkeypatch: pytest.MonkeyPatch) -> list[str]:
-    """The codes `compodsl check` (then, for `compo compile`, the passes) reports."""
+    """The codes, warnings too, `compodsl check` (then, for `compo compile`, the passes) reports."""
     main = write_files(example, folder)
     monkeypatch.chdir(folder)
     monkeypatch.delenv("COMPODSL_PATH", raising=False)
@@ -76,10 +76,10 @@ def codes_of(example: Example, folder: Path, monkeypatch: pytest.MonkeyPatch) ->
         return codes
     assert spec is not None
     try:
-        compodsl.compile(spec)
+        program = compodsl.compile(spec)
     except CompoError as e:
         return [d.code for d in e.diagnostics]
-    return []
+    return [d.code for d in program.compilation.warnings]
 
 
 def _id(e: Example) -> str:

@@ -76,7 +76,7 @@ def test_there_are_enough_cases() -> None:
     assert len(syntax) >= 15 and len(mains) - len(syntax) >= 20
 
 
-def test_every_case_expects_an_error() -> None:
+def test_every_case_expects_a_diagnostic() -> None:
     for main in case_mains():
         first = expected_path(main).read_text(encoding="utf-8").split(" ", 1)[0]
-        assert first.startswith("E"), f"{case_name(main)} expects no diagnostic"
+        assert first[:1] in ("E", "W"), f"{case_name(main)} expects no diagnostic"

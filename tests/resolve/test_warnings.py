@@ -1,0 +1,48 @@
+"""Warnings (`W...` diagnostics) are reported but never stop a spec: `compodsl check`
+prints them and exits 0, the Python API returns the spec and issues `CompoWarning`s."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import compodsl
+from compodsl.errors import CompoWarning
+
+SPEC = """compodsl 1
+element puck = block(size = 0.1, free = true, damping = 2)
+element slider = block(size = 0.1, free = true, rotate = false, damping = 2)
+"""
+
+
+@pytest.fixture
+def spec_file(tmp_path: Path) -> Path:
+    (tmp_path / "compodsl.toml").write_text("# project\n")
+    path = tmp_path / "puck.compo"
+    path.write_text(SPEC)
+    return path
+
+
+def test_load_returns_the_spec_and_warns(spec_file: Path) -> None:
+    with pytest.warns(CompoWarning, match=r"W209.*`damping` of `block` has no effect") as caught:
+        spec = compodsl.load(spec_file)
+    assert len(caught) == 1  # the sliding block's damping is used
+    assert [d.name for d in spec.decls] == ["puck", "slider"]  # type: ignore[union-attr]
+
+
+def test_check_prints_warnings_and_passes(spec_file: Path) -> None:
+    out = subprocess.run([sys.executable, "-m", "compodsl", "check", str(spec_file)], capture_output=True, text=True,
+                         cwd=spec_file.parent)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "warning[W209]" in out.stdout
+    assert "1 file(s) checked, 0 error(s), 1 warning(s)" in out.stderr
+
+
+def test_an_error_beside_a_warning_still_fails(spec_file: Path) -> None:
+    spec_file.write_text(SPEC + "element broken = block(sise = 1)\n")
+    with pytest.raises(compodsl.errors.CompoError) as err:
+        compodsl.load(spec_file)
+    assert [d.code for d in err.value.diagnostics] == ["E202"]
