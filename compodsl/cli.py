@@ -371,8 +371,8 @@ def run_(
 
     if not spec.exists():
         raise _usage(f"no such file: {spec}")
-    opts = RunOptions(spec, backend, budget.value, seed, out, resume, workers, threads,
-                      progress=sys.stderr.isatty())
+    tty = sys.stderr.isatty()
+    opts = RunOptions(spec, backend, budget.value, seed, out, resume, workers, threads, progress=tty, log=not tty)
     try:
         rep = run_pipeline(opts)
     except CompoError as e:

@@ -52,7 +52,8 @@ class RunOptions:
     resume: bool = False
     workers: int = 1  # collection/evaluation processes; 0: one per CPU for `full`, inline for `quick`
     threads: int = 1  # torch threads of training and evaluation (more only pays on an otherwise idle machine)
-    progress: bool = True
+    progress: bool = True  # rich progress bars on stderr
+    log: bool = False  # without bars: a plain line per stage on stderr (and one a minute in long ones)
     stop_after: str | None = None  # tests: raise Interrupted after this stage ("collect:1", "train:0@2")
 
 
@@ -61,10 +62,15 @@ def default_out(opts: RunOptions) -> Path:
 
 
 class Progress:
-    """rich progress bars on stderr, or nothing (tests, pipes)."""
+    """rich progress bars on stderr (a terminal), plain lines on stderr (`log`: a log
+    file, CI, a pipe), or nothing (tests)."""
 
-    def __init__(self, enabled: bool) -> None:
+    LOG_EVERY = 60.0  # seconds between a long stage's progress lines in a log
+
+    def __init__(self, enabled: bool, log: bool = False) -> None:
         self.bar: Any = None
+        self.log = log and not enabled
+        self._open: list[_Line] = []
         if enabled:
             from rich.console import Console
             from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
@@ -80,24 +86,73 @@ class Progress:
         return self
 
     def __exit__(self, *exc: object) -> None:
+        self._close_lines()
         if self.bar is not None:
             self.bar.__exit__(None, None, None)
 
-    def task(self, description: str, total: int) -> Callable[[int, str], None]:
-        """A bar; call what it returns to advance it (with a note beside it)."""
-        if self.bar is None:
+    def task(self, description: str, total: int, log: bool = True) -> Callable[[int, str], None]:
+        """A bar; call what it returns to advance it (with a note beside it). In a log,
+        the stage's lines (none where `log` is false: per-world bars that `collapse` sums up)."""
+        if self.bar is not None:
+            return _Bar(self.bar, self.bar.add_task(description, total=total, note=""))
+        if not self.log or not log:
             return _nothing
-        return _Bar(self.bar, self.bar.add_task(description, total=total, note=""))
+        self._close_lines()
+        line = _Line(description, total, self.LOG_EVERY)
+        self._open.append(line)
+        return line
 
     def collapse(self, ticks: Iterable[Callable[[int, str], None]], line: str) -> None:
         """Replace finished bars by one printed line: a bar per world and round would
         otherwise pile up (72 bars by the end of reach_positions' six rounds)."""
         if self.bar is None:
+            if self.log:
+                self._close_lines()
+                _say(line)
             return
         for tick in ticks:
             if isinstance(tick, _Bar):
                 self.bar.remove_task(tick.task_id)
         self.bar.console.print(line)
+
+    def _close_lines(self) -> None:
+        """End the log's open stages (one that stopped early, as training may, never reaches its total)."""
+        for line in self._open:
+            line.close()
+        self._open = []
+
+
+def _say(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+class _Line:
+    """One stage in a log: a line when it ends, and one every `every` seconds while it runs."""
+
+    def __init__(self, description: str, total: int, every: float) -> None:
+        self.description, self.total, self.every = description, total, every
+        self.done, self.note = 0, ""
+        self.start = self.last = time.perf_counter()
+        self.closed = False
+
+    def __call__(self, n: int, note: str = "") -> None:
+        self.done += n
+        self.note = note or self.note
+        now = time.perf_counter()
+        if self.done >= self.total:
+            self.close()
+        elif now - self.last >= self.every:
+            self.last = now
+            _say(self._text(now))
+
+    def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            _say(self._text(time.perf_counter()))
+
+    def _text(self, now: float) -> str:
+        return (f"{self.description}: {self.done}/{self.total} in {now - self.start:.0f} s"
+                + (f", {self.note}" if self.note else ""))
 
 
 @dataclass(frozen=True)
@@ -147,7 +202,7 @@ def _run(opts: RunOptions, executor: Executor | None) -> dict[str, Any]:
     workers = opts.workers or ((os.cpu_count() or 1) if opts.budget == "full" else 1)
     pool = executor or LocalExecutor(workers)
     try:
-        with Progress(opts.progress) as bars:
+        with Progress(opts.progress, opts.log) as bars:
             pipeline = Pipeline(opts, program, plan, pool, bars, workers)
             pipeline.wall["compile"] = time.perf_counter() - t_start
             for r in range(plan.rounds):
@@ -219,7 +274,7 @@ class Pipeline(Stages):
         jobs = jobs_for(self.setup, self.train_worlds, r, plan.train.demos, self.opts.seed, plan.noise, self.experts,
                         policy, chunk=max(1, plan.train.demos // 4))
         label = f"{'expert' if r == 0 else 'DAgger'} {r}"
-        ticks = {w: self.bars.task(f"{label} {w}", plan.train.demos) for w in self.train_worlds}
+        ticks = {w: self.bars.task(f"{label} {w}", plan.train.demos, log=False) for w in self.train_worlds}
         t0 = time.perf_counter()
         parts = self.pool.map(collect, jobs, partial(_tick_job, jobs, ticks))
         self.bars.collapse(ticks.values(), f"{label}: {len(self.train_worlds)} worlds x {plan.train.demos} "

@@ -149,7 +149,7 @@ def run(opts: RunOptions, program: Any) -> dict[str, Any]:
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # small convolutions on shared cores: one thread is fastest
     try:
-        with Progress(opts.progress) as bars:
+        with Progress(opts.progress, opts.log) as bars:
             return SequencePipeline(opts, program, bars).run()
     finally:
         torch.set_num_threads(threads)
