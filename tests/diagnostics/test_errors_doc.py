@@ -8,13 +8,14 @@ entry, so a new code cannot ship undocumented.
 from __future__ import annotations
 
 import re
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 
 import compodsl
-from compodsl.errors import CompoError, SourceMap
+from compodsl.errors import CompoError, CompoWarning, SourceMap
 from compodsl.resolve import Loader
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -76,7 +77,9 @@ def codes_of(example: Example, folder: Path, monkeypatch: pytest.MonkeyPatch) ->
         return codes
     assert spec is not None
     try:
-        program = compodsl.compile(spec)
+        with warnings.catch_warnings():  # read from the compilation below, not issued
+            warnings.simplefilter("ignore", CompoWarning)
+            program = compodsl.compile(spec)
     except CompoError as e:
         return [d.code for d in e.diagnostics]
     return [d.code for d in program.compilation.warnings]
