@@ -6,7 +6,8 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from typing import Any
 
 import numpy as np
 import pytest
@@ -18,16 +19,25 @@ from compodsl.runtime.plan import make_plan
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 
+def push_world(spec: str, world: str, seed: int) -> tuple[Any, Any, Callable[[], PushExpert]]:
+    """A world's mujoco env reset to `seed`, its expert choice, and a factory of fresh push experts on it."""
+    program = compodsl.compile(spec)
+    choice = make_plan(program, "quick").expert_for(program, program.world(world))
+    env = program.make_env(world, "mujoco")
+    env.reset(seed=seed)
+
+    def new_expert() -> PushExpert:
+        ex = build_expert(choice.kind, choice.params, env.scene, env.sim)
+        assert isinstance(ex, PushExpert)
+        return ex
+
+    return env, choice, new_expert
+
+
 @pytest.fixture(scope="module")
 def expert() -> Iterator[PushExpert]:
-    program = compodsl.compile("specs/modular/manipulation.compo")
-    plan = make_plan(program, "quick")
-    choice = plan.expert_for(program, program.world("arm4/block"))
-    env = program.make_env("arm4/block", "mujoco")
-    env.reset(seed=11)
-    ex = build_expert(choice.kind, choice.params, env.scene, env.sim)
-    assert isinstance(ex, PushExpert)
-    yield ex
+    env, _, new_expert = push_world("specs/modular/manipulation.compo", "arm4/block", 11)
+    yield new_expert()
     env.close()
 
 
@@ -109,21 +119,17 @@ def test_the_push_expert_acts_on_the_state_alone() -> None:
     """A policy regresses the expert's actions from what it observes, so the expert may not
     remember its phase: at every state of an episode a fresh expert aims where the running
     one does (a phase flag kept while pushing fails this as soon as the push begins)."""
-    program = compodsl.compile("specs/modular/visual_manipulation.compo")
-    plan = make_plan(program, "quick")
-    choice = plan.expert_for(program, program.world("arm4/push"))
-    env = program.make_env("arm4/push", "mujoco")
-    env.reset(seed=1011)
-    running = build_expert(choice.kind, choice.params, env.scene, env.sim)
+    env, choice, new_expert = push_world("specs/modular/visual_manipulation.compo", "arm4/push", 1011)
+    running = new_expert()
     running.reset()
     start = env.sim.element_position("white_block").copy()
     pushes = 0
     for _ in range(60):
-        aim = running.aim()  # type: ignore[attr-defined]
-        fresh = build_expert(choice.kind, choice.params, env.scene, env.sim)
-        np.testing.assert_allclose(fresh.aim(), aim)  # type: ignore[attr-defined]
-        assert fresh.osc.max_speed == running.osc.max_speed  # type: ignore[attr-defined]
-        pushes += running.osc.max_speed != choice.params.speed  # type: ignore[attr-defined]
+        aim = running.aim()
+        fresh = new_expert()
+        np.testing.assert_allclose(fresh.aim(), aim)
+        assert fresh.osc.max_speed == running.osc.max_speed
+        pushes += running.osc.max_speed != choice.params.speed
         env.step(running.act().astype(np.float32))
     assert pushes >= 5  # the episode got to pushing
     assert np.linalg.norm(env.sim.element_position("white_block") - start) > 0.05
