@@ -70,7 +70,7 @@ class Progress:
     def __init__(self, enabled: bool, log: bool = False) -> None:
         self.bar: Any = None
         self.log = log and not enabled
-        self._open: list[_Line] = []
+        self._line: _Line | None = None  # the log's stage in progress
         if enabled:
             from rich.console import Console
             from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
@@ -86,7 +86,7 @@ class Progress:
         return self
 
     def __exit__(self, *exc: object) -> None:
-        self._close_lines()
+        self._end_line()
         if self.bar is not None:
             self.bar.__exit__(None, None, None)
 
@@ -97,17 +97,16 @@ class Progress:
             return _Bar(self.bar, self.bar.add_task(description, total=total, note=""))
         if not self.log or not log:
             return _nothing
-        self._close_lines()
-        line = _Line(description, total, self.LOG_EVERY)
-        self._open.append(line)
-        return line
+        self._end_line()
+        self._line = _Line(description, total, self.LOG_EVERY)
+        return self._line
 
     def collapse(self, ticks: Iterable[Callable[[int, str], None]], line: str) -> None:
         """Replace finished bars by one printed line: a bar per world and round would
         otherwise pile up (72 bars by the end of reach_positions' six rounds)."""
         if self.bar is None:
             if self.log:
-                self._close_lines()
+                self._end_line()
                 _say(line)
             return
         for tick in ticks:
@@ -115,11 +114,11 @@ class Progress:
                 self.bar.remove_task(tick.task_id)
         self.bar.console.print(line)
 
-    def _close_lines(self) -> None:
-        """End the log's open stages (one that stopped early, as training may, never reaches its total)."""
-        for line in self._open:
-            line.close()
-        self._open = []
+    def _end_line(self) -> None:
+        """End the log's stage in progress: one that stops early, as training may, never reaches its total."""
+        if self._line is not None:
+            self._line.close()
+            self._line = None
 
 
 def _say(line: str) -> None:
