@@ -45,9 +45,8 @@ def load(path: str | Path, lib: list[str | Path] | None = None) -> ir.Spec:
 
     loader = Loader(lib_paths=[Path(p) for p in (lib or [])] + env_lib_paths())
     spec = loader.load(Path(path))
-    errors = [d for d in loader.diagnostics if d.severity == "error"]
-    if errors or spec is None:
-        raise CompoError(errors or [Diagnostic("E103", f"cannot load {path}")])
+    if loader.errors or spec is None:
+        raise CompoError(loader.errors or [Diagnostic("E103", f"cannot load {path}")])
     for d in loader.diagnostics:
         warnings.warn(d.render(loader.sources), CompoWarning, stacklevel=2)
     return spec

@@ -116,7 +116,7 @@ def _compile_or_exit(spec: Path, lib: list[Path] | None, universe: str | None) -
     sources = SourceMap()
     loader = Loader(lib_paths=list(lib or []) + env_lib_paths(), sources=sources)
     ir_spec = loader.load(spec)
-    diagnostics = [d for d in loader.diagnostics if d.severity == "error"]
+    diagnostics = loader.errors
     for d in loader.diagnostics:
         if d.severity != "error":
             typer.echo(d.render(sources), err=True)
@@ -278,7 +278,7 @@ def _scene_spec_or_exit(spec: Path, lib: list[Path] | None) -> tuple[object, Sou
     ir_spec = loader.load(spec)
     for d in loader.diagnostics:
         typer.echo(d.render(sources), err=True)
-    if any(d.severity == "error" for d in loader.diagnostics) or ir_spec is None:
+    if loader.errors or ir_spec is None:
         raise typer.Exit(1)
     return ir_spec, sources
 

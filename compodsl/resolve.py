@@ -810,6 +810,11 @@ class Loader:
     diagnostics: list[Diagnostic] = field(default_factory=list)
     roots: list[Path] = field(default_factory=list)
 
+    @property
+    def errors(self) -> list[Diagnostic]:
+        """The diagnostics that fail a load (the rest are warnings)."""
+        return [d for d in self.diagnostics if d.severity == "error"]
+
     def load(self, path: Path) -> ir.Spec | None:
         path = path.resolve()
         project = find_project_root(path)
