@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -147,7 +147,9 @@ def _element_name(ctx: Context, ref: Any) -> str:
 def _target_position(ctx: Context, p: Any) -> Source:
     task = ctx.scene.task
     if task is None or task.target is None:
-        raise CompoError(Diagnostic("E442", f"world `{ctx.scene.world}` has no task with a target to observe", None))
+        what = f"its task `{task.kind}` has no goal" if task is not None else "it has no task"
+        raise CompoError(Diagnostic("E442", f"`target_position()` in world `{ctx.scene.world}`: {what}", None,
+                                    "observe the goal only in universes whose every task has one"))
     name, sim = task.target, ctx.sim
     return Source("target_position", (3,), lambda: sim.element_position(name), static=_static(ctx, [name]),
                   live=_live(sim, "element_position", name))
@@ -161,8 +163,10 @@ def _object_position(ctx: Context, p: Any) -> Source:
         task = ctx.scene.task
         objs = [v for k, v in (task.elements.items() if task else []) if k in ("block", "drawer", "object", "peg")]
         if not objs:
-            raise CompoError(Diagnostic("E442", f"the task of world `{ctx.scene.world}` manipulates no object", None,
-                                        "name one: `object_position(my_block)`"))
+            what = f"its task `{task.kind}` manipulates no object" if task is not None else "it has no task"
+            raise CompoError(Diagnostic("E442", f"`object_position()` in world `{ctx.scene.world}`: {what}", None,
+                                        "name the element, `object_position(my_block)`, or observe the "
+                                        "task's object only in universes whose every task moves one"))
         name = objs[0]
     sim = ctx.sim
     return Source(f"object_position:{name}", (3,), lambda: sim.element_position(name), static=_static(ctx, [name]),
@@ -409,7 +413,10 @@ class CompoEnv(gym.Env[dict[str, Array], Array]):
         for f in scene.observations:
             if f.kind not in OBSERVATIONS:
                 raise CompoError(Diagnostic("E421", f"observation `{f.kind}` has no implementation", f.span))
-            s = OBSERVATIONS[f.kind](self.ctx, f.params)
+            try:
+                s = OBSERVATIONS[f.kind](self.ctx, f.params)
+            except CompoError as e:  # a reader knows the world, the field knows the spec line
+                raise CompoError([replace(d, span=d.span or f.span) for d in e.diagnostics]) from None
             self.sources.setdefault(s.key, s)
             self.fields.append((f.name, s.key))
             self.groups[f.side].append(f.name)

@@ -88,6 +88,20 @@ def test_unsupported_kind_is_a_diagnostic_naming_backend_and_span(backend: str, 
     assert out.returncode == 1 and "E420" in out.stderr and ":4:1:" in out.stderr and "Traceback" not in out.stderr
 
 
+def test_an_observation_the_task_cannot_give_points_at_its_field(tmp_path: Path) -> None:
+    """`object_position()` reads the task's moved object; a reach task moves none. The reader
+    knows only the world, so the error takes the field's line (it had no location)."""
+    f = tmp_path / "reach.compo"
+    f.write_text(SPEC_WITH_KUKA.replace("robot kuka = kuka_iiwa()", "robot arm = planar_arm(links = [0.5, 0.5])")
+                 .replace("ground kuka", "ground arm")
+                 .replace("qpos = joint_positions() }", "qpos = joint_positions()\n  extrinsic o = object_position() }"))
+    with pytest.raises(compodsl.CompoError) as e:
+        make_env(compodsl.load(f), "t", "mujoco")
+    d = e.value.first
+    assert d.code == "E442" and "`reach`" in d.message and "`t`" in d.message
+    assert d.span is not None and d.span.line == 7 and d.span.file.endswith("reach.compo")
+
+
 def test_mujoco_compile_error_points_at_the_spec_line(tmp_path: Path) -> None:
     f = tmp_path / "tiny.compo"
     f.write_text(SPEC_WITH_KUKA.replace("robot kuka = kuka_iiwa()",
