@@ -9,14 +9,15 @@ from __future__ import annotations
 
 import json
 import sys
+import warnings
 from enum import StrEnum
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, TextIO
 
 import typer
 
 import compodsl
-from compodsl.errors import Diagnostic, SourceMap
+from compodsl.errors import CompoWarning, Diagnostic, SourceMap
 
 app = typer.Typer(
     name="compodsl",
@@ -414,8 +415,22 @@ def _run_summary(rep: dict[str, object], out: Path) -> None:
     console.print(f"report: {out / 'report.md'}")
 
 
+def _show_warning(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+                  file: TextIO | None = None, line: str | None = None) -> None:
+    """A `CompoWarning` is an already rendered diagnostic: print it as `check` does, without
+    Python's `file:line: CompoWarning:` prefix, which points into compodsl, not the spec."""
+    if issubclass(category, CompoWarning):
+        print(message, file=file or sys.stderr)
+        return
+    _python_show_warning(message, category, filename, lineno, file, line)
+
+
+_python_show_warning = warnings.showwarning
+
+
 def run() -> None:
     """Console entry point: no traceback ever reaches the user."""
+    warnings.showwarning = _show_warning
     try:
         app()
     except SystemExit:
