@@ -35,7 +35,7 @@ import numpy as np
 from compodsl import ir, registry
 from compodsl.errors import CompoError, Diagnostic
 from compodsl.evaluate import params
-from compodsl.scene import Camera, Scene, lower
+from compodsl.scene import OBJECT_FIELDS, Camera, Scene, lower
 from compodsl.worlds import World
 
 if TYPE_CHECKING:  # the core never imports a simulator
@@ -161,7 +161,7 @@ def _object_position(ctx: Context, p: Any) -> Source:
         name = _element_name(ctx, p.object)
     else:
         task = ctx.scene.task
-        objs = [v for k, v in (task.elements.items() if task else []) if k in ("block", "drawer", "object", "peg")]
+        objs = [v for k, v in (task.elements.items() if task else []) if k in OBJECT_FIELDS]
         if not objs:
             what = f"its task `{task.kind}` manipulates no object" if task is not None else "it has no task"
             raise CompoError(Diagnostic("E442", f"`object_position()` in world `{ctx.scene.world}`: {what}", None,

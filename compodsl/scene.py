@@ -525,8 +525,17 @@ def find_universe(spec: ir.Spec, name: str | None = None) -> ir.Universe:
     raise CompoError(Diagnostic("E403", f"no universe `{name}`", None, "universes: " + ", ".join(u.name for u in us)))
 
 
-# Which element-valued parameter of a task is its goal (for `target_position`).
+# Which element-valued parameter of a task is its goal (for `target_position()`), and which
+# the object it moves (for `object_position()` without an argument).
 GOAL_FIELDS = ("target", "goal", "hole", "drawer", "into", "to", "object")
+OBJECT_FIELDS = ("block", "drawer", "object", "peg")
+
+
+def task_element_fields(call: ir.Call, spec: ir.Spec) -> set[str]:
+    """The names of a task's element-valued parameters (a DoV-valued one names an element in
+    every world), what `_task` binds: all a static check needs to know which roles it fills."""
+    return {k for k, v in params(call, spec).__dict__.items()
+            if isinstance(v, DeclRef) and (v.decl_kind in ("dov", "element") or v.role == "element")}
 
 
 def _task(call: ir.Call, spec: ir.Spec, span: Span | None, space: WorldSpace, world: World) -> Task:

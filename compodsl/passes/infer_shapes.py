@@ -26,6 +26,7 @@ from compodsl.passes.build_dags import OBS_ROOTS, ModuleGraph, expr_text
 from compodsl.passes.check_coverage import Family
 from compodsl.passes.layer_shapes import RULES, Shape, ShapeMismatch, fmt, other_name
 from compodsl.passes.state import Compilation, find
+from compodsl.scene import GOAL_FIELDS, OBJECT_FIELDS, task_element_fields
 from compodsl.spans import Span
 from compodsl.vocabulary.types import CallValue, DeclRef
 from compodsl.worlds import World
@@ -360,6 +361,39 @@ class ShapeInference:
                     self.sink.error("E334", f"observation field `{f.name}` is declared twice", f.span,
                                     f"the first is at {self.fields[f.name].span}; rename one")
                 self.fields[f.name] = ObsField(f.name, f.side, fact, f.value, f.span)
+                self._check_task_reads(f, f.value, owner)
+
+    def _check_task_reads(self, f: ir.SplitField, call: ir.Call, owner: ir.Spec) -> None:
+        """`target_position()` and `object_position()` read the world's task: every task the
+        universe can give must have a goal (an object it moves) for them, or a world's env
+        cannot be built (E442, otherwise met only when `compodsl run` builds that world)."""
+        roles: tuple[str, ...]
+        if call.fn == "target_position":
+            roles, what, hint = GOAL_FIELDS, "the world's task's goal; these tasks have none", \
+                "observe the goal only in universes whose every task has one"
+        elif call.fn == "object_position" and getattr(params(call, owner), "object", None) is None:
+            roles, what, hint = OBJECT_FIELDS, "the object the world's task moves; these tasks move none", \
+                "name the element, `object_position(my_block)`, or observe the task's object only in " \
+                "universes whose every task moves one"
+        else:
+            return
+        bad = [f"`{name}`" + ("" if name == task.fn else f" ({task.fn})")
+               for name, task, home in self._tasks() if not task_element_fields(task, home) & set(roles)]
+        if bad:
+            self.sink.error("E442", f"`{call.fn}()` reads {what}: {', '.join(bad)}", f.span, hint)
+
+    def _tasks(self) -> list[tuple[str, ir.Call, ir.Spec]]:
+        """Every task a world of the universe can have: a task DoV's values, or the universe's `task`."""
+        out = []
+        for ref, dov in zip(self.worlds.universe.dovs, self.worlds.space.dov_decls, strict=True):
+            home = owner_of(self.spec, ref.target)
+            for v in dov.values:
+                if isinstance(v.value, ir.Call) and (k := registry.get(v.value.fn)) is not None and k.role == "task":
+                    out.append((v.name, v.value, home))
+        fixed = setting(self.worlds.universe.settings, "task")
+        if fixed is not None and isinstance(fixed.value, ir.Call):
+            out.append((fixed.value.fn, fixed.value, self.spec))
+        return out
 
     def _field_fact(self, call: ir.Call, owner: ir.Spec) -> Fact:
         robots = list(self.robots.values())

@@ -16,6 +16,7 @@ CASES = {
     "concat_mismatch": "E337",
     "bad_pattern": "E113",
     "arithmetic_mismatch": "E341",
+    "task_reads": "E442",
 }
 
 
