@@ -78,7 +78,8 @@ def check(
     format: Annotated[OutputFormat, typer.Option("--format", help="Diagnostics as text or JSON.")] = OutputFormat.text,
     lib: LibOption = None,
 ) -> None:
-    """Check spec files: syntax, names, imports and parameters."""
+    """Check spec files: syntax, names, imports and parameters; then, for a spec that declares
+    a universe, every compiler pass on each of its universes (coverage, module DAGs, shapes)."""
     from compodsl.resolve import Loader, env_lib_paths
 
     paths = spec_files(files)
@@ -87,8 +88,11 @@ def check(
     seen: set[tuple[object, ...]] = set()
     for path in paths:
         loader = Loader(lib_paths=list(lib or []) + env_lib_paths(), sources=sources)
-        loader.load(path)
-        for d in loader.diagnostics:
+        spec = loader.load(path)
+        found = list(loader.diagnostics)
+        if spec is not None and not loader.errors:
+            found.extend(_pass_diagnostics(spec))
+        for d in found:
             key = (d.code, d.message, d.span)
             if key not in seen:  # a broken library is reported once, not per importer
                 seen.add(key)
@@ -103,6 +107,26 @@ def check(
         summary = f"{len(paths)} file(s) checked, {n} error(s)" + (f", {w} warning(s)" if w else "")
         typer.echo(summary, err=True)
     raise typer.Exit(1 if any(d.severity == "error" for d in diagnostics) else 0)
+
+
+def _pass_diagnostics(spec: object) -> list[Diagnostic]:
+    """What the compiler passes say about each universe of a loaded spec (a library, with no
+    universe, has nothing for them to check)."""
+    from compodsl import ir
+    from compodsl.errors import CompoError
+    from compodsl.passes import run as run_passes
+    from compodsl.worlds import universes
+
+    assert isinstance(spec, ir.Spec)
+    out: list[Diagnostic] = []
+    for u in universes(spec):
+        try:
+            c = run_passes(spec, universe=u.name)
+        except CompoError as e:
+            out.extend(e.diagnostics)
+        else:
+            out.extend(c.warnings)
+    return out
 
 
 # ---- compiler commands (worlds, compile, graph) -------------------------------------

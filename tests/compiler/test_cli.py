@@ -63,3 +63,13 @@ def test_graph_files(tmp_path: Path, suffix: str) -> None:
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
     else:
         assert b"<svg" in data[:400]
+
+
+def test_check_runs_the_passes_on_a_spec_with_a_universe() -> None:
+    """An editor runs `check`: a coverage gap or an observation no task can give is an error
+    there, not first at `compodsl run`; a library (no universe) has nothing for the passes."""
+    gap = runner.invoke(app, ["check", "tests/compiler/specs/coverage_gap.compo"])
+    assert gap.exit_code == 1 and "error[E310]" in gap.stdout, gap.output
+    reads = runner.invoke(app, ["check", "--format", "json", "tests/compiler/specs/task_reads.compo"])
+    assert reads.exit_code == 1 and [d["code"] for d in json.loads(reads.stdout)] == ["E442"]
+    assert runner.invoke(app, ["check", "specs/lib/arms.compo", "tests/compiler/specs/base.compo"]).exit_code == 0
