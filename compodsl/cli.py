@@ -12,12 +12,15 @@ import sys
 import warnings
 from enum import StrEnum
 from pathlib import Path
-from typing import Annotated, TextIO
+from typing import TYPE_CHECKING, Annotated, TextIO
 
 import typer
 
 import compodsl
 from compodsl.errors import CompoWarning, Diagnostic, SourceMap
+
+if TYPE_CHECKING:
+    from compodsl import ir
 
 app = typer.Typer(
     name="compodsl",
@@ -109,15 +112,13 @@ def check(
     raise typer.Exit(1 if any(d.severity == "error" for d in diagnostics) else 0)
 
 
-def _pass_diagnostics(spec: object) -> list[Diagnostic]:
+def _pass_diagnostics(spec: ir.Spec) -> list[Diagnostic]:
     """What the compiler passes say about each universe of a loaded spec (a library, with no
     universe, has nothing for them to check)."""
-    from compodsl import ir
     from compodsl.errors import CompoError
     from compodsl.passes import run as run_passes
     from compodsl.worlds import universes
 
-    assert isinstance(spec, ir.Spec)
     out: list[Diagnostic] = []
     for u in universes(spec):
         try:
@@ -439,6 +440,9 @@ def _run_summary(rep: dict[str, object], out: Path) -> None:
     console.print(f"report: {out / 'report.md'}")
 
 
+_python_show_warning = warnings.showwarning
+
+
 def _show_warning(message: Warning | str, category: type[Warning], filename: str, lineno: int,
                   file: TextIO | None = None, line: str | None = None) -> None:
     """A `CompoWarning` is an already rendered diagnostic: print it as `check` does, without
@@ -447,9 +451,6 @@ def _show_warning(message: Warning | str, category: type[Warning], filename: str
         print(message, file=file or sys.stderr)
         return
     _python_show_warning(message, category, filename, lineno, file, line)
-
-
-_python_show_warning = warnings.showwarning
 
 
 def run() -> None:

@@ -35,7 +35,7 @@ import numpy as np
 from compodsl import ir, registry
 from compodsl.errors import CompoError, Diagnostic
 from compodsl.evaluate import params
-from compodsl.scene import OBJECT_FIELDS, Camera, Scene, lower
+from compodsl.scene import OBJECT_FIELDS, TASK_READS, Camera, Scene, lower
 from compodsl.worlds import World
 
 if TYPE_CHECKING:  # the core never imports a simulator
@@ -149,7 +149,7 @@ def _target_position(ctx: Context, p: Any) -> Source:
     if task is None or task.target is None:
         what = f"its task `{task.kind}` has no goal" if task is not None else "it has no task"
         raise CompoError(Diagnostic("E442", f"`target_position()` in world `{ctx.scene.world}`: {what}", None,
-                                    "observe the goal only in universes whose every task has one"))
+                                    TASK_READS["target_position"][1]))
     name, sim = task.target, ctx.sim
     return Source("target_position", (3,), lambda: sim.element_position(name), static=_static(ctx, [name]),
                   live=_live(sim, "element_position", name))
@@ -165,8 +165,7 @@ def _object_position(ctx: Context, p: Any) -> Source:
         if not objs:
             what = f"its task `{task.kind}` manipulates no object" if task is not None else "it has no task"
             raise CompoError(Diagnostic("E442", f"`object_position()` in world `{ctx.scene.world}`: {what}", None,
-                                        "name the element, `object_position(my_block)`, or observe the "
-                                        "task's object only in universes whose every task moves one"))
+                                        TASK_READS["object_position"][1]))
         name = objs[0]
     sim = ctx.sim
     return Source(f"object_position:{name}", (3,), lambda: sim.element_position(name), static=_static(ctx, [name]),

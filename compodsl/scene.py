@@ -530,12 +530,27 @@ def find_universe(spec: ir.Spec, name: str | None = None) -> ir.Universe:
 GOAL_FIELDS = ("target", "goal", "hole", "drawer", "into", "to", "object")
 OBJECT_FIELDS = ("block", "drawer", "object", "peg")
 
+# The observations that read the world's task: the task parameters one of which it needs, and
+# what to do when a task has none (E442, from shape inference for every task of a universe and
+# from the env of one world).
+TASK_READS = {
+    "target_position": (GOAL_FIELDS, "observe the goal only in universes whose every task has one"),
+    "object_position": (OBJECT_FIELDS, "name the element, `object_position(my_block)`, or observe the "
+                        "task's object only in universes whose every task moves one"),
+}
+
+
+def _element_refs(p: registry.Params) -> Iterator[tuple[str, DeclRef]]:
+    """A task's parameters that name an element, directly or as a DoV of elements."""
+    for k, v in p.__dict__.items():
+        if isinstance(v, DeclRef) and (v.decl_kind in ("dov", "element") or v.role == "element"):
+            yield k, v
+
 
 def task_element_fields(call: ir.Call, spec: ir.Spec) -> set[str]:
-    """The names of a task's element-valued parameters (a DoV-valued one names an element in
-    every world), what `_task` binds: all a static check needs to know which roles it fills."""
-    return {k for k, v in params(call, spec).__dict__.items()
-            if isinstance(v, DeclRef) and (v.decl_kind in ("dov", "element") or v.role == "element")}
+    """The names of a task's element parameters, whatever the world: all a static check
+    needs to know which roles (`GOAL_FIELDS`, `OBJECT_FIELDS`) the task fills."""
+    return {k for k, _ in _element_refs(params(call, spec))}
 
 
 def _task(call: ir.Call, spec: ir.Spec, span: Span | None, space: WorldSpace, world: World) -> Task:
@@ -543,9 +558,7 @@ def _task(call: ir.Call, spec: ir.Spec, span: Span | None, space: WorldSpace, wo
     world's value of that DoV (`push(block = objects)`)."""
     p = params(call, spec)
     elems: dict[str, str] = {}
-    for k, v in p.__dict__.items():
-        if not isinstance(v, DeclRef):
-            continue
+    for k, v in _element_refs(p):
         if v.decl_kind == "dov" and v.target in space.dovs:
             dov = space.dov_decls[space.dovs.index(v.target)]
             dv = next(x for x in dov.values if x.name == world.value(v.target))

@@ -26,7 +26,7 @@ from compodsl.passes.build_dags import OBS_ROOTS, ModuleGraph, expr_text
 from compodsl.passes.check_coverage import Family
 from compodsl.passes.layer_shapes import RULES, Shape, ShapeMismatch, fmt, other_name
 from compodsl.passes.state import Compilation, find
-from compodsl.scene import GOAL_FIELDS, OBJECT_FIELDS, task_element_fields
+from compodsl.scene import TASK_READS, task_element_fields
 from compodsl.spans import Span
 from compodsl.vocabulary.types import CallValue, DeclRef
 from compodsl.worlds import World
@@ -367,19 +367,14 @@ class ShapeInference:
         """`target_position()` and `object_position()` read the world's task: every task the
         universe can give must have a goal (an object it moves) for them, or a world's env
         cannot be built (E442, otherwise met only when `compodsl run` builds that world)."""
-        roles: tuple[str, ...]
-        if call.fn == "target_position":
-            roles, what, hint = GOAL_FIELDS, "the world's task's goal; these tasks have none", \
-                "observe the goal only in universes whose every task has one"
-        elif call.fn == "object_position" and getattr(params(call, owner), "object", None) is None:
-            roles, what, hint = OBJECT_FIELDS, "the object the world's task moves; these tasks move none", \
-                "name the element, `object_position(my_block)`, or observe the task's object only in " \
-                "universes whose every task moves one"
-        else:
+        if call.fn not in TASK_READS or getattr(params(call, owner), "object", None) is not None:
             return
+        roles, hint = TASK_READS[call.fn]
         bad = [f"`{name}`" + ("" if name == task.fn else f" ({task.fn})")
                for name, task, home in self._tasks() if not task_element_fields(task, home) & set(roles)]
         if bad:
+            what = ("the world's task's goal; these tasks have none" if call.fn == "target_position"
+                    else "the object the world's task moves; these tasks move none")
             self.sink.error("E442", f"`{call.fn}()` reads {what}: {', '.join(bad)}", f.span, hint)
 
     def _tasks(self) -> list[tuple[str, ir.Call, ir.Spec]]:

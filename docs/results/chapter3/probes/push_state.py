@@ -6,7 +6,7 @@ object's coordinates (`manipulation`'s `goal_object_task`) instead of the camera
 reach task (it moves no object for `object_position()`), writes it into a scratch project
 with a copy of `specs/lib`, runs it at the full budget and prints `fit_worlds.py` on it.
 `--set OLD=>NEW` edits the derived spec's text (repeatable), e.g.
-`--set "demos = 120=>demos = 1000"`. A run takes about a minute (state observations).
+`--set "demos = 120=>demos = 1000"`. A run takes 40 s to 10 minutes (state observations).
 
     MUJOCO_GL=egl python docs/results/chapter3/probes/push_state.py OUT [--set OLD=>NEW ...]
 """
@@ -54,7 +54,13 @@ def main() -> None:
     (project / "compodsl.toml").write_text("# scratch project of probes/push_state.py\n")
     (project / "modular").mkdir()
     spec = project / "modular" / "push_state.compo"
-    spec.write_text(derive([tuple(s.split("=>", 1)) for s in args.set]))  # type: ignore[misc]
+    edits = []
+    for edit in args.set:
+        old, sep, new = edit.partition("=>")
+        if not sep:
+            raise SystemExit(f"--set {edit!r}: write OLD=>NEW")
+        edits.append((old, new))
+    spec.write_text(derive(edits))
     run = args.out / "run"
     subprocess.run([sys.executable, "-m", "compodsl", "run", str(spec), "--budget", "full", "--workers", "2",
                     "--threads", "2", "--seed", args.seed, "--out", str(run)], check=True)
