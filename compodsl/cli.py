@@ -21,6 +21,7 @@ from compodsl.errors import CompoWarning, Diagnostic, SourceMap
 
 if TYPE_CHECKING:
     from compodsl import ir
+    from compodsl.passes.state import Compilation
 
 app = typer.Typer(
     name="compodsl",
@@ -127,6 +128,31 @@ def _pass_diagnostics(spec: ir.Spec) -> list[Diagnostic]:
             out.extend(e.diagnostics)
         else:
             out.extend(c.warnings)
+            out.extend(_plan_diagnostics(c))
+    return out
+
+
+def _plan_diagnostics(compilation: Compilation) -> list[Diagnostic]:
+    """What `compodsl run` would refuse in the spec before simulating anything (a task no
+    expert demonstrates, a setting of the wrong kind, a baseline of an unknown DoV), for
+    each budget of its supervised train block; task-sequence specs (Chapter 6) have their
+    own runner and are not planned here."""
+    from compodsl import ir
+    from compodsl.errors import CompoError
+    from compodsl.program import Program
+    from compodsl.runtime import sequence_run
+    from compodsl.runtime.plan import NOT_RUN_YET, is_finetune, make_plan
+
+    program = Program(compilation)
+    supervised = [b for b in program.spec.of_kind(ir.Train) if not is_finetune(b)]
+    if not supervised or not program.spec.of_kind(ir.Evaluate) or sequence_run.handles(program):
+        return []
+    out: list[Diagnostic] = []
+    for budget in [b.name for b in supervised[0].budgets] or ["full"]:
+        try:
+            make_plan(program, budget)
+        except CompoError as e:
+            out.extend(d for d in e.diagnostics if d.code not in NOT_RUN_YET and d not in out)
     return out
 
 

@@ -553,6 +553,24 @@ def task_element_fields(call: ir.Call, spec: ir.Spec) -> set[str]:
     return {k for k, _ in _element_refs(params(call, spec))}
 
 
+def universe_tasks(spec: ir.Spec, universe: ir.Universe) -> list[tuple[str, ir.Call, ir.Spec]]:
+    """Every task a world of the universe can have, as (name, call, the spec that declares it):
+    a task DoV's values, or the universe's fixed `task`. What static checks read instead of
+    lowering every world (a universe may hold 10^9 of them)."""
+    out = []
+    for ref in universe.dovs:
+        home, dov = owner_of(spec, ref.target), spec.lookup(ref.target)
+        if not isinstance(dov, ir.Dov):
+            continue
+        for v in dov.values:
+            if isinstance(v.value, ir.Call) and (k := registry.get(v.value.fn)) is not None and k.role == "task":
+                out.append((v.name, v.value, home))
+    fixed = _setting_call(universe, "task")
+    if fixed is not None:
+        out.append((fixed.fn, fixed, spec))
+    return out
+
+
 def _task(call: ir.Call, spec: ir.Spec, span: Span | None, space: WorldSpace, world: World) -> Task:
     """A task with its element parameters bound; a DoV-valued one names the
     world's value of that DoV (`push(block = objects)`)."""

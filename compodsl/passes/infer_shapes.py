@@ -26,7 +26,7 @@ from compodsl.passes.build_dags import OBS_ROOTS, ModuleGraph, expr_text
 from compodsl.passes.check_coverage import Family
 from compodsl.passes.layer_shapes import RULES, Shape, ShapeMismatch, fmt, other_name
 from compodsl.passes.state import Compilation, find
-from compodsl.scene import TASK_READS, task_element_fields
+from compodsl.scene import TASK_READS, task_element_fields, universe_tasks
 from compodsl.spans import Span
 from compodsl.vocabulary.types import CallValue, DeclRef
 from compodsl.worlds import World
@@ -370,25 +370,13 @@ class ShapeInference:
         if call.fn not in TASK_READS or getattr(params(call, owner), "object", None) is not None:
             return
         roles, hint = TASK_READS[call.fn]
+        tasks = universe_tasks(self.spec, self.worlds.universe)
         bad = [f"`{name}`" + ("" if name == task.fn else f" ({task.fn})")
-               for name, task, home in self._tasks() if not task_element_fields(task, home) & set(roles)]
+               for name, task, home in tasks if not task_element_fields(task, home) & set(roles)]
         if bad:
             what = ("the world's task's goal; these tasks have none" if call.fn == "target_position"
                     else "the object the world's task moves; these tasks move none")
             self.sink.error("E442", f"`{call.fn}()` reads {what}: {', '.join(bad)}", f.span, hint)
-
-    def _tasks(self) -> list[tuple[str, ir.Call, ir.Spec]]:
-        """Every task a world of the universe can have: a task DoV's values, or the universe's `task`."""
-        out = []
-        for ref, dov in zip(self.worlds.universe.dovs, self.worlds.space.dov_decls, strict=True):
-            home = owner_of(self.spec, ref.target)
-            for v in dov.values:
-                if isinstance(v.value, ir.Call) and (k := registry.get(v.value.fn)) is not None and k.role == "task":
-                    out.append((v.name, v.value, home))
-        fixed = setting(self.worlds.universe.settings, "task")
-        if fixed is not None and isinstance(fixed.value, ir.Call):
-            out.append((fixed.value.fn, fixed.value, self.spec))
-        return out
 
     def _field_fact(self, call: ir.Call, owner: ir.Spec) -> Fact:
         robots = list(self.robots.values())

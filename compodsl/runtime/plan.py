@@ -4,7 +4,7 @@ Takes a compiled `Program` and a budget name and returns a `RunPlan`: the
 train settings with the budget's overrides applied, the validated
 parameters of the expert(s), method, optimiser, metric and baselines.
 Everything later stages need from the spec is read here, once, so that a
-mistake (a missing budget, an expert for no task, a baseline of an unknown
+mistake (a missing budget, a task no expert demonstrates, a baseline of an unknown
 DoV) is a diagnostic at the spec line before any simulation starts.
 """
 
@@ -30,6 +30,11 @@ DEFAULT_VALIDATION = 0.1
 #: task's target (Table 3.1) and the task object's distance to its goal
 #: (Table 3.2, the drawer's remaining travel; compodsl.runtime.evaluate).
 MEASURED_METRICS = ("final_distance", "object_distance")
+
+#: make_plan's diagnostics about what `compodsl run` does not run yet (a method,
+#: optimiser, metric or baseline kind) rather than about the spec: `compodsl
+#: check` leaves them to `run`, so a valid spec for another runner checks clean.
+NOT_RUN_YET = frozenset({"E615", "E616", "E617", "E619"})
 
 
 @dataclass(frozen=True)
@@ -90,13 +95,37 @@ class RunPlan:
 
         task = lower(program.spec, world, program.universe.name).task
         kind = task.kind if task is not None else None
-        for e in self.experts:
-            if not e.handles or kind in e.handles:
-                return e
-        raise CompoError(Diagnostic("E612", f"no expert of the train block demonstrates `{kind}` (world "
-                                    f"`{world.name}`)", None, "add an expert that handles it, e.g. one of: " +
-                                    ", ".join(k.name for k in registry.kinds("expert")
-                                              if kind in getattr(k.schema, "handles", ()))))
+        choice = _expert_of(self.experts, kind)
+        if choice is None:  # make_plan checked every task the universe can give; a world cannot bring another
+            raise _no_expert([f"`{kind}` (world `{world.name}`)"], [kind], None)
+        return choice
+
+
+def _expert_of(experts: tuple[ExpertChoice, ...], kind: str | None) -> ExpertChoice | None:
+    """The first expert that demonstrates tasks of `kind` (one that names no kinds handles all)."""
+    return next((e for e in experts if not e.handles or kind in e.handles), None)
+
+
+def _no_expert(what: list[str], kinds: list[str | None], span: Any) -> CompoError:
+    fits = sorted({k.name for k in registry.kinds("expert") for kind in kinds
+                   if kind in getattr(k.schema, "handles", ())})
+    return CompoError(Diagnostic("E612", "no expert of the train block demonstrates " + ", ".join(what), span,
+                                 "add an expert that handles " + ("it" if len(what) == 1 else "them") +
+                                 (", e.g. one of: " + ", ".join(fits) if fits else "")))
+
+
+def _check_experts(program: Program, experts: tuple[ExpertChoice, ...], span: Any) -> None:
+    """Every task a world of the universe can have has an expert (E612), checked on the
+    universe's tasks rather than world by world, before anything is simulated."""
+    from compodsl.scene import universe_tasks
+
+    missing: dict[str, list[str]] = {}  # task kind -> the universe's tasks of that kind
+    for name, call, _ in universe_tasks(program.spec, program.universe):
+        if _expert_of(experts, call.fn) is None:
+            missing.setdefault(call.fn, []).append(name)
+    if missing:
+        raise _no_expert([f"`{kind}` (task{'s' if len(names) > 1 else ''} {', '.join(f'`{n}`' for n in names)})"
+                          for kind, names in missing.items()], list(missing), span)
 
 
 def _per_round(total: int, rounds: int) -> int:
@@ -153,6 +182,7 @@ def make_plan(program: Program, budget: str) -> RunPlan:
     for v in expert_values if isinstance(expert_values, list) else [expert_values]:
         kind, p = _call(v, "expert")
         experts.append(ExpertChoice(kind, p, tuple(getattr(type(p), "handles", ()))))
+    _check_experts(program, tuple(experts), next(s.span for s in t_settings if s.name == "expert"))
 
     dagger, noise = 0, 0.0
     if "method" in raw:
