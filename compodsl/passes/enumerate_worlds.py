@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from compodsl import ir
+from compodsl import ir, registry
 from compodsl.errors import CompileError, Diagnostic
 from compodsl.evaluate import setting
 from compodsl.passes.state import Compilation, find
@@ -79,8 +79,16 @@ def choose_universe(spec: ir.Spec, name: str | None) -> ir.Universe:
 
 
 def _robots(spec: ir.Spec, dov: ir.Dov) -> tuple[str, ...] | None:
+    """The robots a DoV varies, if every value is one: a robot declaration by name
+    (`arms.arm3`) or a robot kind's call in place (`arm3 = planar_arm(...)`)."""
     names = []
     for v in dov.values:
+        if isinstance(v.value, ir.Call):
+            kind = registry.get(v.value.fn)
+            if kind is None or kind.role != "robot":
+                return None
+            names.append(v.name)
+            continue
         d = find(spec, v.value.target) if isinstance(v.value, ir.Ref) else None
         if not (isinstance(d, ir.Element) and d.role == "robot"):
             return None

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 from compiler_helpers import SHIPPED, SPECS
@@ -113,3 +114,19 @@ def test_count_union_against_enumeration() -> None:
             pts = {p for p in itertools.product(*map(range, sizes))
                    if any(all(b is None or b == x for b, x in zip(box, p, strict=True)) for box in chosen)}
             assert count_union(list(chosen), sizes) == len(pts)
+
+
+def test_a_robot_dov_may_declare_its_robots_in_place() -> None:
+    """`dov robot { arm2 = planar_arm(...) }` is the same universe as naming robot declarations."""
+    path = Path(__file__).resolve().parents[1] / "runtime" / "tiny_reach.compo"
+    text = path.read_text()
+    inline = text.replace("dov robot { arm2 arm3 }", "dov robot {\n"
+                          "  arm2 = planar_arm(links = [0.5, 0.5], torque_limit = 2.0)\n"
+                          "  arm3 = planar_arm(links = [0.4, 0.4, 0.4], torque_limit = 2.0)\n}")
+    assert inline != text
+    named, placed = (passes.run(compodsl.parse(t, str(path))) for t in (text, inline))
+    assert placed.need_worlds().robot_dov is not None
+    a, b = named.need_shapes(), placed.need_shapes()
+    assert a.robots == b.robots and list(b.robots) == ["arm2", "arm3"]
+    assert {n: f.fact for n, f in a.fields.items()} == {n: f.fact for n, f in b.fields.items()}
+    assert b.families["robot"].member("arm3").out == (3,)
