@@ -116,7 +116,11 @@ def test_mujoco_compile_error_points_at_the_spec_line(tmp_path: Path) -> None:
 def test_hierarchical_names_and_span_table(reach_colors: compodsl.ir.Spec) -> None:
     scene = lower(reach_colors, "arm3/red")
     assert scene.element("red_block").path == "arm3/red/red_block"
-    assert "arm3/red/arm3/joint0" in scene.spans and scene.span_of("arm3/red/arm3/link2/geom").file.endswith("arms.compo")  # type: ignore[union-attr]
+    assert "arm3/red/arm3/joint0" in scene.spans
+    # reach_colors declares its arms in its robot DoV; reach_positions names the library's
+    assert scene.span_of("arm3/red/arm3/link2/geom").file.endswith("reach_colors.compo")  # type: ignore[union-attr]
+    by_name = lower(compodsl.load("specs/modular/reach_positions.compo"), "arm3/red")
+    assert by_name.span_of("arm3/red/arm3/link2/geom").file.endswith("arms.compo")  # type: ignore[union-attr]
     m = env_for(REACH_COLORS, "arm3/red", "mujoco").sim.model
     assert {m.body(i).name for i in range(m.nbody)} >= {"arm3/red/red_block", "arm3/red/arm3/link0"}
 
