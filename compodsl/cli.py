@@ -140,19 +140,19 @@ def _plan_diagnostics(compilation: Compilation) -> list[Diagnostic]:
     from compodsl import ir
     from compodsl.errors import CompoError
     from compodsl.program import Program
-    from compodsl.runtime import sequence_run
-    from compodsl.runtime.plan import NOT_RUN_YET, is_finetune, make_plan
+    from compodsl.runtime.plan import NOT_RUN_YET, is_finetune, is_task_sequence, make_plan
 
-    program = Program(compilation)
-    supervised = [b for b in program.spec.of_kind(ir.Train) if not is_finetune(b)]
-    if not supervised or not program.spec.of_kind(ir.Evaluate) or sequence_run.handles(program):
+    spec = compilation.spec
+    supervised = [b for b in spec.of_kind(ir.Train) if not is_finetune(b)]
+    if not supervised or not spec.of_kind(ir.Evaluate) or is_task_sequence(spec):
         return []
+    program = Program(compilation)
     out: list[Diagnostic] = []
     for budget in [b.name for b in supervised[0].budgets] or ["full"]:
         try:
             make_plan(program, budget)
-        except CompoError as e:
-            out.extend(d for d in e.diagnostics if d.code not in NOT_RUN_YET and d not in out)
+        except CompoError as e:  # the same mistake in several budgets is reported once, by `check`
+            out.extend(d for d in e.diagnostics if d.code not in NOT_RUN_YET)
     return out
 
 

@@ -8,11 +8,11 @@ values, not its product).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from compodsl import ir, registry
 from compodsl.errors import CompileError, Diagnostic
-from compodsl.evaluate import setting
+from compodsl.evaluate import owner_of, setting
 from compodsl.passes.state import Compilation, find
 from compodsl.worlds import World, WorldSpace, universes
 
@@ -22,8 +22,10 @@ class DovInfo:
     name: str
     decl: ir.Dov
     values: tuple[str, ...]
-    # The robot element each value names, when this DoV varies the robot.
+    # The robot each value names (or declares in place), when this DoV varies the robot.
     robots: tuple[str, ...] | None
+    # The spec that declares the DoV: where a value declared in place resolves its names.
+    home: ir.Spec = field(repr=False, compare=False)
 
 
 @dataclass(frozen=True)
@@ -99,7 +101,8 @@ def _robots(spec: ir.Spec, dov: ir.Dov) -> tuple[str, ...] | None:
 def enumerate_worlds(c: Compilation) -> Compilation:
     universe = choose_universe(c.spec, c.universe_name)
     space = WorldSpace(c.spec, universe)
-    dovs = tuple(DovInfo(d.name, d, vals, _robots(c.spec, d)) for d, vals in zip(space.dov_decls, space.values, strict=False))
+    dovs = tuple(DovInfo(d.name, d, vals, _robots(c.spec, d), owner_of(c.spec, ref.target))
+                 for ref, d, vals in zip(universe.dovs, space.dov_decls, space.values, strict=True))
     robot_dovs = [d for d in dovs if d.robots is not None]
     if len(robot_dovs) > 1:
         raise CompileError(Diagnostic("E304", f"dovs `{robot_dovs[0].name}` and `{robot_dovs[1].name}` both vary "

@@ -308,11 +308,9 @@ class ShapeInference:
             self.embeddings = dict(table.embeddings)
             self.outputs = {fs.family.decl.output: fs.out for fs in table.families.values()}
         elif rd is not None:
-            ref = next(r for r, d in zip(self.worlds.universe.dovs, self.worlds.space.dov_decls, strict=True)
-                       if d is rd.decl)
             for v in rd.decl.values:
                 if isinstance(v.value, ir.Call):  # a robot declared in place, in the DoV's own spec
-                    self.robots[v.name] = robot_facts(v.value, owner_of(self.spec, ref.target))
+                    self.robots[v.name] = robot_facts(v.value, rd.home)
                     continue
                 target = v.value.target  # type: ignore[union-attr]
                 el = find(self.spec, target)

@@ -128,6 +128,16 @@ def _check_experts(program: Program, experts: tuple[ExpertChoice, ...], span: An
                           for kind, names in missing.items()], list(missing), span)
 
 
+def is_task_sequence(spec: ir.Spec) -> bool:
+    """Is this a task-sequence spec (a `cpv` train block or Table 6.1 cases), which
+    `compodsl.runtime.sequence_run` runs instead of this plan?"""
+    for tr in spec.of_kind(ir.Train):
+        if any(s.name == "method" and isinstance(s.value, ir.Call) and s.value.fn == "cpv" for s in tr.settings):
+            return True
+    return any(isinstance(c.value, ir.Call) and c.value.fn in ("sequence", "compose")
+               for ev in spec.of_kind(ir.Evaluate) for c in ev.cases)
+
+
 def _per_round(total: int, rounds: int) -> int:
     """A budget's total split over the rounds, rounded up, at least 1."""
     return max(1, -(-total // rounds))

@@ -34,7 +34,7 @@ from compodsl.runtime import files, frames, report
 from compodsl.runtime.collect import Executor, LocalExecutor, Setup, collect, jobs_for, merge
 from compodsl.runtime.evaluate import EvalJob, evaluate_world
 from compodsl.runtime.frames import FrameJob, final_frames
-from compodsl.runtime.plan import FinetunePlan, RunPlan, finetune_plans, is_finetune, make_plan
+from compodsl.runtime.plan import FinetunePlan, RunPlan, finetune_plans, is_finetune, is_task_sequence, make_plan
 from compodsl.runtime.train import Interrupted, TrainConfig, resolve_precision, train_round, world_data
 
 STATE = "state.json"
@@ -190,9 +190,9 @@ def _run(opts: RunOptions, executor: Executor | None) -> dict[str, Any]:
     import compodsl
 
     program = compodsl.compile(opts.spec, seed=opts.seed)
-    from compodsl.runtime import sequence_run  # task sequences (Chapter 6) have their own stages
+    if is_task_sequence(program.spec):  # task sequences (Chapter 6) have their own stages
+        from compodsl.runtime import sequence_run
 
-    if sequence_run.handles(program):
         return sequence_run.run(opts, program)
     plan = make_plan(program, opts.budget)
     if plan.train.worlds != "train":

@@ -80,16 +80,6 @@ VARIANT_ROWS = {"crafting": "CPV-Full", "crafting_hom": "CPV-Hom", "crafting_pai
                 "crafting_naive": "Naive"}
 
 
-def handles(program: Any) -> bool:
-    """Is this a task-sequence spec (a `cpv` train block or Table 6.1 cases)?"""
-    spec = program.spec
-    for tr in spec.of_kind(ir.Train):
-        if any(s.name == "method" and isinstance(s.value, ir.Call) and s.value.fn == "cpv" for s in tr.settings):
-            return True
-    return any(isinstance(c.value, ir.Call) and c.value.fn in ("sequence", "compose")
-               for ev in spec.of_kind(ir.Evaluate) for c in ev.cases)
-
-
 @dataclass(frozen=True)
 class SequencePlan:
     """Everything the stages read from the spec at one budget."""

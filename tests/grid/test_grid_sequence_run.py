@@ -17,7 +17,7 @@ from grid_helpers import ROOT
 from compodsl import cpv
 from compodsl.datasets import build_paired
 from compodsl.program import compile
-from compodsl.runtime import sequence_run
+from compodsl.runtime.plan import is_task_sequence
 from compodsl.runtime.run import RunOptions, run
 from compodsl.runtime.train import Interrupted
 from compodsl.sequences import TaskProgram
@@ -33,8 +33,8 @@ def quick(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, Any], Pat
 
 
 def test_a_crafting_spec_goes_to_the_task_sequence_pipeline() -> None:
-    assert sequence_run.handles(compile(SPEC))
-    assert not sequence_run.handles(compile(ROOT / "specs" / "modular" / "reach_colors.compo"))
+    assert is_task_sequence(compile(SPEC).spec)
+    assert not is_task_sequence(compile(ROOT / "specs" / "modular" / "reach_colors.compo").spec)
 
 
 def test_the_quick_run_reports_every_table_6_1_case(quick: tuple[dict[str, Any], Path]) -> None:

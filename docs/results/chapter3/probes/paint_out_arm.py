@@ -41,12 +41,9 @@ def main(spec: str, run: Path, worlds: list[str]) -> None:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             env = r.program.make_env(w, r.identity["backend"])
-        kind, params = r.plan.expert_for(r.program, r.program.world(w)).as_job()
-        from compodsl import registry
-
-        schema = registry.get(kind)
-        assert schema is not None and env.scene.robot is not None
-        expert = build_expert(kind, schema.schema.model_validate(params), env.scene, env.sim)
+        choice = r.plan.expert_for(r.program, r.program.world(w))
+        assert env.scene.robot is not None
+        expert = build_expert(choice.kind, choice.params, env.scene, env.sim)
         policy = policy_of(r.setup, w, str(r.final))
         names = [e.name for e in env.scene.elements]
         arm, floor = names.index(env.scene.robot.name) + 1, names.index("ground") + 1
