@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -27,3 +28,17 @@ def finished_run(spec: str, run: Path) -> FinishedRun:
     plan = make_plan(program, identity["budget"])
     return FinishedRun(identity, program, plan, Setup(spec, program.universe.name, identity["backend"]),
                        run / "train" / f"round{plan.rounds - 1}" / "final")
+
+
+def world_rig(r: FinishedRun, world: str) -> tuple[Any, Any, Any]:
+    """A world's env on the run's backend, its expert on that env's simulator, and the run's final
+    composed policy for it (`policy_of` gives it in eval mode): what a probe that drives the world needs."""
+    from compodsl.runtime.collect import policy_of
+    from compodsl.runtime.experts import build_expert
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env = r.program.make_env(world, r.identity["backend"])
+    choice = r.plan.expert_for(r.program, r.program.world(world))
+    expert = build_expert(choice.kind, choice.params, env.scene, env.sim)
+    return env, expert, policy_of(r.setup, world, str(r.final))

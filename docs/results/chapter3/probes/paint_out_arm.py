@@ -11,16 +11,14 @@ interface reads the arm moves, and moves most for an arm it never trained with (
 from __future__ import annotations
 
 import sys
-import warnings
 from pathlib import Path
 
 import numpy as np
 import torch
-from common import finished_run
+from common import finished_run, world_rig
 
-from compodsl.runtime.collect import obs_tensors, policy_of
+from compodsl.runtime.collect import obs_tensors
 from compodsl.runtime.evaluate import test_seed
-from compodsl.runtime.experts import build_expert
 
 STEPS = (0, 5, 15, 30, 60, 99)  # where in the expert's episode the two images are compared
 
@@ -38,13 +36,8 @@ def main(spec: str, run: Path, worlds: list[str]) -> None:
     r = finished_run(spec, run)
     positions = r.plan.evaluate.positions
     for w in worlds:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            env = r.program.make_env(w, r.identity["backend"])
-        choice = r.plan.expert_for(r.program, r.program.world(w))
+        env, expert, policy = world_rig(r, w)
         assert env.scene.robot is not None
-        expert = build_expert(choice.kind, choice.params, env.scene, env.sim)
-        policy = policy_of(r.setup, w, str(r.final))
         names = [e.name for e in env.scene.elements]
         arm, floor = names.index(env.scene.robot.name) + 1, names.index("ground") + 1
         cam = env.scene.cameras[0]
