@@ -2,7 +2,7 @@
 `compodsl run` of a reaching spec, roll out each given world's composed policy from many reset seeds,
 and at every step ask the world's expert (reading the same simulator state) what it would do. Prints
 the squared action error (summed over joints, as the training loss) by the fingertip's distance to the
-target, and the final state: distance, fingertip speed, and the two actions' sizes.
+target, and over the steps the spec's metric averages: distance, fingertip speed, and the two actions' sizes.
 
     MUJOCO_GL=egl python docs/results/chapter3/probes/action_error.py SPEC RUN_DIR WORLD [WORLD ...]
 """
@@ -28,18 +28,19 @@ def main(spec: str, run: Path, worlds: list[str]) -> None:
         env, expert, policy = world_rig(r, w)
         target = env.scene.task.target  # type: ignore[union-attr]
         fingertip = env.scene.robot.fingertip  # type: ignore[union-attr]
+        horizon = env.scene.settings.horizon
         dist, err, last = [], [], []
         for seed in range(SEEDS):
             obs, _ = env.reset(seed=20_000 + seed)
             expert.reset()
-            for t in range(env.scene.settings.horizon):
+            for t in range(horizon):
                 with torch.no_grad():
                     a = policy(obs_tensors(obs)).numpy().ravel()
                 e = expert.act()
                 d = float(np.linalg.norm(env.sim.site_position(fingertip)[:2] - env.sim.element_position(target)[:2]))
                 dist.append(d)
                 err.append(float(((a - e) ** 2).sum()))
-                if t >= 95:
+                if t >= horizon - r.plan.metric_last:  # the steps the spec's metric averages
                     speed = float(np.linalg.norm(env.sim.site_velocity(fingertip)[:2]))
                     last.append((d, speed, float(np.linalg.norm(a)), float(np.linalg.norm(e))))
                 obs, *_ = env.step(a.astype(np.float32))
@@ -51,7 +52,7 @@ def main(spec: str, run: Path, worlds: list[str]) -> None:
             cells.append(f"[{lo:.2f},{hi:.2f}) {sel.mean():4.0%} {err_a[sel].mean() if sel.any() else float('nan'):.3f}")
         d, s, na, ne = np.asarray(last).mean(axis=0)
         print(f"{w:12s} error by distance: " + " | ".join(cells), flush=True)
-        print(f"{'':12s} last 5 steps: distance {d:.3f} m, speed {s:.3f} m/s, |policy a| {na:.2f}, |expert a| {ne:.2f}",
+        print(f"{'':12s} last {r.plan.metric_last} steps: distance {d:.3f} m, speed {s:.3f} m/s, |policy a| {na:.2f}, |expert a| {ne:.2f}",
               flush=True)
 
 
