@@ -16,11 +16,13 @@ determinism).
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import shutil
 import sys
 import time
+import warnings
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from functools import partial
@@ -29,7 +31,7 @@ from typing import Any
 
 from compodsl import checkpoint as ckpt
 from compodsl import ir
-from compodsl.errors import CompoError, Diagnostic
+from compodsl.errors import CompoError, CompoWarning, Diagnostic
 from compodsl.runtime import files, frames, report
 from compodsl.runtime.collect import Executor, LocalExecutor, Setup, collect, jobs_for, merge
 from compodsl.runtime.evaluate import EvalJob, evaluate_world
@@ -38,6 +40,9 @@ from compodsl.runtime.plan import FinetunePlan, RunPlan, finetune_plans, is_fine
 from compodsl.runtime.train import Interrupted, TrainConfig, resolve_precision, train_round, world_data
 
 STATE = "state.json"
+# Write failures that are the machine's, not the spec's or compodsl's: a full disk, a
+# quota, a read-only or forbidden folder. A run stopped by one continues with --resume.
+UNWRITABLE = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM})
 OWNED = ("data", "train", "ppo", "checkpoints", "plots", "eval", STATE, "report.json", "report.md", "metrics.csv",
          "manifest.json")
 
@@ -55,6 +60,14 @@ class RunOptions:
     progress: bool = True  # rich progress bars on stderr
     log: bool = False  # without bars: a plain line per stage on stderr (and one a minute in long ones)
     stop_after: str | None = None  # tests: raise Interrupted after this stage ("collect:1", "train:0@2")
+
+
+def _size(n: float) -> str:
+    for unit in ("B", "kB", "MB", "GB"):
+        if n < 1000 or unit == "GB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1000
+    raise AssertionError
 
 
 def default_out(opts: RunOptions) -> Path:
@@ -181,6 +194,14 @@ def run(opts: RunOptions, executor: Executor | None = None) -> dict[str, Any]:
     torch.set_num_threads(max(1, opts.threads))
     try:
         return _run(opts, executor)
+    except OSError as e:
+        if e.errno not in UNWRITABLE:
+            raise
+        where = f" ({e.filename})" if e.filename else ""
+        raise CompoError(Diagnostic("E628", f"cannot write the run folder {opts.out or default_out(opts)}: "
+                                    f"{e.strerror}{where}", None,
+                                    "every completed stage is kept: free space (or fix the folder's permissions) "
+                                    "and run the same command again with --resume")) from None
     finally:
         torch.set_num_threads(threads)
 
@@ -282,6 +303,20 @@ class Pipeline(Stages):
             merged = merge([p for j, p in zip(jobs, parts, strict=True) if j.world == w])
             merged["episode"] = merged["episode"] + r * 1_000_000  # episode ids unique across rounds
             files.write_arrays(self.data_file(r, w), merged)
+        if r == 0:
+            self.check_space(sum(self.data_file(0, w).stat().st_size for w in self.train_worlds))
+
+    def check_space(self, round_bytes: int) -> None:
+        """Every DAgger round writes about what round 0 did: warn now if the disk cannot
+        hold them all, rather than stop for space an hour into the run."""
+        rounds = self.plan.rounds - 1
+        need, free = round_bytes * rounds, shutil.disk_usage(self.out).free
+        if need > free:
+            warnings.warn(Diagnostic(
+                "W628", f"round 0's data took {_size(round_bytes)} of {self.out / 'data'}; the {rounds} DAgger rounds "
+                f"to come need about {_size(need)} more, and {_size(free)} is free there", None,
+                "free space or pass another --out; a run stopped by a full disk continues with --resume",
+                severity="warning").render(), CompoWarning, stacklevel=2)
 
     def train_round(self, r: int) -> None:
         """Train on the data of rounds 0..r, warm-started from round r-1 (resumes mid-round)."""

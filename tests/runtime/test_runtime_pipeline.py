@@ -1,17 +1,24 @@
 """`compodsl run` end to end: reach_positions at the quick budget on both
 backends (report schema, every world x method, artefacts, checkpoints that
-load), and on a small spec: determinism, interrupt-then-resume equality."""
+load), and on a small spec: determinism, interrupt-then-resume equality, a
+full disk (a diagnostic, then a resume to the same report)."""
 
 from __future__ import annotations
 
 import csv
+import errno
 import json
+import os
+import shutil
+import warnings
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
 import compodsl
 from compodsl import checkpoint
+from compodsl.errors import CompoError, CompoWarning
 from compodsl.runtime.run import RunOptions, run
 from compodsl.runtime.train import Interrupted
 
@@ -84,9 +91,38 @@ def test_seeded_runs_are_deterministic_and_resume_equals_uninterrupted(tmp_path:
     assert _tiny(tmp_path / "s", resume=True)["results"] == a["results"]
 
 
-def test_resume_refuses_another_configuration(tmp_path: Path) -> None:
-    from compodsl.errors import CompoError
+def test_a_full_disk_stops_the_run_with_a_diagnostic_and_resume_finishes_it(tmp_path: Path,
+                                                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    a = _tiny(tmp_path / "a")
+    fsync = os.fsync
 
+    def full_after_round_0(fd: int) -> None:  # as a real full disk does: the write fails, naming no file
+        if "round1" in os.readlink(f"/proc/self/fd/{fd}"):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", full_after_round_0)
+    with pytest.raises(CompoError) as e:
+        _tiny(tmp_path / "r")
+    (d,) = e.value.diagnostics
+    assert d.code == "E628" and "No space left on device" in d.message, d.message
+    assert str(tmp_path / "r" / "data" / "round1") in d.message and d.hint is not None and "--resume" in d.hint
+    assert not [p for p in (tmp_path / "r").rglob("*") if p.name.endswith(".tmp")]  # nothing half-written
+    monkeypatch.undo()
+    assert _tiny(tmp_path / "r", resume=True)["results"] == a["results"]
+
+
+def test_a_disk_too_small_for_the_rounds_is_warned_of_after_round_0(tmp_path: Path,
+                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(shutil, "disk_usage", lambda _: SimpleNamespace(total=10**9, used=10**9 - 1000, free=1000))
+    with pytest.raises(Interrupted), warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        _tiny(tmp_path / "r", stop_after="collect:0")
+    (w,) = [w for w in caught if issubclass(w.category, CompoWarning)]
+    assert "W628" in str(w.message) and "1.0 kB is free" in str(w.message), w.message
+
+
+def test_resume_refuses_another_configuration(tmp_path: Path) -> None:
     with pytest.raises(Interrupted):
         _tiny(tmp_path / "r", stop_after="collect:0")
     with pytest.raises(CompoError, match="another seed"):
@@ -94,8 +130,6 @@ def test_resume_refuses_another_configuration(tmp_path: Path) -> None:
 
 
 def test_missing_budget_is_a_diagnostic(tmp_path: Path) -> None:
-    from compodsl.errors import CompoError
-
     with pytest.raises(CompoError, match="no budget `full`") as e:
         _tiny(tmp_path / "x", budget="full")
     assert e.value.diagnostics[0].span is not None
