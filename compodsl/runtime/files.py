@@ -8,10 +8,12 @@ file that `--resume` would trust.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import shutil
 import tempfile
+import zipfile
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -47,12 +49,20 @@ def write_json(path: Path, obj: Any) -> None:
     write_text(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
 
 
-def write_arrays(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    """An .npz of plain arrays (read back with allow_pickle=False)."""
-    import io
+# zlib level of the .npz members. Rendered demonstrations are mostly flat background: a
+# reach_colors round (11 worlds x 5,000 images) is 849 MB raw and 16.9 MB at level 3, written
+# in about the time np.savez took (its fsync of 849 MB costs what compressing does) and read
+# back about 0.2 s slower (docs/results/chapter3.md, "What `compodsl run` does").
+COMPRESS_LEVEL = 3
 
+
+def write_arrays(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """A compressed .npz of plain arrays (`np.load` reads it; allow_pickle=False)."""
     buf = io.BytesIO()
-    np.savez(buf, **arrays)  # type: ignore[arg-type]
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED, compresslevel=COMPRESS_LEVEL) as z:
+        for name, a in arrays.items():
+            with z.open(f"{name}.npy", "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asanyarray(a), allow_pickle=False)
     write_bytes(path, buf.getvalue())
 
 
