@@ -437,6 +437,54 @@ def run_(
     _run_summary(rep, out or default_out(opts))
 
 
+class SummaryFormat(StrEnum):
+    text = "text"
+    md = "md"
+    json = "json"
+
+
+@app.command()
+def summary(
+    runs: Annotated[list[Path], typer.Argument(help="Finished run folders (or their report.json), e.g. one per seed.")],
+    format: Annotated[SummaryFormat, typer.Option("--format", help="text (tables), md (markdown) or json.")] =
+    SummaryFormat.text,
+) -> None:
+    """Many runs' reports as one table: mean ± sd over seeds per spec, backend and budget."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from compodsl.runtime import summary as over_runs
+
+    try:
+        groups = over_runs.summarize(over_runs.load_reports(runs))
+    except over_runs.SummaryError as e:
+        raise _usage(str(e)) from None
+    if format == SummaryFormat.json:
+        typer.echo(json.dumps(over_runs.to_json(groups), indent=2))
+        return
+    if format == SummaryFormat.md:
+        typer.echo(over_runs.to_markdown(groups), nl=False)
+        return
+    cell = over_runs.cell
+    console = Console()
+    for g in groups:
+        methods = list(dict.fromkeys(r.method for r in g.rows))
+        table = Table(title=f"{g.spec} on {g.backend} ({g.budget}), seeds {', '.join(map(str, g.seeds))}: "
+                      f"{g.rows[0].metric if g.rows else ''}, mean ± sd")
+        table.add_column("world")
+        table.add_column("split")
+        for m in methods:
+            table.add_column(m, justify="right")
+        for w in dict.fromkeys(r.world for r in g.rows):
+            split = next(r.split for r in g.rows if r.world == w)
+            table.add_row(w, split, *(cell(g.row(w, m)) for m in methods), style="bold" if split == "holdout" else None)
+        console.print(table)
+        for line in over_runs.describe(g):
+            console.print(line)
+    for r in over_runs.backend_ratios(groups):
+        console.print(f"{r.spec} ({r.budget}), held out {r.world}: {r.backend} / {r.against} = {r.ratio:.2f}")
+
+
 def _run_summary(rep: dict[str, object], out: Path) -> None:
     from rich.console import Console
     from rich.table import Table
