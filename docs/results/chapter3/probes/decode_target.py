@@ -23,6 +23,7 @@ from compodsl.runtime.collect import obs_tensors
 SEEDS = 200
 STEPS = (0, 5, 10, 20, 40, 70, 99)
 NEAR = 0.25  # m, fingertip to target: where the arm may cover the block in the image
+CROWDED = 0.35  # m, another block this close to the target: does a neighbour pull the feature points?
 
 
 def ridge_errors(x: np.ndarray, y: np.ndarray, split: int, lam: float = 1e-3) -> np.ndarray:
@@ -46,7 +47,8 @@ def main(spec: str, run: Path, worlds: list[str]) -> None:
         hooks = [softmax.register_forward_hook(lambda _m, _i, out: seen.__setitem__("fp", out.detach())),
                  task.register_forward_hook(lambda _m, _i, out: seen.__setitem__("z", out.detach()))]
         target = env.scene.task.target  # type: ignore[union-attr]
-        rows: dict[str, list[np.ndarray]] = {"fp": [], "z": [], "target": [], "ee": []}
+        others = [e.name for e in env.scene.elements if e.kind == "block" and e.name != target]
+        rows: dict[str, list[np.ndarray]] = {"fp": [], "z": [], "target": [], "ee": [], "neighbour": []}
         for seed in range(SEEDS):
             obs, _ = env.reset(seed=10_000 + seed)
             expert.reset()
@@ -58,6 +60,8 @@ def main(spec: str, run: Path, worlds: list[str]) -> None:
                     rows["z"].append(seen["z"].numpy().ravel())
                     rows["target"].append(env.sim.element_position(target)[:2])
                     rows["ee"].append(np.asarray(obs["ee"], dtype=np.float64).ravel()[:2])
+                    rows["neighbour"].append(np.array([min(np.linalg.norm(env.sim.element_position(o)[:2]
+                                                                          - rows["target"][-1]) for o in others)]))
                 obs, *_ = env.step(expert.act().astype(np.float32))
         for h in hooks:
             h.remove()
@@ -66,10 +70,12 @@ def main(spec: str, run: Path, worlds: list[str]) -> None:
         split = len(STEPS) * SEEDS * 3 // 4
         spread = float(np.sqrt(((tgt[split:] - tgt[:split].mean(0)) ** 2).sum(1).mean()))
         near = np.linalg.norm(tgt - ee, axis=1)[split:] < NEAR
+        crowded = np.asarray(rows["neighbour"]).ravel()[split:] < CROWDED
         e_fp, e_z = ridge_errors(fp, tgt, split), ridge_errors(z, tgt - ee, split)
         print(f"{w:12s} target from feature points {rms(e_fp):.3f} m (fingertip within {NEAR} m: "
-              f"{rms(e_fp[near]):.3f}, farther: {rms(e_fp[~near]):.3f})   target-ee from z {rms(e_z):.3f} m   "
-              f"(target from nothing {spread:.3f} m)", flush=True)
+              f"{rms(e_fp[near]):.3f}, farther: {rms(e_fp[~near]):.3f}; another block within {CROWDED} m: "
+              f"{rms(e_fp[crowded]):.3f} in {int(crowded.sum())} rows, none: {rms(e_fp[~crowded]):.3f})   "
+              f"target-ee from z {rms(e_z):.3f} m   (target from nothing {spread:.3f} m)", flush=True)
 
 
 if __name__ == "__main__":
