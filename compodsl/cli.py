@@ -465,24 +465,21 @@ def summary(
     if format == SummaryFormat.md:
         typer.echo(over_runs.to_markdown(groups), nl=False)
         return
-    cell = over_runs.cell
     console = Console()
     for g in groups:
-        methods = list(dict.fromkeys(r.method for r in g.rows))
-        table = Table(title=f"{g.spec} on {g.backend} ({g.budget}), seeds {', '.join(map(str, g.seeds))}: "
-                      f"{g.rows[0].metric if g.rows else ''}, mean ± sd")
+        methods, rows = over_runs.table(g)
+        table = Table(title=f"{over_runs.title(g)}: {g.rows[0].metric if g.rows else ''}, mean ± sd")
         table.add_column("world")
         table.add_column("split")
         for m in methods:
             table.add_column(m, justify="right")
-        for w in dict.fromkeys(r.world for r in g.rows):
-            split = next(r.split for r in g.rows if r.world == w)
-            table.add_row(w, split, *(cell(g.row(w, m)) for m in methods), style="bold" if split == "holdout" else None)
+        for w, split, cells in rows:
+            table.add_row(w, split, *cells, style="bold" if split == "holdout" else None)
         console.print(table)
         for line in over_runs.describe(g):
             console.print(line)
     for r in over_runs.backend_ratios(groups):
-        console.print(f"{r.spec} ({r.budget}), held out {r.world}: {r.backend} / {r.against} = {r.ratio:.2f}")
+        console.print(r.line())
 
 
 def _run_summary(rep: dict[str, object], out: Path) -> None:

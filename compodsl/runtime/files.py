@@ -31,13 +31,10 @@ def write_bytes(path: Path, data: bytes) -> None:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except OSError as e:
+    except BaseException as e:
         Path(tmp).unlink(missing_ok=True)
-        if e.filename is None:  # a failed write (a full disk) names no file: name the one being written
+        if isinstance(e, OSError) and e.filename is None:  # a full disk's failed write names no file
             raise OSError(e.errno, e.strerror, str(path)) from e
-        raise
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
         raise
 
 
@@ -52,7 +49,9 @@ def write_json(path: Path, obj: Any) -> None:
 # zlib level of the .npz members. Rendered demonstrations are mostly flat background: a
 # reach_colors round (11 worlds x 5,000 images) is 849 MB raw and 16.9 MB at level 3, written
 # in about the time np.savez took (its fsync of 849 MB costs what compressing does) and read
-# back about 0.2 s slower (docs/results/chapter3.md, "What `compodsl run` does").
+# back about 0.2 s slower (docs/results/chapter3.md, "What `compodsl run` does"). Not
+# np.savez_compressed: it takes no level, and zlib's default (6) compressed these images
+# at half level 3's speed (0.43 against 0.19 s for one world's 77 MB).
 COMPRESS_LEVEL = 3
 
 

@@ -71,6 +71,9 @@ class BackendRatio:
     against: str
     ratio: float  # backend's held-out composed mean / against's
 
+    def line(self) -> str:
+        return f"{self.spec} ({self.budget}), held out {self.world}: {self.backend} / {self.against} = {self.ratio:.2f}"
+
 
 def load_reports(paths: Iterable[Path]) -> list[tuple[str, dict[str, Any]]]:
     out = []
@@ -147,25 +150,35 @@ def cell(r: Row | None) -> str:
     return f"{r.mean:.3f}" if r.std is None else f"{r.mean:.3f} ± {r.std:.3f}"
 
 
+def table(g: Group) -> tuple[list[str], list[tuple[str, str, list[str]]]]:
+    """A group's table, shared by every output: its methods (columns, in the order first met) and,
+    per world, (world, split, one `cell` per method)."""
+    methods = list(dict.fromkeys(r.method for r in g.rows))
+    splits: dict[str, str] = {}
+    for r in g.rows:
+        splits.setdefault(r.world, r.split)
+    return methods, [(w, split, [cell(g.row(w, m)) for m in methods]) for w, split in splits.items()]
+
+
+def title(g: Group) -> str:
+    return f"{g.spec} on {g.backend} ({g.budget}), seeds {', '.join(map(str, g.seeds))}"
+
+
 def to_markdown(groups: Sequence[Group]) -> str:
     """The tables as GitHub markdown (mean ± sample sd over seeds; held-out rows in bold)."""
     parts = []
     for g in groups:
-        methods = list(dict.fromkeys(r.method for r in g.rows))
-        worlds = list(dict.fromkeys(r.world for r in g.rows))
-        lines = [f"### {g.spec} on {g.backend} ({g.budget}), seeds {', '.join(map(str, g.seeds))}", "",
+        methods, rows = table(g)
+        lines = [f"### {title(g)}", "",
                  f"{g.rows[0].metric if g.rows else ''}, mean ± sample sd over {len(g.seeds)} runs", "",
                  "| world | split | " + " | ".join(methods) + " |", "|---|---|" + "---|" * len(methods)]
-        for w in worlds:
-            split = next(r.split for r in g.rows if r.world == w)
-            cells = [cell(g.row(w, m)) for m in methods]
+        for w, split, cells in rows:
             if split == "holdout":
                 cells = [f"**{c}**" if c != "—" else c for c in cells]
             lines.append(f"| {w} | {split} | " + " | ".join(cells) + " |")
         lines += ["", *describe(g)]
         parts.append("\n".join(lines))
-    parts += [f"{r.spec} ({r.budget}), held out {r.world}: {r.backend} / {r.against} = {r.ratio:.2f}"
-              for r in backend_ratios(groups)]
+    parts += [r.line() for r in backend_ratios(groups)]
     return "\n\n".join(parts) + "\n"
 
 

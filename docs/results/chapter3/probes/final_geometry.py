@@ -26,7 +26,7 @@ def main(spec: str, run: Path, world: str, positions: list[int]) -> None:
     tip = env.scene.robot.fingertip
     blocks = [e.name for e in env.scene.elements if e.kind == "block"]
     for p in positions:
-        obs, _ = env.reset(seed=test_seed(0, p - 1, 0))
+        obs, _ = env.reset(seed=test_seed(r.plan.evaluate.seeds[0], p - 1, 0))
         done = False
         while not done:  # the spec's horizon truncates the episode
             with torch.no_grad():
