@@ -6,7 +6,7 @@ backward, Adam) is timed in one run, on the same data and the same initial
 weights:
 
 - baseline: the per-world loop, each training world's `WorldPolicy` on its
-  own samples, losses summed;
+  own samples, the runtime's loss (squared error, mean over samples and worlds);
 - candidates: grouped execution (`GroupedPolicy`) with its default
   `strategy="auto"` (families of linear layers run all their members as one
   padded batched call per layer, `compodsl.lower.batched`, where that should
@@ -76,25 +76,17 @@ def make_steps(p: Program, n: int) -> tuple[dict[str, Callable[[], float]], list
     flat_b = FlatParameters(bank_b.parameters(), blocks=auto.parameter_blocks())
     opt_b = flat_b.adam(lr=1e-3, weight_decay=0.005)
 
-    def loss_of(out: dict[str, torch.Tensor]) -> torch.Tensor:
-        return torch.stack([torch.nn.functional.mse_loss(out[w], targets[w]) for w in out]).sum()
-
     def loop_loss() -> torch.Tensor:
-        return loss_of({pol.world.name: pol(obs[pol.world.name]) for pol in policies})
+        # the runtime's loss (compodsl.runtime.train): squared action error summed over action
+        # dimensions, mean over samples and worlds
+        return torch.stack([torch.nn.functional.mse_loss(pol(obs[pol.world.name]), targets[pol.world.name],
+                                                         reduction="sum")
+                            for pol in policies]).sum() / (n * len(worlds))
 
     def grouped_loss(policy: GroupedPolicy) -> torch.Tensor:
-        # the same loss, sum over worlds of each world's mean squared error, computed
-        # per root member on its concatenated output (no scatter back to worlds)
-        total = []
-        for names, sizes, y in policy.forward_groups(obs):
-            t = targets[names[0]] if len(names) == 1 else torch.cat([targets[w] for w in names])
-            sq = (y - t).pow(2)
-            if len(set(sizes)) == 1:
-                total.append(sq.sum() / (sizes[0] * y.shape[1]))
-            else:
-                w = torch.cat([torch.full((s,), 1.0 / (s * y.shape[1])) for s in sizes])
-                total.append((sq.sum(1) * w).sum())
-        return torch.stack(total).sum()
+        # the same loss, as the runtime computes it (GroupedPolicy.squared_error: on the root
+        # family's outputs as they come, no scatter back to worlds)
+        return policy.squared_error(obs, targets) / (n * len(worlds))
 
     def step(loss_fn: Callable[[], torch.Tensor], f: FlatParameters, o: torch.optim.Optimizer) -> Callable[[], float]:
         def run() -> float:

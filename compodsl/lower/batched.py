@@ -166,6 +166,114 @@ class _BlockLinear(torch.autograd.Function):
         return (gh, *([None] * (len(ctx.needs_input_grad) - 1)))
 
 
+
+class _Chain(torch.autograd.Function):
+    """A resident family's whole pipeline as one autograd node: the layers of
+    `_BlockLinear` (and ReLU, tanh, dropout and joins between them) run in one
+    forward, and one backward walks them in reverse by hand. Six `_BlockLinear`
+    nodes cost reach_positions about 0.1 ms a step in `Function.apply` and the
+    engine's calls into Python (docs/compiler.md); the arithmetic is the same
+    op for op. The weights' gradients go straight into the gradient blocks, as
+    in `_BlockLinear`; `anchor` makes autograd call the backward when no input
+    needs a gradient."""
+
+    @staticmethod
+    def forward(ctx: Any, family: BatchedFamily, counts: Sequence[int] | None, anchor: Tensor,
+                *inputs: Tensor) -> Tensor:
+        assert family.chain is not None
+        tape: list[tuple[Any, ...]] = []  # per op, what its backward needs
+        saved: list[Tensor] = []
+        h = inputs[0]
+        width = h.shape[-1]  # of the running activation (a join's split point)
+        for step in family.chain:
+            kind = step[0]
+            if kind == "linear":
+                _, wb, bb, relu = step
+                wt = wb.data if wb.transposed else wb.data.transpose(1, 2)
+                y = torch.baddbmm(bb.data.unsqueeze(1), h, wt)
+                if relu:
+                    y.clamp_min_(0.0)
+                tape.append(("linear", wb, bb, relu, len(saved)))
+                saved += [h, wt, y]
+                h = y
+            elif kind == "relu":
+                h = torch.relu(h)
+                tape.append(("relu", len(saved)))
+                saved.append(h)
+            elif kind == "tanh":
+                h = torch.tanh(h)
+                tape.append(("tanh", len(saved)))
+                saved.append(h)
+            elif kind == "dropout":
+                mask = family._dropout_mask(h, step[1], counts, family._drop_widths[step[2]])
+                if mask is None:
+                    continue
+                h = h * mask
+                tape.append(("dropout", len(saved)))
+                saved.append(mask)
+            else:  # join
+                j = step[1]
+                tape.append(("join", j, width))
+                h = torch.cat([h, inputs[j]], dim=-1)
+            width = h.shape[-1]
+        ctx.save_for_backward(*saved)
+        ctx.tape = tape
+        ctx.n_inputs = len(inputs)
+        return h
+
+    @staticmethod
+    def backward(ctx: Any, *grads: Tensor) -> tuple[Tensor | None, ...]:
+        (g,) = grads
+        saved = ctx.saved_tensors
+        needs = ctx.needs_input_grad  # (family, counts, anchor, *inputs)
+        train = needs[2]
+        # need_below[k]: whether anything under op k (its input's chain) needs a gradient
+        need_below, need = [], needs[3]
+        for entry in ctx.tape:
+            need_below.append(need)
+            need = need or (entry[0] == "linear" and train) or (entry[0] == "join" and needs[3 + entry[1]])
+        input_grads: list[Tensor | None] = [None] * ctx.n_inputs
+
+        def add(j: int, grad: Tensor) -> None:
+            old = input_grads[j]
+            input_grads[j] = grad if old is None else old + grad
+
+        for k in range(len(ctx.tape) - 1, -1, -1):
+            entry = ctx.tape[k]
+            kind = entry[0]
+            if kind == "linear":
+                _, wb, bb, relu, at = entry
+                h, wt, y = saved[at:at + 3]
+                if relu:
+                    g = torch.ops.aten.threshold_backward(g, y, 0.0)
+                if train:
+                    dtype = wb.grad.dtype
+                    g32 = g if g.dtype == dtype else g.to(dtype)  # under autocast the product ran in bf16
+                    h32 = h if h.dtype == dtype else h.to(dtype)
+                    if wb.transposed:
+                        wb.grad.baddbmm_(h32.transpose(1, 2), g32)
+                    else:
+                        wb.grad.baddbmm_(g32.transpose(1, 2), h32)
+                    bb.grad.add_(g32.sum(1))
+            elif kind == "join" and needs[3 + entry[1]]:  # the columns after the split are input j's
+                add(entry[1], g[..., entry[2]:])
+            if not need_below[k]:
+                break
+            if kind == "linear":
+                g = torch.bmm(g, wt.transpose(1, 2).to(g.dtype))
+            elif kind == "relu":
+                g = torch.ops.aten.threshold_backward(g, saved[entry[1]], 0.0)
+            elif kind == "tanh":
+                y = saved[entry[1]]
+                g = g * (1 - y * y)
+            elif kind == "dropout":
+                g = g * saved[entry[1]]
+            else:
+                g = g[..., :entry[2]]
+        else:
+            add(0, g)
+        return (None, None, None, *input_grads)
+
 Op = _Linear | nn.Module | int | None  # linear, elementwise module, join input index, normalize (None)
 
 
@@ -185,6 +293,7 @@ class BatchedFamily:
         self.column_waste = sum(lin.work()[1] for lin in linears) / max(real, 1)
         self._blocks = {id(op): op.blocks() for op in linears}
         self._all_blocks = [b for pair in self._blocks.values() if pair is not None for b in pair]
+        self.chain = self._chain()
         # each dropout's input: the members' real widths where they are its leading columns
         self._drop_widths: dict[int, tuple[int, ...] | None] = {}
         widths: tuple[int, ...] | None = in_widths[0]
@@ -196,6 +305,35 @@ class BatchedFamily:
                           if widths is not None and len(set(widths)) == 1 else None)
             elif isinstance(op, nn.Dropout):
                 self._drop_widths[k] = widths
+
+    def _chain(self) -> list[tuple[Any, ...]] | None:
+        """The ops as `_Chain` runs them on resident blocks (a linear layer with the
+        ReLU after it fused), or None where an op has no hand-written backward there
+        (ELU, normalize) or a linear layer has no blocks: the family then runs layer
+        by layer."""
+        chain: list[tuple[Any, ...]] = []
+        k = 0
+        while k < len(self.ops):
+            op = self.ops[k]
+            k += 1
+            if isinstance(op, _Linear):
+                pair = self._blocks[id(op)]
+                if pair is None:
+                    return None
+                relu = k < len(self.ops) and isinstance(self.ops[k], nn.ReLU)
+                k += relu
+                chain.append(("linear", *pair, relu))
+            elif isinstance(op, int):
+                chain.append(("join", op))
+            elif isinstance(op, nn.ReLU):
+                chain.append(("relu",))
+            elif isinstance(op, nn.Tanh):
+                chain.append(("tanh",))
+            elif isinstance(op, nn.Dropout):
+                chain.append(("dropout", op, k - 1))
+            else:
+                return None
+        return chain
 
     def blocks(self) -> list[ParameterBlock]:
         """The weight and bias blocks this family can run on resident (for `FlatParameters`)."""
@@ -268,8 +406,11 @@ class BatchedFamily:
     def __call__(self, inputs: list[Tensor], counts: Sequence[int] | None = None) -> Tensor:
         """Inputs (M, R, width_j padded), output (M, R, out_max). `counts`: the real
         rows of each member, so that dropout draws what one call per member draws."""
-        h = inputs[0]
         resident = self.resident()
+        if resident and self.chain is not None:
+            anchor = next((t for b in self._all_blocks for t in b.params if t.requires_grad), self._all_blocks[0].params[0])
+            return _Chain.apply(self, counts, anchor, *inputs)
+        h = inputs[0]
         ops, k = self.ops, 0
         while k < len(ops):
             op = ops[k]
@@ -297,23 +438,29 @@ class BatchedFamily:
 
     @staticmethod
     def _dropout(h: Tensor, op: nn.Dropout, counts: Sequence[int] | None, widths: Sequence[int] | None) -> Tensor:
-        """Dropout whose masks are the ones one call per member would draw: the
-        same random numbers, member by member, on each member's real rows and
-        columns (`F.dropout` is `x * bernoulli(1 - p) / (1 - p)`). So the
-        execution strategy changes how fast training runs, not which samples
-        it drops (where a member's real columns are not the leading ones, after
-        a join of unequal widths, the mask covers every column: still correct,
-        other draws)."""
+        mask = BatchedFamily._dropout_mask(h, op, counts, widths)
+        return h if mask is None else h * mask
+
+    @staticmethod
+    def _dropout_mask(h: Tensor, op: nn.Dropout, counts: Sequence[int] | None,
+                      widths: Sequence[int] | None) -> Tensor | None:
+        """Dropout's mask, scaled (None where dropout is off), as one call per member
+        would draw it: the same random numbers, member by member, on each member's
+        real rows and columns (`F.dropout` is `x * bernoulli(1 - p) / (1 - p)`). So
+        the execution strategy changes how fast training runs, not which samples
+        it drops (where a member's real columns are not the leading ones, after a
+        join of unequal widths, the mask covers every column: still correct, other
+        draws)."""
         if not op.training or op.p == 0.0:
-            return h
+            return None
         keep = 1.0 - op.p
         if keep == 0.0:
-            return h * 0.0
+            return h.new_zeros(h.shape)
         m, r, _ = h.shape
         mask = h.new_zeros(h.shape)
         for k in range(m):
             mask[k, : r if counts is None else counts[k], : h.shape[2] if widths is None else widths[k]].bernoulli_(keep)
-        return h * mask.div_(keep)
+        return mask.div_(keep)
 
 
 def _linear(layers: list[nn.Linear], layout: Layout) -> _Linear | None:

@@ -57,23 +57,6 @@ class _Rows:
     start: dict[int, int]  # world index -> its first row
 
 
-class Route(torch.autograd.Function):
-    """Rows of a batched output in another family's order: a gather forward and,
-    since every real row is read exactly once, a gather backward too (by the
-    inverse permutation) instead of index_select's scatter-add."""
-
-    @staticmethod
-    def forward(ctx: Any, src: Tensor, index: Tensor, inverse: Tensor) -> Tensor:
-        ctx.save_for_backward(inverse)
-        return src.index_select(0, index)
-
-    @staticmethod
-    def backward(ctx: Any, *grads: Tensor) -> tuple[Tensor, None, None]:
-        (inverse,) = ctx.saved_tensors
-        grad = torch.cat([grads[0], grads[0].new_zeros(1, grads[0].shape[1])])
-        return grad.index_select(0, inverse), None, None
-
-
 class GroupedPolicy(nn.Module):
     def __init__(self, program: Program, worlds: Sequence[World], bank: ModuleBank,
                  strategy: Strategy = "auto") -> None:
@@ -103,8 +86,10 @@ class GroupedPolicy(nn.Module):
         # these CPUs faster on one world's block than on several concatenated (docs/compiler.md)
         self.per_world = {n: any(len(s) == 3 for m, _ in g for s in m.input_shapes) for n, g in self.groups.items()}
         self._rows: dict[tuple[str, tuple[int, ...]], _Rows] = {}
-        self._routes: dict[tuple[str, str, tuple[int, ...]], tuple[Tensor, Tensor]] = {}
+        self._routes: dict[tuple[str, str, tuple[int, ...]], Tensor] = {}
         self._placement_cache: dict[tuple[Any, ...], list[tuple[str, int, int, Tensor, list[int]]]] = {}
+        self._real: dict[tuple[int, ...], Tensor | None] = {}
+        self._stacking_cache: dict[tuple[Any, ...], list[int | Tensor] | None] = {}
 
     def forward(self, batch: dict[str, dict[str, Tensor]]) -> dict[str, Tensor]:
         """Each world's actions (B_w, A_w), as the per-world loop returns them."""
@@ -118,6 +103,48 @@ class GroupedPolicy(nn.Module):
         """The root family's outputs before the final scatter: per root member,
         the worlds it served, their sample counts and one concatenated tensor
         (a loss can be computed on it directly, without splitting)."""
+        groups, _ = self._run(batch, padded_root=False)
+        return groups
+
+    def squared_error(self, batch: dict[str, dict[str, Tensor]], targets: dict[str, Tensor]) -> Tensor:
+        """The sum, over every sample of every world, of its squared action error
+        (summed over the action's dimensions): behavioural cloning's loss before
+        its mean. Where the root family runs batched, the error is taken on its
+        padded output at once (the real rows in one gather; padded action columns
+        are zero in the output and in the targets), not member by member: about
+        20 fewer autograd nodes a step for reach_positions (docs/compiler.md)."""
+        groups, padded = self._run(batch, padded_root=True)
+        if padded is None:
+            sums = [F.mse_loss(y.float(), targets[names[0]] if len(names) == 1 else torch.cat([targets[w] for w in names]),
+                               reduction="sum") for names, _, y in groups]
+            return sums[0] if len(sums) == 1 else torch.stack(sums).sum()
+        y, bsz = padded
+        width = y.shape[-1]
+        parts = []  # the targets in the output's row order: member by member, its worlds in order
+        for _, idx in self.groups[self.root]:
+            t = targets[self.names[idx[0]]] if len(idx) == 1 else torch.cat([targets[self.names[i]] for i in idx])
+            parts.append(t if t.shape[1] == width else F.pad(t, (0, width - t.shape[1])))
+        flat = y.reshape(-1, width)
+        real = self._real_rows(bsz)
+        if real is not None:
+            flat = flat.index_select(0, real)
+        return F.mse_loss(flat.float(), torch.cat(parts), reduction="sum")
+
+    def _real_rows(self, bsz: tuple[int, ...]) -> Tensor | None:
+        """The real rows of the batched root's flattened output, in row order (None
+        where no row is padding)."""
+        if bsz not in self._real:
+            rows = self._layout(self.root, bsz)
+            order = sorted(rows.start, key=rows.start.__getitem__)
+            padded = any(c != rows.per_member for c in rows.counts)
+            self._real[bsz] = (torch.cat([torch.arange(rows.start[i], rows.start[i] + bsz[i]) for i in order])
+                               if padded else None)
+        return self._real[bsz]
+
+    def _run(self, batch: dict[str, dict[str, Tensor]], padded_root: bool
+             ) -> tuple[list[tuple[list[str], list[int], Tensor]], tuple[Tensor, tuple[int, ...]] | None]:
+        """Every family in DAG order; the root's outputs per member, or (with
+        `padded_root`, where the root runs batched) as its padded (M, R, A) output."""
         obs = [batch[n] for n in self.names]
         bsz = tuple(next(iter(o.values())).shape[0] for o in obs)  # every field of a world has its batch size
         outs: list[dict[str, Tensor]] = [{} for _ in self.worlds]  # per world: family -> output rows
@@ -132,6 +159,8 @@ class GroupedPolicy(nn.Module):
                 ins = [self._batched_input(fam, j, p, rows, bsz, obs, outs, flat).view(m, r, -1)
                        for j, p in enumerate(self.plans[fam])]
                 y = bf(ins, rows.counts)
+                if fam == self.root and padded_root:
+                    return [], (y, bsz)
                 if fam == self.root:
                     for k, (_, idx) in enumerate(groups):
                         result.append(([self.names[i] for i in idx], [bsz[i] for i in idx],
@@ -154,7 +183,7 @@ class GroupedPolicy(nn.Module):
                 parts = (out,) if len(idx) == 1 else torch.split(out, sizes, dim=0)
                 for i, part in zip(idx, parts, strict=True):
                     outs[i][fam] = part
-        return result
+        return result, None
 
     def parameter_blocks(self) -> list[ParameterBlock]:
         """Where batched families want their members' weights homed as padded stacks:
@@ -223,23 +252,38 @@ class GroupedPolicy(nn.Module):
             self._placement_cache[key] = plan
         return self._placement_cache[key]
 
-    def _route(self, fam: str, producer: str, bsz: tuple[int, ...]) -> tuple[Tensor, Tensor]:
-        """Row indices from the producer's batched output to this family's rows, and back.
+    def _stacking(self, fam: str, j: int, fields: tuple[str, ...], rows: _Rows, bsz: tuple[int, ...],
+                  obs: list[dict[str, Tensor]], width: int) -> list[int | Tensor] | None:
+        """Input j of a batched family as a concatenation in row order (world indices,
+        and zero blocks where a member's rows are padded), or None where a world's
+        field is narrower than the input or the input joins several fields; cached
+        per batch shape."""
+        key = (fam, j, bsz, obs[0][fields[0]].dtype)
+        if key not in self._stacking_cache:
+            plan: list[int | Tensor] | None = None
+            if len(fields) == 1 and all(obs[i][fields[0]].shape[1] == width for i in rows.start):
+                like = obs[0][fields[0]]
+                plan = []
+                for k, (_, idx) in enumerate(self.groups[fam]):
+                    plan += idx
+                    if rows.counts[k] < rows.per_member:
+                        plan.append(like.new_zeros(rows.per_member - rows.counts[k], width))
+            self._stacking_cache[key] = plan
+        return self._stacking_cache[key]
 
+    def _route(self, fam: str, producer: str, bsz: tuple[int, ...]) -> Tensor:
+        """Row indices from the producer's batched output to this family's rows:
         `index[r]` is the producer row that row r of this family reads (padding rows
-        read row 0; their results are never used). `inverse[q]` is the row of this
-        family that reads producer row q, or the extra zero row appended in the
-        backward pass (producer padding rows, and row 0's duplicates, get no gradient)."""
+        read row 0; their results are never read, so their gradient is zero). One
+        `index_select`, whose backward (a scatter-add) measured 2% of a
+        reach_positions step faster than a hand-written gather backward."""
         key = (fam, producer, bsz)
         if key not in self._routes:
             mine, theirs = self._layout(fam, bsz), self._layout(producer, bsz)
-            total = len(self.groups[fam]) * mine.per_member
-            index = torch.zeros(total, dtype=torch.long)
-            inverse = torch.full((len(self.groups[producer]) * theirs.per_member,), total, dtype=torch.long)
+            index = torch.zeros(len(self.groups[fam]) * mine.per_member, dtype=torch.long)
             for i, at in mine.start.items():
                 index[at:at + bsz[i]] = torch.arange(theirs.start[i], theirs.start[i] + bsz[i])
-                inverse[theirs.start[i]:theirs.start[i] + bsz[i]] = torch.arange(at, at + bsz[i])
-            self._routes[key] = (index, inverse)
+            self._routes[key] = index
         return self._routes[key]
 
     def _batched_input(self, fam: str, j: int, p: InputPlan, rows: _Rows, bsz: tuple[int, ...],
@@ -252,14 +296,18 @@ class GroupedPolicy(nn.Module):
         groups = self.groups[fam]
         total = len(groups) * rows.per_member
         if p.kind == "module" and p.name in flat:  # from a batched family: rows routed in one gather
-            index, inverse = self._route(fam, p.name, bsz)
-            x = Route.apply(flat[p.name], index, inverse)
+            x = flat[p.name].index_select(0, self._route(fam, p.name, bsz))
             return x if x.shape[1] == width else x[:, :width]
         self._world_views(fam, flat, bsz, outs)
         fields = p.fields if p.kind == "side" else (p.name,)
         if p.kind in ("field", "side") and not any(obs[i][f].requires_grad for i in rows.start for f in fields):
-            # observations carry no gradient: per field, the worlds whose columns start at the
-            # same offset with the same width are concatenated and placed in one index_copy_
+            # observations carry no gradient. A field as wide as the input in every world is
+            # one concatenation in row order, with constant zero blocks for the padded rows;
+            # otherwise, per field, the worlds whose columns start at the same offset with
+            # the same width are concatenated and placed in one index_copy_
+            stacked = self._stacking(fam, j, fields, rows, bsz, obs, width)
+            if stacked is not None:
+                return torch.cat([obs[x][fields[0]] if isinstance(x, int) else x for x in stacked])
             buf = obs[0][fields[0]].new_zeros(total, width)
             for f, col, w, rows_of, worlds in self._placements(fam, j, fields, rows, bsz, obs):
                 src = obs[worlds[0]][f] if len(worlds) == 1 else torch.cat([obs[i][f] for i in worlds])

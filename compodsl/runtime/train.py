@@ -180,15 +180,13 @@ class EpochRows:
 def _batch_loss(policy: Any, epochs: dict[str, EpochRows], start: int, n: int, precision: str = "fp32") -> Tensor:
     """Mean over worlds of each world's mean squared action error (summed over action dims), on
     rows start..start+n of every world. Every world has n rows, so that is the sum of all squared
-    errors over n x worlds, computed per root module on its concatenated output (no split by world)."""
+    errors over n x worlds, computed on the root family's outputs as they come (no split by world)."""
     obs, target = {}, {}
     for w, e in epochs.items():
         obs[w], target[w] = e.batch(start, n)
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
-        groups = policy.forward_groups(obs)
-    sums = [((y.float() - (target[names[0]] if len(names) == 1 else torch.cat([target[w] for w in names]))) ** 2).sum()
-            for names, _, y in groups]
-    return torch.stack(sums).sum() / (n * len(epochs))
+        total = policy.squared_error(obs, target)
+    return total / (n * len(epochs))
 
 
 def _validation_loss(policy: Any, data: dict[str, WorldData], chunk: int = 256) -> float:

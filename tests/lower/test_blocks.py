@@ -8,8 +8,9 @@ import copy
 
 import pytest
 import torch
-from lower_helpers import program, random_obs
+from lower_helpers import ROOT, program, random_obs
 
+import compodsl
 from compodsl import checkpoint
 from compodsl.lower.flat import FlatParameters, ParameterBlock
 from compodsl.lower.grouped import GroupedPolicy
@@ -181,3 +182,79 @@ def test_training_follows_the_same_trajectory_under_every_strategy() -> None:
             opt.step()
     for (k, a), (_, b) in zip(ref.named_parameters(), bank.named_parameters(), strict=True):
         assert torch.allclose(a, b, atol=1e-5), k
+
+
+def _squared_error_sum(out: dict[str, torch.Tensor], targets: dict[str, torch.Tensor]) -> torch.Tensor:
+    return torch.stack([((out[w] - targets[w]) ** 2).sum() for w in out]).sum()
+
+
+@pytest.mark.parametrize("strategy", ["gather", "batch"])
+def test_squared_error_equals_the_loop_on_uneven_batches(strategy: str) -> None:
+    """`GroupedPolicy.squared_error` takes the error on the root's padded output
+    (padded rows dropped, padded action columns zero): value and gradients equal
+    the per-world loop's sum of squared errors, with members serving different
+    sample counts and arms of 3 and 4 joints."""
+    p = program(SPEC)
+    worlds = p.train_worlds()
+    gen = torch.Generator().manual_seed(3)
+    batch = {w.name: random_obs(p, w.name, 2 + 3 * i, gen) for i, w in enumerate(worlds)}
+    targets = {w.name: torch.randn(2 + 3 * i, p.compilation.need_shapes().action_size(w), generator=gen)
+               for i, w in enumerate(worlds)}
+    ref = p.new_bank(seed=0).eval()
+    bank = copy.deepcopy(ref)
+    want = _squared_error_sum({w.name: p.policy(w, bank=ref)(batch[w.name]) for w in worlds}, targets)
+    want.backward()
+    grouped = GroupedPolicy(p, worlds, bank, strategy=strategy)  # type: ignore[arg-type]
+    flat = FlatParameters(bank.parameters(), blocks=grouped.parameter_blocks())
+    flat.zero_grad()
+    got = grouped.squared_error(batch, targets)
+    got.backward()
+    assert (grouped.batched["robot"] is not None) == (strategy == "batch")
+    assert torch.allclose(got, want, rtol=1e-6), (float(got), float(want))
+    for (k, a), (_, b) in zip(ref.named_parameters(), bank.named_parameters(), strict=True):
+        assert a.grad is not None and b.grad is not None, k
+        assert torch.allclose(b.grad, a.grad, atol=1e-5, rtol=1e-5), k
+
+
+def test_one_node_chain_equals_layer_by_layer_with_tanh_and_input_gradients(tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """A resident family runs as one autograd node (`_Chain`) with a hand-written
+    backward. Against the same family run layer by layer (`chain = None`): equal
+    outputs, weight gradients and observation gradients (the observations require
+    one, so the joins pass gradients out), through tanh and dropout in train mode."""
+    monkeypatch.setenv("COMPODSL_PATH", str(ROOT / "specs"))
+    text = (ROOT / SPEC).read_text()
+    text = (text.replace('"../lib/', '"lib/').replace('"reach_colors.compo"', '"modular/reach_colors.compo"')
+            .replace("-> action = nets.robot_head", "-> action = tanh_head")
+            + "arch tanh_head(z, state) {\n  concat state -> dense 80 -> tanh -> dense 80 -> relu -> action\n}\n")
+    (tmp_path / "tanh.compo").write_text(text)
+    p = compodsl.compile(tmp_path / "tanh.compo")
+    worlds = p.train_worlds()
+    gen = torch.Generator().manual_seed(4)
+    results = []
+    for chained in (True, False):
+        batch = {w.name: {k: v.clone().requires_grad_() for k, v in random_obs(p, w.name, 6, gen).items()}
+                 for w in worlds}
+        gen.manual_seed(4)
+        bank = p.new_bank(seed=0).train()
+        grouped = GroupedPolicy(p, worlds, bank, strategy="batch")
+        flat = FlatParameters(bank.parameters(), blocks=grouped.parameter_blocks())
+        for bf in grouped.batched.values():
+            assert bf is not None and bf.resident() and bf.chain is not None
+            if not chained:
+                bf.chain = None
+        flat.zero_grad()
+        torch.manual_seed(0)
+        out = grouped(batch)
+        _squared_error_sum(out, {w: torch.ones_like(y) for w, y in out.items()}).backward()
+        assert flat.flat.grad is not None
+        results.append((out, flat.flat.grad.clone(), {(w, k): v.grad for w, o in batch.items() for k, v in o.items()}))
+    (out_a, grad_a, obs_a), (out_b, grad_b, obs_b) = results
+    for w in out_a:
+        assert torch.allclose(out_a[w], out_b[w], atol=1e-6), w
+    assert torch.allclose(grad_a, grad_b, atol=1e-5, rtol=1e-5)
+    assert obs_a.keys() == obs_b.keys()
+    used = {k for k, g in obs_a.items() if g is not None}
+    assert {f for _, f in used} == {"blocks", "ee", "qpos", "qvel"}  # the fields the modules read
+    for k, g in obs_a.items():
+        assert (g is None) == (obs_b[k] is None), k
+        assert g is None or torch.allclose(g, obs_b[k], atol=1e-6), k
