@@ -21,7 +21,9 @@ buffer (`FlatParameters(..., blocks=family.blocks())`), a layer reads the
 stack as one view instead of stacking and padding it, and its backward
 accumulates the weights' gradient into the gradient block in one call
 (`_BlockLinear`): about 150 fewer small operations per step for the two
-families of reach_positions (docs/compiler.md).
+families of reach_positions (docs/compiler.md). A resident family whose ops
+all have a hand-written backward (linear, ReLU, tanh, dropout, joins) runs as
+one autograd node (`_Chain`) instead of one per layer.
 
 Supported layers: dense / action (linear), bottleneck, relu / tanh / elu,
 dropout, normalize, and concat of vectors. A family with any other layer
@@ -189,8 +191,8 @@ class _Chain(torch.autograd.Function):
             kind = step[0]
             if kind == "linear":
                 _, wb, bb, relu = step
-                wt = wb.data if wb.transposed else wb.data.transpose(1, 2)
-                y = torch.baddbmm(bb.data.unsqueeze(1), h, wt)
+                wt, bias = family._views(wb, bb)
+                y = torch.baddbmm(bias, h, wt)
                 if relu:
                     y.clamp_min_(0.0)
                 tape.append(("linear", wb, bb, relu, len(saved)))
@@ -260,7 +262,7 @@ class _Chain(torch.autograd.Function):
             if not need_below[k]:
                 break
             if kind == "linear":
-                g = torch.bmm(g, wt.transpose(1, 2).to(g.dtype))
+                g = torch.bmm(g, (wb.data if not wb.transposed else wt.transpose(1, 2)).to(g.dtype))
             elif kind == "relu":
                 g = torch.ops.aten.threshold_backward(g, saved[entry[1]], 0.0)
             elif kind == "tanh":
@@ -294,6 +296,7 @@ class BatchedFamily:
         self._blocks = {id(op): op.blocks() for op in linears}
         self._all_blocks = [b for pair in self._blocks.values() if pair is not None for b in pair]
         self.chain = self._chain()
+        self._view_cache: dict[int, tuple[Tensor, Tensor, Tensor, Tensor]] = {}
         # each dropout's input: the members' real widths where they are its leading columns
         self._drop_widths: dict[int, tuple[int, ...] | None] = {}
         widths: tuple[int, ...] | None = in_widths[0]
@@ -305,6 +308,16 @@ class BatchedFamily:
                           if widths is not None and len(set(widths)) == 1 else None)
             elif isinstance(op, nn.Dropout):
                 self._drop_widths[k] = widths
+
+    def _views(self, wb: ParameterBlock, bb: ParameterBlock) -> tuple[Tensor, Tensor]:
+        """A resident layer's weights as (M, in, out) and biases as (M, 1, out): views
+        of the blocks, made once per homing of the blocks (a view costs ~1.5 µs a call)."""
+        assert wb.data is not None and bb.data is not None
+        cached = self._view_cache.get(id(wb))
+        if cached is None or cached[0] is not wb.data or cached[1] is not bb.data:
+            cached = (wb.data, bb.data, wb.data if wb.transposed else wb.data.transpose(1, 2), bb.data.unsqueeze(1))
+            self._view_cache[id(wb)] = cached
+        return cached[2], cached[3]
 
     def _chain(self) -> list[tuple[Any, ...]] | None:
         """The ops as `_Chain` runs them on resident blocks (a linear layer with the
@@ -456,10 +469,11 @@ class BatchedFamily:
         keep = 1.0 - op.p
         if keep == 0.0:
             return h.new_zeros(h.shape)
-        m, r, _ = h.shape
+        m, r, c = h.shape
         mask = h.new_zeros(h.shape)
         for k in range(m):
-            mask[k, : r if counts is None else counts[k], : h.shape[2] if widths is None else widths[k]].bernoulli_(keep)
+            rows, cols = r if counts is None else counts[k], c if widths is None else widths[k]
+            (mask[k] if rows == r and cols == c else mask[k, :rows, :cols]).bernoulli_(keep)  # a select is 3x cheaper
         return mask.div_(keep)
 
 

@@ -11,6 +11,7 @@ so a table over runs has to show it (docs/results/chapter3.md).
 
 from __future__ import annotations
 
+import difflib
 import json
 import statistics
 from collections.abc import Iterable, Sequence
@@ -78,6 +79,11 @@ class BackendRatio:
 def load_reports(paths: Iterable[Path]) -> list[tuple[str, dict[str, Any]]]:
     out = []
     for p in paths:
+        if not p.exists():
+            beside = [q.name for q in p.parent.iterdir() if q.is_dir() or q.suffix == ".json"] if p.parent.is_dir() else []
+            near = difflib.get_close_matches(p.name, beside, n=5, cutoff=0.5)
+            hint = f"; did you mean {', '.join(str(p.parent / n) for n in near)}?" if near else ""
+            raise SummaryError(f"{p}: no such run folder or report{hint}")
         f = p / "report.json" if p.is_dir() else p
         try:
             rep = json.loads(f.read_text(encoding="utf-8"))

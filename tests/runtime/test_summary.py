@@ -76,3 +76,6 @@ def test_cli_tables_json_and_usage_errors(tmp_path: Path, runs: list[Path]) -> N
     unfinished.mkdir()
     bad = CliRunner().invoke(app, ["summary", str(runs[0]), str(unfinished)])
     assert bad.exit_code == 2 and "no report.json" in bad.output and "--resume" in bad.output
+    typo = CliRunner().invoke(app, ["summary", str(tmp_path / "mj9")])
+    assert typo.exit_code == 2 and "no such run folder or report" in typo.output
+    assert "mj0" in typo.output and "--resume" not in typo.output  # the folders beside it, not a resume hint
