@@ -139,9 +139,59 @@ def _spatial_map(p: Any, s: Shape, out: Shape, ctx: BuildContext) -> Layer:
     return SpatialMap()
 
 
+class _SpatialSoftmax(torch.autograd.Function):
+    """Feature points of a (B, C, H, W) map of any layout and dtype, computed in
+    float32 on a (B, C, H*W) copy, with the gradient handed back in the input's
+    layout and dtype.
+
+    Why by hand: the softmax runs over the pixels, which in the convolutions'
+    channels_last layout are the strided dimension, and PyTorch's strided
+    softmax is slow, badly so in bfloat16 (the image bank's training precision
+    on CPUs with native bf16): there the spatial softmax took 44% of a
+    reach_colors training step, more than the convolutions. One transposing
+    copy to float32 makes it a contiguous last-dimension softmax; the
+    expectation is one matrix product with the pixel grid. The backward is
+    softmax's, `p * (g_p - g . E[position])` with `g_p = g @ grid^T` (the
+    dot product needs no reduction over the pixels), written back in one copy
+    to the input's layout, so the ReLU and convolution backward passes stay on
+    their channels_last path. docs/results/chapter3.md has the measurements."""
+
+    @staticmethod
+    def forward(ctx: Any, x: Tensor, grid: Tensor) -> Tensor:
+        b, c, h, w = x.shape
+        work = torch.float64 if x.dtype == torch.float64 else torch.float32
+        direct = x.dtype == work and x.is_contiguous()
+        if direct:
+            v = x.view(b, c, h * w)
+        else:
+            v = torch.empty((b, c, h * w), dtype=work, device=x.device)
+            v.view(b, c, h, w).copy_(x)  # one pass: any layout, to float32
+        with torch.autocast(x.device.type, enabled=False):  # mm would run in bf16 under autocast
+            p = torch.softmax(v, dim=-1)
+            points = torch.mm(p.view(b * c, h * w), grid.to(work)).view(b, c, 2)
+        ctx.save_for_backward(p, grid, points)
+        channels_last = not direct and x.is_contiguous(memory_format=torch.channels_last)
+        ctx.like = (x.shape, x.dtype, torch.channels_last if channels_last else torch.contiguous_format, direct)
+        return points.transpose(1, 2).reshape(b, 2 * c)  # all x, then all y
+
+    @staticmethod
+    def backward(ctx: Any, *grads: Tensor) -> tuple[Tensor, None]:
+        p, grid, points = ctx.saved_tensors
+        (b, c, h, w), dtype, layout, direct = ctx.like
+        g = grads[0].to(p.dtype).view(b, 2, c).transpose(1, 2)  # (B, C, 2)
+        dot = (g * points).sum(-1, keepdim=True)  # g . E[position] = sum over pixels of p * g_p
+        gv = torch.mm(g.reshape(b * c, 2), grid.to(p.dtype).t()).view(b, c, h * w).sub_(dot).mul_(p)
+        if direct:
+            return gv.view(b, c, h, w), None
+        gx = torch.empty((b, c, h, w), dtype=dtype, device=p.device, memory_format=layout)  # the input's layout
+        gx.copy_(gv.view(b, c, h, w))
+        return gx, None
+
+
 class SpatialSoftmax(Layer):
     """Feature points: each channel's expected image position under a softmax
-    over its activations (§3.4.3). Output [x_1..x_C, y_1..y_C] in [-1, 1]."""
+    over its activations (§3.4.3). Output [x_1..x_C, y_1..y_C] in [-1, 1], in
+    float32 (`_SpatialSoftmax`)."""
 
     def __init__(self, h: int, w: int) -> None:
         super().__init__()
@@ -150,20 +200,8 @@ class SpatialSoftmax(Layer):
         self.register_buffer("grid", torch.stack([xs.reshape(-1), ys.reshape(-1)], dim=1), persistent=False)
 
     def forward(self, x: Tensor, env: dict[str, Tensor]) -> Tensor:
-        b, c, h, w = x.shape
-        grid = self.grid.to(x.dtype)
-        # The expectation is one matmul (the image bank's training step spent 15% of its
-        # time in the elementwise product and sum over H*W this replaces).
-        if c > 1 and x.is_contiguous(memory_format=torch.channels_last):
-            # channels_last (the convolutions' layout): (B, H*W, C) is a view, so the softmax
-            # runs over the pixels without copying, and its gradient comes back in the same
-            # layout, which keeps the ReLU and convolution backward passes on their fast
-            # path (on the image bank: 13% of a training step went to the copy and to a
-            # ReLU backward over mixed layouts)
-            p = torch.softmax(x.permute(0, 2, 3, 1).reshape(b, h * w, c), dim=1)  # (B, H*W, C)
-            return (grid.t() @ p).reshape(b, 2 * c)  # (B, 2, C): all x, then all y
-        p = torch.softmax(x.reshape(b, c, -1), dim=-1)  # (B, C, H*W)
-        return (p @ grid).transpose(1, 2).reshape(b, 2 * c)
+        out: Tensor = _SpatialSoftmax.apply(x, self.grid)
+        return out
 
 
 @layer_impl("spatial_softmax")

@@ -100,8 +100,9 @@ def test_which_families_batch() -> None:
     assert GroupedPolicy(q, q.train_worlds(), q.bank).strategy == "auto"  # the default
 
 
-def test_torch_export_of_one_world() -> None:
-    p = program("specs/modular/reach_positions.compo")
+@pytest.mark.parametrize("spec", ["specs/modular/reach_positions.compo", "specs/modular/reach_colors.compo"])
+def test_torch_export_of_one_world(spec: str) -> None:
+    p = program(spec)
     pol = p.policy("arm4/black").eval()
     obs = random_obs(p, "arm4/black", 2, torch.Generator().manual_seed(0))
     exported = torch.export.export(pol, (obs,))

@@ -87,3 +87,30 @@ def test_spatial_softmax_gives_each_channels_expected_pixel_position() -> None:
     (g_cl,) = torch.autograd.grad(layer(cl, {}).square().sum(), cl)
     assert torch.allclose(g_cl, g_plain, atol=1e-7)
     assert g_cl.is_contiguous(memory_format=torch.channels_last)
+
+
+def test_spatial_softmax_gradients_in_every_layout_and_precision() -> None:
+    """The hand-written backward (`_SpatialSoftmax`): gradcheck in float64; bfloat16
+    channels_last maps (the image bank's training precision) give float32 points
+    close to the float64 ones and a gradient in the input's layout and dtype;
+    under autocast the points stay float32."""
+    from compodsl.lower.layers import SpatialSoftmax
+
+    h, w = 5, 6
+    layer = SpatialSoftmax(h, w)
+    r = torch.randn(2, 3, h, w, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    for x in (r.clone(), r.contiguous(memory_format=torch.channels_last)):
+        assert torch.autograd.gradcheck(lambda t: layer(t, {}), (x.requires_grad_(),))
+    ref = r.clone().requires_grad_()
+    g = torch.randn(2, 6, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+    (layer(ref, {}) * g).sum().backward()
+    low = r.to(torch.bfloat16).contiguous(memory_format=torch.channels_last).requires_grad_()
+    out = layer(low, {})
+    assert out.dtype == torch.float32
+    assert torch.allclose(out.double(), layer(r.to(torch.bfloat16).double(), {}), atol=1e-5)
+    (out * g.float()).sum().backward()
+    assert low.grad is not None and low.grad.dtype == torch.bfloat16
+    assert low.grad.is_contiguous(memory_format=torch.channels_last)
+    assert ref.grad is not None and torch.allclose(low.grad.double(), ref.grad, atol=0.02)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert layer(r.float(), {}).dtype == torch.float32
