@@ -18,6 +18,10 @@ machine's load:
 - `bf16`: the training forward under bfloat16 autocast (`precision = "bf16"`),
   what `specs/modular/reach_colors.compo` (`precision = "auto"`) trains with
   on a CPU with native bf16;
+- `fp32/strided_softmax`, `bf16/strided_softmax`: the spatial softmax as it was
+  until session 16, a softmax over the pixels of the channels_last view (the
+  strided dimension) and a matmul in the input's dtype, against the
+  hand-written `_SpatialSoftmax` that every other configuration uses;
 - each of `fp32` and `bf16` at `--threads` threads as well (default 2), for an
   otherwise idle machine.
 
@@ -58,6 +62,17 @@ def elementwise_spatial_softmax(self: layers.SpatialSoftmax, x: torch.Tensor, en
     """The earlier formula: expected x and y by elementwise product and sum."""
     p = torch.softmax(x.flatten(2), dim=-1)
     return torch.cat([(p * self.grid[:, 0]).sum(-1), (p * self.grid[:, 1]).sum(-1)], dim=-1)
+
+
+def strided_spatial_softmax(self: layers.SpatialSoftmax, x: torch.Tensor, env: dict[str, torch.Tensor]) -> torch.Tensor:
+    """Session 15's: the softmax over the pixels of the channels_last view, then one matmul."""
+    b, c, h, w = x.shape
+    grid = self.grid.to(x.dtype)
+    if c > 1 and x.is_contiguous(memory_format=torch.channels_last):
+        p = torch.softmax(x.permute(0, 2, 3, 1).reshape(b, h * w, c), dim=1)
+        return (grid.t() @ p).reshape(b, 2 * c)
+    p = torch.softmax(x.reshape(b, c, -1), dim=-1)
+    return (p @ grid).transpose(1, 2).reshape(b, 2 * c)
 
 
 STRIDE2 = "conv 10 3x3 stride = 2 -> relu"
@@ -103,26 +118,29 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2, help="threads of the multi-threaded configurations")
     args = ap.parse_args()
     os.chdir(ROOT)
-    matmul = layers.SpatialSoftmax.forward
-    configs: dict[str, tuple[Callable[[], float], int, bool]] = {}  # name -> (step, threads, elementwise)
+    shipped = layers.SpatialSoftmax.forward
+    Softmax = Callable[[layers.SpatialSoftmax, torch.Tensor, dict[str, torch.Tensor]], torch.Tensor]
+    configs: dict[str, tuple[Callable[[], float], int, Softmax]] = {}  # name -> (step, threads, spatial softmax)
     old = stride1_specs(Path(tempfile.mkdtemp(prefix="image_step-")))
-    configs["stride1/fp32/elementwise"] = (make_step("fp32", False, old), 1, True)
-    configs["stride1/fp32"] = (make_step("fp32", False, old), 1, False)
-    configs["fp32"] = (make_step("fp32", False), 1, False)
-    configs["fp32/channels_last"] = (make_step("fp32", True), 1, False)
-    configs["bf16"] = (make_step("bf16", False), 1, False)
-    configs[f"fp32/{args.threads}threads"] = (make_step("fp32", False), args.threads, False)
-    configs[f"bf16/{args.threads}threads"] = (make_step("bf16", False), args.threads, False)
+    configs["stride1/fp32/elementwise"] = (make_step("fp32", False, old), 1, elementwise_spatial_softmax)
+    configs["stride1/fp32"] = (make_step("fp32", False, old), 1, shipped)
+    configs["fp32"] = (make_step("fp32", False), 1, shipped)
+    configs["fp32/strided_softmax"] = (make_step("fp32", False), 1, strided_spatial_softmax)
+    configs["fp32/channels_last"] = (make_step("fp32", True), 1, shipped)
+    configs["bf16"] = (make_step("bf16", False), 1, shipped)
+    configs["bf16/strided_softmax"] = (make_step("bf16", False), 1, strided_spatial_softmax)
+    configs[f"fp32/{args.threads}threads"] = (make_step("fp32", False), args.threads, shipped)
+    configs[f"bf16/{args.threads}threads"] = (make_step("bf16", False), args.threads, shipped)
     times: dict[str, list[float]] = {k: [] for k in configs}
     for r in range(args.rounds + 1):  # round 0 warms up
-        for name, (step, threads, elementwise) in configs.items():
+        for name, (step, threads, softmax) in configs.items():
             torch.set_num_threads(threads)
-            layers.SpatialSoftmax.forward = elementwise_spatial_softmax if elementwise else matmul  # type: ignore[method-assign]
+            layers.SpatialSoftmax.forward = softmax  # type: ignore[method-assign, assignment]
             t = time.perf_counter()
             step()
             if r:
                 times[name].append(time.perf_counter() - t)
-    layers.SpatialSoftmax.forward = matmul  # type: ignore[method-assign]
+    layers.SpatialSoftmax.forward = shipped  # type: ignore[method-assign]
     shutil.rmtree(old.parent, ignore_errors=True)
     best = {k: min(v) for k, v in times.items()}
     base = best["stride1/fp32/elementwise"]
