@@ -168,7 +168,6 @@ class _BlockLinear(torch.autograd.Function):
         return (gh, *([None] * (len(ctx.needs_input_grad) - 1)))
 
 
-
 class _Chain(torch.autograd.Function):
     """A resident family's whole pipeline as one autograd node: the layers of
     `_BlockLinear` (and ReLU, tanh, dropout and joins between them) run in one
@@ -275,6 +274,7 @@ class _Chain(torch.autograd.Function):
         else:
             add(0, g)
         return (None, None, None, *input_grads)
+
 
 Op = _Linear | nn.Module | int | None  # linear, elementwise module, join input index, normalize (None)
 
