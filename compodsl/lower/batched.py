@@ -123,6 +123,21 @@ def _bias(lin: nn.Linear) -> Tensor:
     return lin.bias if lin.bias is not None else lin.weight.new_zeros(lin.out_features)
 
 
+def _accumulate_grads(wb: ParameterBlock, bb: ParameterBlock, h: Tensor, g: Tensor) -> None:
+    """Add a resident layer's weight and bias gradients, for input `h` and output
+    gradient `g` (M, R, out), straight into the gradient blocks: the members'
+    `.grad`s, in float32 (under autocast the product ran in bf16)."""
+    assert wb.grad is not None and bb.grad is not None
+    dtype = wb.grad.dtype
+    g = g if g.dtype == dtype else g.to(dtype)
+    h = h if h.dtype == dtype else h.to(dtype)
+    if wb.transposed:
+        wb.grad.baddbmm_(h.transpose(1, 2), g)
+    else:
+        wb.grad.baddbmm_(g.transpose(1, 2), h)
+    bb.grad.add_(g.sum(1))
+
+
 class _BlockLinear(torch.autograd.Function):
     """One batched linear layer over resident weight and bias blocks, and the
     ReLU after it where there is one.
@@ -156,14 +171,7 @@ class _BlockLinear(torch.autograd.Function):
         if y is not None:
             g = torch.ops.aten.threshold_backward(g, y, 0.0)
         if ctx.needs_input_grad[4]:
-            dtype = wb.grad.dtype
-            g32 = g if g.dtype == dtype else g.to(dtype)  # under autocast the product ran in bf16
-            h32 = h if h.dtype == dtype else h.to(dtype)
-            if wb.transposed:
-                wb.grad.baddbmm_(h32.transpose(1, 2), g32)
-            else:
-                wb.grad.baddbmm_(g32.transpose(1, 2), h32)
-            bb.grad.add_(g32.sum(1))
+            _accumulate_grads(wb, bb, h, g)
         gh = torch.bmm(g, wt.transpose(1, 2).to(g.dtype)) if ctx.needs_input_grad[0] else None
         return (gh, *([None] * (len(ctx.needs_input_grad) - 1)))
 
@@ -248,14 +256,7 @@ class _Chain(torch.autograd.Function):
                 if relu:
                     g = torch.ops.aten.threshold_backward(g, y, 0.0)
                 if train:
-                    dtype = wb.grad.dtype
-                    g32 = g if g.dtype == dtype else g.to(dtype)  # under autocast the product ran in bf16
-                    h32 = h if h.dtype == dtype else h.to(dtype)
-                    if wb.transposed:
-                        wb.grad.baddbmm_(h32.transpose(1, 2), g32)
-                    else:
-                        wb.grad.baddbmm_(g32.transpose(1, 2), h32)
-                    bb.grad.add_(g32.sum(1))
+                    _accumulate_grads(wb, bb, h, g)
             elif kind == "join" and needs[3 + entry[1]]:  # the columns after the split are input j's
                 add(entry[1], g[..., entry[2]:])
             if not need_below[k]:
@@ -473,7 +474,7 @@ class BatchedFamily:
         mask = h.new_zeros(h.shape)
         for k in range(m):
             rows, cols = r if counts is None else counts[k], c if widths is None else widths[k]
-            (mask[k] if rows == r and cols == c else mask[k, :rows, :cols]).bernoulli_(keep)  # a select is 3x cheaper
+            (mask[k] if rows == r and cols == c else mask[k, :rows, :cols]).bernoulli_(keep)  # select: 0.8 µs, slice: 2.2
         return mask.div_(keep)
 
 

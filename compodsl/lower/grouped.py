@@ -55,6 +55,7 @@ class _Rows:
     per_member: int  # R: rows of the busiest member; the others are padded to it
     counts: tuple[int, ...]  # real rows per member
     start: dict[int, int]  # world index -> its first row
+    real: Tensor | None  # the real rows of the flattened (members x R) layout in order; None: no padding
 
 
 class GroupedPolicy(nn.Module):
@@ -88,7 +89,6 @@ class GroupedPolicy(nn.Module):
         self._rows: dict[tuple[str, tuple[int, ...]], _Rows] = {}
         self._routes: dict[tuple[str, str, tuple[int, ...]], Tensor] = {}
         self._placement_cache: dict[tuple[Any, ...], list[tuple[str, int, int, Tensor, list[int]]]] = {}
-        self._real: dict[tuple[int, ...], Tensor | None] = {}
         self._stacking_cache: dict[tuple[Any, ...], list[int | Tensor] | None] = {}
 
     def forward(self, batch: dict[str, dict[str, Tensor]]) -> dict[str, Tensor]:
@@ -113,36 +113,26 @@ class GroupedPolicy(nn.Module):
         padded output at once (the real rows in one gather; padded action columns
         are zero in the output and in the targets), not member by member: about
         20 fewer autograd nodes a step for reach_positions (docs/compiler.md)."""
+        def rows_of(names: list[str]) -> Tensor:
+            return targets[names[0]] if len(names) == 1 else torch.cat([targets[w] for w in names])
+
         groups, padded = self._run(batch, padded_root=True)
         if padded is None:
-            sums = [F.mse_loss(y.float(), targets[names[0]] if len(names) == 1 else torch.cat([targets[w] for w in names]),
-                               reduction="sum") for names, _, y in groups]
+            sums = [F.mse_loss(y.float(), rows_of(names), reduction="sum") for names, _, y in groups]
             return sums[0] if len(sums) == 1 else torch.stack(sums).sum()
-        y, bsz = padded
+        y, rows = padded
         width = y.shape[-1]
         parts = []  # the targets in the output's row order: member by member, its worlds in order
         for _, idx in self.groups[self.root]:
-            t = targets[self.names[idx[0]]] if len(idx) == 1 else torch.cat([targets[self.names[i]] for i in idx])
+            t = rows_of([self.names[i] for i in idx])
             parts.append(t if t.shape[1] == width else F.pad(t, (0, width - t.shape[1])))
         flat = y.reshape(-1, width)
-        real = self._real_rows(bsz)
-        if real is not None:
-            flat = flat.index_select(0, real)
+        if rows.real is not None:
+            flat = flat.index_select(0, rows.real)
         return F.mse_loss(flat.float(), torch.cat(parts), reduction="sum")
 
-    def _real_rows(self, bsz: tuple[int, ...]) -> Tensor | None:
-        """The real rows of the batched root's flattened output, in row order (None
-        where no row is padding)."""
-        if bsz not in self._real:
-            rows = self._layout(self.root, bsz)
-            order = sorted(rows.start, key=rows.start.__getitem__)
-            padded = any(c != rows.per_member for c in rows.counts)
-            self._real[bsz] = (torch.cat([torch.arange(rows.start[i], rows.start[i] + bsz[i]) for i in order])
-                               if padded else None)
-        return self._real[bsz]
-
     def _run(self, batch: dict[str, dict[str, Tensor]], padded_root: bool
-             ) -> tuple[list[tuple[list[str], list[int], Tensor]], tuple[Tensor, tuple[int, ...]] | None]:
+             ) -> tuple[list[tuple[list[str], list[int], Tensor]], tuple[Tensor, _Rows] | None]:
         """Every family in DAG order; the root's outputs per member, or (with
         `padded_root`, where the root runs batched) as its padded (M, R, A) output."""
         obs = [batch[n] for n in self.names]
@@ -160,7 +150,7 @@ class GroupedPolicy(nn.Module):
                        for j, p in enumerate(self.plans[fam])]
                 y = bf(ins, rows.counts)
                 if fam == self.root and padded_root:
-                    return [], (y, bsz)
+                    return [], (y, rows)
                 if fam == self.root:
                     for k, (_, idx) in enumerate(groups):
                         result.append(([self.names[i] for i in idx], [bsz[i] for i in idx],
@@ -228,7 +218,9 @@ class GroupedPolicy(nn.Module):
                 for i in idx:
                     start[i] = at
                     at += bsz[i]
-            self._rows[key] = _Rows(r, tuple(counts), start)
+            real = (torch.cat([torch.arange(at, at + c) for at, c in zip(range(0, len(counts) * r, r), counts, strict=True)])
+                    if any(c != r for c in counts) else None)
+            self._rows[key] = _Rows(r, tuple(counts), start, real)
         return self._rows[key]
 
     def _placements(self, fam: str, j: int, fields: tuple[str, ...], rows: _Rows, bsz: tuple[int, ...],
