@@ -16,7 +16,7 @@ import operator
 from collections.abc import Callable, Iterator
 from typing import Annotated, Any, Literal, Union
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr
 
 from compodsl.spans import Span
 
@@ -421,6 +421,7 @@ class Spec(Node):
     file: str = Field(default="<string>", exclude=True)
     decls: tuple[Decl, ...] = ()
     library: dict[str, Spec] = Field(default_factory=dict, exclude=True)
+    _names: tuple[tuple[Decl, ...], dict[str, NamedDecl]] | None = PrivateAttr(default=None)
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Spec):
@@ -439,10 +440,16 @@ class Spec(Node):
                 yield d
 
     def local(self, name: str) -> NamedDecl | None:
-        for d in self.named():
-            if d.name == name:
-                return d
-        return None
+        """The first declaration of that name in this file, through an index built
+        once per `decls` tuple (a scan per lookup made per-value lookups, such as
+        shape inference reading each of 1,000 tasks, quadratic)."""
+        index = self._names
+        if index is None or index[0] is not self.decls:  # built, or rebuilt after a model_copy
+            names: dict[str, NamedDecl] = {}
+            for d in self.named():
+                names.setdefault(d.name, d)
+            index = self._names = (self.decls, names)
+        return index[1].get(name)
 
     def lookup(self, path: str) -> NamedDecl | None:
         """The declaration a dotted path names, following import aliases."""

@@ -130,3 +130,28 @@ def test_a_robot_dov_may_declare_its_robots_in_place() -> None:
     assert a.robots == b.robots and list(b.robots) == ["arm2", "arm3"]
     assert {n: f.fact for n, f in a.fields.items()} == {n: f.fact for n, f in b.fields.items()}
     assert b.families["robot"].member("arm3").out == (3,)
+
+
+def test_spec_lookups_read_an_index_built_once_per_decls(monkeypatch: pytest.MonkeyPatch) -> None:
+    """`Spec.local` scans the declarations once, not per lookup (a scan per lookup made
+    shape inference over a 1,000-value universe quadratic: bench/compile_scale.py); the
+    first declaration of a name wins, as the scan's did, and a `model_copy` with new
+    declarations gets a fresh index."""
+    spec = compodsl.parse(universe_text(10), "u.compo")
+    scans = 0
+    named = compodsl.ir.Spec.named
+
+    def counting(self: compodsl.ir.Spec) -> Iterator[compodsl.ir.NamedDecl]:
+        nonlocal scans
+        scans += 1
+        return named(self)
+
+    monkeypatch.setattr(compodsl.ir.Spec, "named", counting)
+    decls = list(named(spec))
+    assert all(spec.local(d.name) is next(e for e in decls if e.name == d.name) for d in decls)
+    assert spec.local("no_such_name") is None
+    assert scans == 1
+    first = decls[0]
+    copy = spec.model_copy(update={"decls": (first.model_copy(update={"name": "renamed"}), *spec.decls)})
+    assert copy.local("renamed") is not None and spec.local("renamed") is None
+    assert scans == 2
