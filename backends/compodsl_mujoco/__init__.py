@@ -34,6 +34,9 @@ SHAPES = {"box": mujoco.mjtGeom.mjGEOM_BOX, "sphere": mujoco.mjtGeom.mjGEOM_SPHE
           "capsule": mujoco.mjtGeom.mjGEOM_CAPSULE, "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER}
 # Smallest offscreen buffer: enough for the cameras and for `render()` figures.
 MIN_OFFSCREEN = (640, 480)
+# pybullet TinyRenderer's default Phong coefficients (its shader's constructor), which the
+# MuJoCo headlight copies so that both backends draw a colour at the same grey level.
+TINY_AMBIENT, TINY_DIFFUSE, TINY_SPECULAR = 0.6, 0.35, 0.05
 
 # Kinds this backend refuses, with why; everything the core lowers is supported.
 REFUSED: dict[str, str] = {
@@ -102,6 +105,7 @@ def build_spec(scene: Scene, state: InitialState | None = None) -> mujoco.MjSpec
     h = max([c.height for c in scene.cameras] + [MIN_OFFSCREEN[1]])
     spec.visual.global_.offwidth = w
     spec.visual.global_.offheight = h
+    _light_like_tiny_renderer(spec, scene)
     spec.stat.extent = 2.0
     spec.stat.center = [0.0, 0.0, 0.0]
     positions = state.positions if state is not None else {}
@@ -134,6 +138,19 @@ def build_spec(scene: Scene, state: InitialState | None = None) -> mujoco.MjSpec
             spec.add_sensor(name=f"{el.fingertip}/linvel", type=mujoco.mjtSensor.mjSENS_FRAMELINVEL,
                             objtype=mujoco.mjtObj.mjOBJ_SITE, objname=el.fingertip)
     return spec
+
+
+def _light_like_tiny_renderer(spec: mujoco.MjSpec, scene: Scene) -> None:
+    """Light the scene the way pybullet's `ER_TINY_RENDERER` does, so one spec's images
+    look alike in both backends: Phong with ambient 0.6, diffuse 0.35 and specular 0.05.
+    MuJoCo's default headlight (ambient 0.1, diffuse 0.4, specular 0.5) drew a black block
+    at 61 grey levels, a white arm at 108 and the floor at 119-176 with a highlight.
+    The headlight looks along the camera; a declared light takes the diffuse part, as
+    pybullet's `lightDirection` / `lightDiffuseCoeff` do."""
+    hl = spec.visual.headlight
+    hl.ambient = [TINY_AMBIENT] * 3
+    hl.diffuse = [0.0 if scene.lights else TINY_DIFFUSE] * 3
+    hl.specular = [TINY_SPECULAR] * 3
 
 
 def _add_body(parent: Any, body: Body, el: SceneElement, pos: Any) -> Any:

@@ -250,6 +250,31 @@ def test_every_task_object_stands_out_from_the_floor(spec_file: str, world: str,
     assert not low, f"{world} on {backend}: task objects hardly differ from the floor: {low}"
 
 
+PARITY_WORLDS = [(REACH_COLORS, "arm4/black"), ("specs/modular/visual_manipulation.compo", "arm3/push"),
+                 ("specs/modular/visual_manipulation.compo", "arm3/peg")]
+
+
+@pytest.mark.parametrize(("spec_file", "world"), PARITY_WORLDS, ids=[w for _, w in PARITY_WORLDS])
+def test_both_renderers_draw_each_element_alike(spec_file: str, world: str) -> None:
+    """One spec, one seed: every element's mean colour in MuJoCo's image is within 40
+    grey levels (per channel) of pybullet's. Under MuJoCo's default headlight the
+    reach_colors floor drew at 140 against 215, the white arm at 108 against 197 and
+    the black block at 30 against 0, and up to 95 levels apart
+    (docs/backends.md, session 17)."""
+    means = {}
+    for backend in BACKENDS:
+        env = env_for(spec_file, world, backend)
+        env.reset(seed=1)
+        cam = env.scene.cameras[0]
+        rgb, seg = env.sim.render(cam).astype(float), env.sim.segmentation(cam)
+        means[backend] = {e.name: rgb[seg == i + 1].mean(axis=0) for i, e in enumerate(env.scene.elements)
+                          if (seg == i + 1).sum() >= 4}
+    mj, pb = (means[b] for b in BACKENDS)
+    assert set(mj) == set(pb) and len(mj) >= 3
+    apart = {n: float(np.abs(mj[n] - pb[n]).max()) for n in mj}
+    assert max(apart.values()) <= 40, f"{world}: grey levels apart per element: {apart}"
+
+
 def test_render_cli_writes_a_grid(tmp_path: Path) -> None:
     out = tmp_path / "grid.png"
     r = cli("render", REACH_COLORS, "--world", "arm3/red", "--world", "arm4/black", "--backend", "pybullet",

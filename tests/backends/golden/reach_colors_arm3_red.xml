@@ -9,6 +9,7 @@
 
   <visual>
     <quality shadowsize="0" offsamples="0"/>
+    <headlight ambient="0.6 0.6 0.6" diffuse="0.35 0.35 0.35" specular="0.05 0.05 0.05"/>
   </visual>
 
   <worldbody>
