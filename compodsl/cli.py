@@ -409,7 +409,7 @@ def run_(
     backend: BackendOption = "mujoco",
     budget: Annotated[Budget, typer.Option("--budget", help="The train block's budget.")] = Budget.quick,
     seed: Annotated[int, typer.Option("--seed", help="Run seed (data, initial weights, shuffling).")] = 0,
-    out: Annotated[Path | None, typer.Option("--out", help="Run folder (default runs/SPEC/BACKEND-BUDGET-seedN).")] = None,
+    out: Annotated[Path | None, typer.Option("-o", "--out", help="Run folder (default runs/SPEC/BACKEND-BUDGET-seedN).")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --out from its last checkpoint.")] = False,
     workers: Annotated[int, typer.Option("--workers", help="Processes for collection and evaluation "
                                          "(0: one per CPU at the full budget, inline at quick).")] = 0,

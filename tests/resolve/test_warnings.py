@@ -51,7 +51,8 @@ def test_an_error_beside_a_warning_still_fails(spec_file: Path) -> None:
 def test_the_cli_prints_a_warning_as_a_diagnostic_not_a_python_warning(spec_file: Path) -> None:
     """`compodsl run` meets warnings through the Python API (`compodsl.compile`); the user sees
     the diagnostic alone, not Python's `…/compodsl/program.py:152: CompoWarning:` prefix."""
-    out = subprocess.run([sys.executable, "-m", "compodsl", "run", str(spec_file), "--out", str(spec_file.parent / "o")],
+    # `-o` as in `graph`, `export` and `render` (an unknown option would exit 2, not 1)
+    out = subprocess.run([sys.executable, "-m", "compodsl", "run", str(spec_file), "-o", str(spec_file.parent / "o")],
                          capture_output=True, text=True, cwd=spec_file.parent)
     assert out.returncode == 1 and "E302" in out.stderr  # the spec has no universe to run
     assert out.stderr.startswith("puck.compo:2:") and "warning[W209]" in out.stderr
