@@ -1,0 +1,68 @@
+"""How precise is a run's held-out figure? The report measures each world on the spec's 4 test
+positions, one episode each, so one failed episode moves a world's mean by a quarter of its error.
+For a finished `compodsl run` of a reaching spec, this rolls the given worlds' composed policies out
+from N other block layouts (evaluation seed 7, which `compodsl run` never uses), in lockstep, and
+prints per world the mean and median final distance (the spec's metric: the mean over the last 5
+steps), the share of episodes over 0.15 m, and for those: the nearest block at the end (within 0.15 m;
+else "none") and the target distance at steps 50, 80 and 100 (reached, then lost; or never reached).
+
+    MUJOCO_GL=egl python docs/results/chapter3/probes/many_layouts.py SPEC RUN_DIR N WORLD [WORLD ...]
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import warnings
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+from common import finished_run
+
+from compodsl.runtime.collect import policy_of
+from compodsl.runtime.evaluate import Actor, rollout, test_seed
+
+EVAL_SEED = 7
+LAST = 5
+
+
+def reader(env, tip: str, blocks: list[str]):
+    """The fingertip's (x, y), then every block's, after a step."""
+    return lambda: np.array([env.sim.site_position(tip)[:2]] + [env.sim.element_position(b)[:2] for b in blocks])
+
+
+def main(spec: str, run: Path, n: int, worlds: list[str]) -> None:
+    r = finished_run(spec, run)
+    out = {}
+    for world in worlds:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            envs = [r.program.make_env(world, r.identity["backend"]) for _ in range(n)]
+        scene = envs[0].scene
+        blocks = [e.name for e in scene.elements if e.kind == "block"]
+        k = blocks.index(scene.task.target)
+
+        tip = scene.robot.fingertip
+        act = Actor(policy=policy_of(r.setup, world, str(r.final)))
+        runs = rollout(envs, act, [test_seed(EVAL_SEED, p, 0) for p in range(n)], [reader(e, tip, blocks) for e in envs])
+        final, near, trend = [], [], []
+        for steps in runs:
+            xy = np.array(steps)  # (T, 1 + blocks, 2)
+            dist = np.linalg.norm(xy[:, 1:] - xy[:, :1], axis=-1)  # (T, blocks)
+            end = dist[-LAST:].mean(axis=0)
+            final.append(float(end[k]))
+            near.append(blocks[int(end.argmin())] if end.min() < 0.15 else "none")
+            trend.append([round(float(dist[t, k]), 3) for t in (49, 79, len(dist) - 1)])
+        d = np.array(final)
+        bad = d > 0.15
+        out[world] = {"mean": round(float(d.mean()), 3), "median": round(float(np.median(d)), 3),
+                      "sd": round(float(d.std(ddof=1)), 3), "over_0.15": round(float(bad.mean()), 3),
+                      "failures_end_near": dict(Counter(b for b, f in zip(near, bad, strict=True) if f)),
+                      "failures_at_50_80_100": [t for t, f in zip(trend, bad, strict=True) if f]}
+        print(world, {key: v for key, v in out[world].items() if key != "failures_at_50_80_100"}, flush=True)
+    (run / "many_layouts.json").write_text(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main(sys.argv[1], Path(sys.argv[2]), int(sys.argv[3]), sys.argv[4:])
