@@ -220,7 +220,11 @@ def markdown(report: dict[str, Any], evaluations: Sequence[dict[str, Any]], univ
         cells = ["**mean**"] + [_fmt(ev["values"], m, allidx) for m in cols]
         if thesis:
             cells += [f"{np.mean([r[i] for r in thesis[1]]):.2f}" for i in range(3)]
-        lines += ["| " + " | ".join(cells) + " |", ""]
+        lines.append("| " + " | ".join(cells) + " |")
+        if len(allidx) > 1:  # one failed episode of four moves the mean by a quarter of its error
+            cells = ["standard error"] + [_se(ev["values"], m) for m in cols]
+            lines.append("| " + " | ".join(cells + [""] * (3 if thesis else 0)) + " |")
+        lines.append("")
     lines += ["## Every world (mean over test positions)", "",
               "| world | split | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
     for ev in evaluations:
@@ -247,6 +251,12 @@ def report_split(report: dict[str, Any], world: str) -> str:
 def _fmt(values: dict[str, list[float]], method: str, idx: list[int]) -> str:
     v = values.get(method)
     return "—" if v is None else f"{np.mean([v[i] for i in idx]):.3f}"
+
+
+def _se(values: dict[str, list[float]], method: str) -> str:
+    """Standard error of a method's mean over its episodes (sample sd / sqrt(n))."""
+    v = values.get(method)
+    return "—" if v is None else f"{np.std(v, ddof=1) / np.sqrt(len(v)):.3f}"
 
 
 def _plots(folder: Path, report: dict[str, Any], histories: Sequence[dict[str, Any]], methods: Sequence[str]) -> None:

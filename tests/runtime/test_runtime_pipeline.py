@@ -8,8 +8,10 @@ from __future__ import annotations
 import csv
 import errno
 import json
+import math
 import os
 import shutil
+import statistics
 import warnings
 from pathlib import Path
 from types import SimpleNamespace
@@ -49,7 +51,15 @@ def test_quick_run_of_reach_positions(tmp_path: Path, backend: str) -> None:
     assert max(r["value"] for r in rep["reference"]) < 0.1
     for name in ("report.md", "metrics.csv", "manifest.json", "plots/training_loss.png", "plots/evaluation.png"):
         assert (out / name).stat().st_size > 0, name
-    assert "Held-out world `arm4/black`" in (out / "report.md").read_text()
+    md = (out / "report.md").read_text().splitlines()
+    assert "## Held-out world `arm4/black`, per test position" in md
+    # under the held-out mean, its standard error over the episodes (here 4 test positions)
+    with (out / "metrics.csv").open() as f:
+        held = [float(r["value"]) for r in csv.DictReader(f) if r["world"] == "arm4/black" and r["method"] == "composed"]
+    head = [c.strip() for c in next(ln for ln in md if ln.startswith("| test position")).split("|")]
+    se_row = [c.strip() for c in next(ln for ln in md if ln.startswith("| standard error")).split("|")]
+    assert len(head) == len(se_row) and len(held) == 4
+    assert se_row[head.index("composed")] == f"{statistics.stdev(held) / math.sqrt(len(held)):.3f}"
     # Fig 3.9: the held-out world's final frames, every method at every test position
     assert rep["final_frames"] == "plots/final_frames.png" and (out / rep["final_frames"]).stat().st_size > 0
     frames = sorted(p.name for p in (out / "frames" / "arm4_black").iterdir())
