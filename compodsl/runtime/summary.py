@@ -111,9 +111,9 @@ def summarize(reports: Sequence[tuple[str, dict[str, Any]]]) -> list[Group]:
         seeds = [m[1]["seed"] for m in members]
         twice = sorted({s for s in seeds if seeds.count(s) > 1})
         if twice:
-            runs = [w for w, rep in members if rep["seed"] in twice]
-            raise SummaryError(f"{spec} on {backend} ({budget}): seed {twice[0]} twice ({', '.join(runs)}); "
-                               "pass one run per seed")
+            clashes = "; ".join(f"seed {s}: " + ", ".join(w for w, rep in members if rep["seed"] == s) for s in twice)
+            raise SummaryError(f"{spec} on {backend} ({budget}): more than one run of a seed ({clashes}); "
+                               "pass one run per seed (runs of the same spec from two trees: summarise each apart)")
         cells: dict[tuple[str, str], list[float]] = {}
         meta: dict[tuple[str, str], tuple[str, str]] = {}
         for _, rep in members:

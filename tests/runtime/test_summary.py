@@ -61,8 +61,11 @@ def test_a_changed_spec_is_noted_and_a_seed_twice_is_refused(tmp_path: Path, run
     (mj, _) = summarize(load_reports([*runs, changed]))
     assert mj.spec_sha256 == ("a", "c")
     again = report(tmp_path / "mj0b", 0, "mujoco", 0.3, 1.0, 0.1)
-    with pytest.raises(SummaryError, match="seed 0 twice"):
+    with pytest.raises(SummaryError, match="more than one run of a seed") as err:
         summarize(load_reports([*runs, again]))
+    # only the clashing seed's runs are named, not every run of the group
+    clash = str(err.value).partition("(")[2]
+    assert "mj0b" in clash and "mj0" in clash.replace("mj0b", "") and "mj1" not in clash
 
 
 def test_cli_tables_json_and_usage_errors(tmp_path: Path, runs: list[Path]) -> None:
