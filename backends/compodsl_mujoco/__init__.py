@@ -143,10 +143,11 @@ def build_spec(scene: Scene, state: InitialState | None = None) -> mujoco.MjSpec
 def _light_like_tiny_renderer(spec: mujoco.MjSpec, scene: Scene) -> None:
     """Light the scene the way pybullet's `ER_TINY_RENDERER` does, so one spec's images
     look alike in both backends: Phong with ambient 0.6, diffuse 0.35 and specular 0.05.
-    MuJoCo's default headlight (ambient 0.1, diffuse 0.4, specular 0.5) drew a black block
-    at 61 grey levels, a white arm at 108 and the floor at 119-176 with a highlight.
-    The headlight looks along the camera; a declared light takes the diffuse part, as
-    pybullet's `lightDirection` / `lightDiffuseCoeff` do."""
+    MuJoCo's default headlight (ambient 0.1, diffuse 0.4, specular 0.5) drew reach_colors'
+    floor at 140 grey levels, a white arm at 108 and the black block at 30, against
+    pybullet's 215, 197 and 0 (docs/backends.md). The headlight looks along the camera;
+    a declared light takes the diffuse part, as pybullet's `lightDirection` /
+    `lightDiffuseCoeff` do."""
     hl = spec.visual.headlight
     hl.ambient = [TINY_AMBIENT] * 3
     hl.diffuse = [0.0 if scene.lights else TINY_DIFFUSE] * 3

@@ -2,7 +2,7 @@
 positions, one episode each, so one failed episode moves a world's mean by a quarter of its error.
 For a finished `compodsl run` of a reaching spec, this rolls the given worlds' composed policies out
 from N other block layouts (evaluation seed 7, which `compodsl run` never uses), in lockstep, and
-prints per world the mean and median final distance (the spec's metric: the mean over the last 5
+prints per world the mean and median final distance (the spec's metric: the mean over its last k
 steps), the share of episodes over 0.15 m, and for those: the nearest block at the end (within 0.15 m;
 else "none") and the target distance at steps 50, 80 and 100 (reached, then lost; or never reached).
 
@@ -15,7 +15,9 @@ import json
 import sys
 import warnings
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from common import finished_run
@@ -24,10 +26,9 @@ from compodsl.runtime.collect import policy_of
 from compodsl.runtime.evaluate import Actor, rollout, test_seed
 
 EVAL_SEED = 7
-LAST = 5
 
 
-def reader(env, tip: str, blocks: list[str]):
+def reader(env: Any, tip: str, blocks: list[str]) -> Callable[[], np.ndarray]:
     """The fingertip's (x, y), then every block's, after a step."""
     return lambda: np.array([env.sim.site_position(tip)[:2]] + [env.sim.element_position(b)[:2] for b in blocks])
 
@@ -41,16 +42,14 @@ def main(spec: str, run: Path, n: int, worlds: list[str]) -> None:
             envs = [r.program.make_env(world, r.identity["backend"]) for _ in range(n)]
         scene = envs[0].scene
         blocks = [e.name for e in scene.elements if e.kind == "block"]
-        k = blocks.index(scene.task.target)
-
-        tip = scene.robot.fingertip
+        k, tip = blocks.index(scene.task.target), scene.robot.fingertip
         act = Actor(policy=policy_of(r.setup, world, str(r.final)))
         runs = rollout(envs, act, [test_seed(EVAL_SEED, p, 0) for p in range(n)], [reader(e, tip, blocks) for e in envs])
         final, near, trend = [], [], []
         for steps in runs:
             xy = np.array(steps)  # (T, 1 + blocks, 2)
             dist = np.linalg.norm(xy[:, 1:] - xy[:, :1], axis=-1)  # (T, blocks)
-            end = dist[-LAST:].mean(axis=0)
+            end = dist[-r.plan.metric_last:].mean(axis=0)
             final.append(float(end[k]))
             near.append(blocks[int(end.argmin())] if end.min() < 0.15 else "none")
             trend.append([round(float(dist[t, k]), 3) for t in (49, 79, len(dist) - 1)])
