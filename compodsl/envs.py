@@ -590,6 +590,8 @@ def make_env(spec: ir.Spec | str | Path, world: World | str, backend: str | Back
 
 # Observation kinds a backend's batch stepper may gather for all its worlds at once.
 BATCH_KINDS = ("joint_positions", "joint_velocities", "fingertip_position", "fingertip_velocity")
+# the batch arrays laid out in one buffer each pair, the two halves of one batch write
+_STATE_PAIRS = (("joint_positions", "joint_velocities"), ("fingertip_position", "fingertip_velocity"))
 
 
 class _Group:
@@ -728,8 +730,16 @@ class MultiWorldEnv:
     def __init__(self, envs: Sequence[CompoEnv]) -> None:
         self.envs = list(envs)
         self.n = len(self.envs)
-        self.t = np.zeros(self.n, dtype=np.int64)
         self.horizon = np.array([e.scene.settings.horizon for e in self.envs])
+        # the batch's step count, and per world the count at which its episode is truncated: one
+        # comparison a step (a per-world step counter would take an increment too)
+        self._clock = 0
+        self._deadline = self.horizon.copy()
+        self._first_deadline = int(self._deadline.min()) if self.n else 0
+        self._none_due = np.zeros(self.n, dtype=bool)
+        self._none_due.flags.writeable = False
+        self._not_terminated = np.zeros(self.n, dtype=bool)  # no spec declares a terminal state
+        self._not_terminated.flags.writeable = False
         by_signature: dict[tuple[Any, ...], list[int]] = {}
         for i, e in enumerate(self.envs):
             sig = (tuple((n, e.sources[k].shape, np.dtype(e.sources[k].dtype).str) for n, k in e.fields),
@@ -750,11 +760,13 @@ class MultiWorldEnv:
                                      f"{e.scene.world} but {shape} {np.dtype(dtype)} in another")
                 shapes[key] = (tuple(max(a, b) for a, b in zip(shape, src.shape, strict=True)), dtype)
         self.storage: dict[str, Array] = {}
-        joints = [shapes.get(key) for key in ("joint_positions", "joint_velocities")]
-        if joints[0] is not None and joints[0] == joints[1]:
-            # one buffer for both, so a batch stepper writes them with one assignment (`JointArrays`)
-            both = np.zeros((2, self.n, *joints[0][0]), dtype=joints[0][1])
-            self.storage["joint_positions"], self.storage["joint_velocities"] = both[0], both[1]
+        for pair in _STATE_PAIRS:
+            first, second = (shapes.get(key) for key in pair)
+            if first is not None and first == second:
+                # one buffer for both, so a batch stepper writes them with one assignment (`JointArrays`)
+                # or one kinematics call (`PlanarBatch`)
+                both = np.zeros((2, self.n, *first[0]), dtype=first[1])
+                self.storage[pair[0]], self.storage[pair[1]] = both[0], both[1]
         self.storage |= {key: np.zeros((self.n, *shape), dtype=dtype) for key, (shape, dtype) in shapes.items()
                          if key not in self.storage}
         self.groups: list[_Group] = []
@@ -766,20 +778,23 @@ class MultiWorldEnv:
         self._where = {int(i): (g, j) for g in self.groups for j, i in enumerate(g.index)}
         self.obs = [{name: g.buffers[key][j] for name, key in g.field_keys.items()} for g, j in
                     (self._where[i] for i in range(self.n))]
-        # controls: the worlds' actions concatenated in row order, clipped in one operation
-        sizes = [len(self.envs[i]._low) for i in self.order]
+        # controls: the worlds' actions concatenated as given (world order) and clipped in one
+        # operation, then scattered to their rows of `ctrl` (one indexed assignment, which also
+        # puts the worlds in row order); when every world is its own row and as wide as `ctrl`,
+        # the clip writes `ctrl` directly
+        sizes = [len(e._low) for e in self.envs]
         width = max(sizes, default=0)
         self.ctrl = np.zeros((self.n, width))
         self._in = np.zeros(sum(sizes))
-        self._low = np.concatenate([self.envs[i]._low for i in self.order]) if sizes else self._in.copy()
-        self._high = np.concatenate([self.envs[i]._high for i in self.order]) if sizes else self._in.copy()
-        if all(n == width for n in sizes):
+        self._low = np.concatenate([e._low for e in self.envs]) if sizes else self._in.copy()
+        self._high = np.concatenate([e._high for e in self.envs]) if sizes else self._in.copy()
+        self._identity = self.order == list(range(self.n))
+        if self._identity and all(n == width for n in sizes):
             self._clipped, self._scatter = self.ctrl.reshape(-1), None
         else:
             self._clipped = np.zeros(sum(sizes))
-            self._scatter = np.concatenate([r * width + np.arange(n) for r, n in enumerate(sizes)])
+            self._scatter = np.concatenate([self.row[i] * width + np.arange(n) for i, n in enumerate(sizes)])
         self._ctrl_flat = self.ctrl.reshape(-1)
-        self._identity = self.order == list(range(self.n))
         segment: dict[str, _Segment] = {}  # backend -> its rows
         for b in backends:
             rows = [r for r, i in enumerate(self.order) if self.envs[i].backend == b]
@@ -809,15 +824,17 @@ class MultiWorldEnv:
         self.envs[i].reset(seed=seed)
         g, j = self._where[i]
         g.after_reset(j)
-        self.t[i] = 0
+        self._deadline[i] = self._clock + self.horizon[i]
+        self._first_deadline = int(self._deadline.min())
         return self.obs[i]
 
     def step(self, actions: Sequence[Array]) -> tuple[list[dict[str, Array]], Array, Array, Array, dict[str, Any]]:
         """Step every world once with its action; returns (observations, rewards,
-        terminated, truncated, info) with `info["faults"]` mapping world -> fault."""
+        terminated, truncated, info) with `info["faults"]` mapping world -> fault.
+        The flag arrays may be shared between steps and read-only: copy one to change it."""
         if len(actions) != self.n:
             raise ValueError(f"{len(actions)} actions for {self.n} worlds")
-        np.concatenate(actions if self._identity else [actions[i] for i in self.order], out=self._in)
+        np.concatenate(actions, out=self._in)
         clipped = self._clipped
         np.minimum(np.maximum(self._in, self._low, out=clipped), self._high, out=clipped)
         if self._scatter is not None:
@@ -832,9 +849,12 @@ class MultiWorldEnv:
         reward = self._rows_rewards()
         if not self._identity:
             reward = reward[self.row]
-        self.t += 1
-        truncated = self.t >= self.horizon
-        if faults or not math.isfinite(np.add.reduce(reward)):
+        self._clock += 1
+        # the comparison only once some world's deadline is due; the other steps share one all-False array
+        truncated = self._deadline <= self._clock if self._clock >= self._first_deadline else self._none_due
+        # a NaN or Inf cost makes the sum non-finite; summed as Python floats, cheaper than a numpy reduction
+        if faults or not math.isfinite(sum(reward.tolist())):
+            truncated = truncated.copy()
             bad = ~np.isfinite(reward)
             reward[bad] = 0.0
             for i in np.nonzero(bad)[0].tolist():
@@ -843,7 +863,12 @@ class MultiWorldEnv:
                 warnings.warn(f"world {self.envs[i].scene.world}: {why}; episode truncated", RuntimeWarning,
                               stacklevel=2)
                 truncated[i] = True
-        return self.obs, reward, np.zeros(self.n, dtype=bool), truncated, {"faults": faults}
+        return self.obs, reward, self._not_terminated, truncated, {"faults": faults}
+
+    @property
+    def t(self) -> Array:
+        """Each world's steps since its reset."""
+        return self._clock - (self._deadline - self.horizon)
 
     def _rows_rewards(self) -> Array:
         """Every row's reward (minus its cost), in row order: one set of batch

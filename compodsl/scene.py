@@ -1016,17 +1016,28 @@ class PlanarChain:
 class PlanarBatch:
     """The fingertips of many planar chains (possibly of different lengths)
     from their padded joint arrays, written in place: the batch steppers' one
-    kinematics computation for all their worlds, six ufunc calls into
-    buffers allocated once, however many worlds there are (a numpy call on
-    arrays this small costs its dispatch, so fewer calls is what makes it fast).
+    kinematics computation for all their worlds, three ufunc calls into
+    buffers allocated once, however many worlds there are. A numpy call on
+    arrays this small costs its dispatch, more so right after an engine's
+    step has evicted numpy from the caches, so fewer calls is what makes it fast.
 
-    Link vectors are complex numbers o = x + iy, so rotating by theta is
-    multiplying by e^{i theta}: the tip is base + sum_i o_i e^{i theta_i} and
-    its velocity i sum_i omega_i o_i e^{i theta_i} (d/dt e^{i theta} = i omega
-    e^{i theta}), each one row-wise dot product (`np.vecdot`, which conjugates
-    its first argument, hence the stored conjugates). The base rides along as
-    an extra link whose phase stays 0; padding columns have zero offsets and
-    add nothing."""
+    Link vectors are complex numbers o = |o| e^{i phi}, so rotating a link
+    by theta is multiplying by e^{i theta}: the tip is base + sum_i x_i with
+    x_i = o_i e^{i theta_i} = exp(log|o_i| + i (theta_i + phi_i)), and its
+    velocity sum_i (i omega_i) x_i (d/dt e^{i theta} = i omega e^{i theta}).
+    Per step: (1) the joint angles and velocities summed along the chain,
+    theta and omega, written into the imaginary parts of the exponents and
+    of the velocity weights i omega; (2) one `exp` gives every
+    exp(log|o_i| + i theta_i) = x_i e^{-i phi_i}; (3) one `matmul` of those
+    against two columns per link, e^{i phi} and i omega e^{i phi}, sums the
+    tips and their velocities. A chain with a bent link (phi != 0) costs one
+    more call, the product i omega e^{i phi}; straight links (every shipped
+    arm) need none. The base rides along as an extra link whose exponent is
+    log(base) and whose velocity weight stays 0; padding links have |o| = 0,
+    so exp(-inf + i theta) = 0 adds nothing. Both sums go straight into the
+    outputs, and the two cumulative sums are one call, when each pair shares
+    a buffer (`stacked`; the multi-world env lays them out so), else a call
+    per array."""
 
     def __init__(self, chains: Sequence[PlanarChain], width: int) -> None:
         k, w = len(chains), width
@@ -1035,43 +1046,78 @@ class PlanarBatch:
             links[j, :len(c.offsets)] = c.offsets[:, 0] + 1j * c.offsets[:, 1]
             links[j, w] = complex(c.base[0], c.base[1])
         self.height = np.array([c.base[2] + c.offsets[:, 2].sum() for c in chains], dtype=float)
-        self._links_conj = links.conj()
-        self._turned_conj = (1j * links[:, :w]).conj()  # conj(i o): the velocity's links
-        self._phase = np.zeros((k, w + 1), dtype=complex)  # i theta; the base's column stays 0
-        self._phase_angles = self._phase.imag[:, :w]
-        self._rotation = np.zeros((k, w + 1), dtype=complex)  # e^{i theta}
-        self._link_rotation = self._rotation[:, :w]
-        self._omega = np.zeros((k, w))
-        self._weighted = np.zeros((k, w), dtype=complex)
-        self._tip: np.ndarray | None = None
-        self._velocity: np.ndarray | None = None
+        # per link: the exponent log|o| + i theta, the tip's column e^{i phi}, the velocity's
+        # column i omega e^{i phi}, and (bent links only) i omega before the product
+        self._terms = np.zeros((k, w + 1, 4), dtype=complex)
+        with np.errstate(divide="ignore"):
+            self._terms[:, :, 0] = np.log(np.abs(links)) + 0j  # padding (and a base at 0): -inf
+        self._terms[:, w, 0] += 1j * np.angle(links[:, w])  # the base's phase, never overwritten
+        turn = np.exp(1j * np.angle(links[:, :w]))  # e^{i phi}; 1 for straight links
+        self._terms[:, :w, 1], self._terms[:, w, 1] = turn, 1.0
+        self._bent = None if np.all(turn == 1.0) else turn
+        self._x = np.zeros((k, 1, w + 1), dtype=complex)
+        self._inputs: tuple[tuple[np.ndarray, np.ndarray], ...] = ()
+        self._outputs: tuple[np.ndarray, ...] = ()
 
-    def start(self, pos: np.ndarray, vel: np.ndarray) -> None:
-        """Bind the (k, 3) float outputs that `write` fills, as complex views of
-        their (x, y) columns so that the sums land in them directly, and set
-        the columns that never change (the tip's height, its vertical velocity)."""
+    def start(self, q: np.ndarray, qd: np.ndarray, pos: np.ndarray, vel: np.ndarray) -> None:
+        """Bind the (k, width) joint arrays that `write` reads and the (k, 3)
+        float outputs it fills, these as complex views of their (x, y)
+        columns so that the sums land in them directly, and set the columns
+        that never change (the tip's height, its vertical velocity)."""
         pos[:, 2] = self.height
         vel[:, 2] = 0.0
-        self._tip, self._velocity = (_complex_xy(a) for a in (pos, vel))
+        w = q.shape[1]
+        theta = self._terms[:, :w, 0].imag
+        omega = self._terms[:, :w, 3 if self._bent is not None else 2].imag
+        joints, sums = stacked(q, qd), stacked(theta, omega)
+        assert sums is not None  # two channels of one buffer
+        self._inputs = ((joints, sums),) if joints is not None else ((q, theta), (qd, omega))
+        tip, velocity = _complex_xy(pos), _complex_xy(vel)
+        both = stacked(tip, velocity)
+        if both is not None:  # (2, k) -> the (k, 1, 2) a matmul of (k, 1, w+1) by (k, w+1, 2) writes
+            self._outputs = (both.transpose(1, 0)[:, None, :],)
+        else:
+            self._outputs = (tip[:, None, None], velocity[:, None, None])
 
-    def write(self, q: np.ndarray, qd: np.ndarray, finite: bool = False) -> None:
+    def write(self, finite: bool = False) -> None:
         """The bound outputs <- fingertip positions and velocities in the plane
-        for joint angles and velocities q, qd (k, width). `finite`: the caller
-        has checked every value is finite, so numpy's invalid-value warning
+        for the bound joint angles and velocities. `finite`: the caller has
+        checked every value is finite, so numpy's invalid-value warning
         (which a diverged world would raise; the batch reports its fault) need
         not be silenced, which costs as much as a ufunc call."""
-        assert self._tip is not None and self._velocity is not None, "PlanarBatch.start binds the outputs first"
-        rotation = self._rotation
-        np.add.accumulate(q, axis=1, out=self._phase_angles)
+        assert self._outputs, "PlanarBatch.start binds the arrays first"
+        terms, x = self._terms, self._x
+        for joints, out in self._inputs:
+            np.add.accumulate(joints, axis=-1, out=out)
+        if self._bent is not None:
+            w = self._bent.shape[1]
+            np.multiply(terms[:, :w, 3], self._bent, out=terms[:, :w, 2])
         if finite:
-            np.exp(self._phase, out=rotation)
+            np.exp(terms[:, None, :, 0], out=x)
         else:
             with np.errstate(invalid="ignore"):
-                np.exp(self._phase, out=rotation)
-        np.vecdot(self._links_conj, rotation, out=self._tip)
-        np.add.accumulate(qd, axis=1, out=self._omega)
-        np.multiply(self._omega, self._turned_conj, out=self._weighted)
-        np.vecdot(self._weighted, self._link_rotation, out=self._velocity)
+                np.exp(terms[:, None, :, 0], out=x)
+        if len(self._outputs) == 1:
+            np.matmul(x, terms[:, :, 1:3], out=self._outputs[0])
+        else:
+            for c, out in enumerate(self._outputs):
+                np.matmul(x, terms[:, :, 1 + c:2 + c], out=out)
+
+
+def stacked(a: np.ndarray, b: np.ndarray) -> np.ndarray | None:
+    """Two arrays of one shape, dtype and strides inside one allocation as a
+    single (2, ...) view (a then b), so that one ufunc call covers both; None
+    when they are not laid out so."""
+    if a.shape != b.shape or a.dtype != b.dtype or a.strides != b.strides or _root(a) is not _root(b):
+        return None
+    gap = b.__array_interface__["data"][0] - a.__array_interface__["data"][0]
+    return np.lib.stride_tricks.as_strided(a, (2, *a.shape), (gap, *a.strides))
+
+
+def _root(a: np.ndarray) -> Any:
+    while isinstance(a.base, np.ndarray):
+        a = a.base
+    return a.base if a.base is not None else a
 
 
 def _complex_xy(a: np.ndarray) -> np.ndarray:

@@ -446,8 +446,9 @@ class MujocoBatch:
         joints = joint_arrays(outputs, nj, "MujocoBatch")
         self.joints = joints
         width, self.q, self.qd = joints.width, joints.q, joints.qd
-        self.tp = outputs.get("fingertip_position", np.zeros((k, 3)))
-        self.tv = outputs.get("fingertip_velocity", np.zeros((k, 3)))
+        tips = np.zeros((2, k, 3))  # one buffer, so the kinematics writes both with one call
+        self.tp = outputs.get("fingertip_position", tips[0])
+        self.tv = outputs.get("fingertip_velocity", tips[1])
         self.n_ctrl = [s.n_ctrl for s in sims]
         self.tips = []
         for s in sims:
@@ -464,7 +465,7 @@ class MujocoBatch:
             self._views = [v for v in q_views + qd_views if v is not None]
             self._flat = np.zeros(2 * sum(nj))
             self.kinematics = PlanarBatch([c for c in chains if c is not None], width)
-            self.kinematics.start(self.tp, self.tv)
+            self.kinematics.start(self.q, self.qd, self.tp, self.tv)
         self._ctrl: np.ndarray | None = None
         self._loop: list[tuple[Any, ...]] = []
         self._quiet = True  # after the last step, every joint value finite and |(q, qd)| (planar; else |qd|) < 1e4
@@ -493,7 +494,7 @@ class MujocoBatch:
         self.joints.write(flat)
         # the batch's fault check, made here so that the kinematics knows the values are finite
         self._quiet = float(np.vdot(flat, flat)) < 1e8
-        self.kinematics.write(self.q, self.qd, finite=self._quiet)
+        self.kinematics.write(finite=self._quiet)
 
     def _bind(self, ctrl: np.ndarray) -> None:
         """Views fixed for the loop: each world's control row and MjData (no indexing in the hot loop)."""

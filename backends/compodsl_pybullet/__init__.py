@@ -487,10 +487,11 @@ class PybulletBatch:
         planar = all(c is not None for c in chains)
         self.kinematics = PlanarBatch([c for c in chains if c is not None], width) if want_tips and planar else None
         if want_tips:
-            self.tp = self.tp if self.tp is not None else np.zeros((k, 3))
-            self.tv = self.tv if self.tv is not None else np.zeros((k, 3))
+            tips = np.zeros((2, k, 3))  # one buffer, so the kinematics writes both with one call
+            self.tp = self.tp if self.tp is not None else tips[0]
+            self.tv = self.tv if self.tv is not None else tips[1]
             if self.kinematics is not None:
-                self.kinematics.start(self.tp, self.tv)
+                self.kinematics.start(self.q, self.qd, self.tp, self.tv)
         self.link_tips = want_tips and not planar  # other robots: one link read per world
         self.n_ctrl = [s.n_ctrl for s in sims]
         self._ctrl: np.ndarray | None = None
@@ -505,15 +506,16 @@ class PybulletBatch:
             self._bind(ctrl)
         setm, stepsim, states = p.setJointMotorControlArray, p.stepSimulation, p.getJointStates
         torque = p.TORQUE_CONTROL
-        forces = ctrl.tolist()  # one conversion for every world's torques
         gathered = []
-        for s, c, uid, acts, joints, j, nu, servo in self._loop:
+        for (s, c, uid, acts, joints, nu, servo), forces in zip(self._loop, ctrl.tolist()):  # one conversion for all
+            if nu is not None:
+                forces = forces[:nu]
             if servo:
-                s.step(ctrl[j, :nu])
+                s.step(forces)
             else:
-                setm(uid, acts, torque, forces=forces[j][:nu], physicsClientId=c)
+                setm(uid, acts, torque, forces=forces, physicsClientId=c)
                 stepsim(physicsClientId=c)
-            s._stale()  # and its live arrays stay stale until its own next step
+            s._reads = {}  # its per-step reads are stale (`_stale`), and its live arrays until its own next step
             gathered.append(states(uid, joints, physicsClientId=c))
         per_joint = list(chain.from_iterable(gathered))  # (angle, velocity, reaction, torque) per joint
         values = list(map(_ANGLE, per_joint))
@@ -522,7 +524,7 @@ class PybulletBatch:
         # the batch's fault check, on Python floats, made here so that the kinematics knows the values are finite
         self._quiet = math.hypot(*values) < 1e4
         if self.kinematics is not None:
-            self.kinematics.write(self.q, self.qd, finite=self._quiet)
+            self.kinematics.write(finite=self._quiet)
         elif self.link_tips:
             assert self.tp is not None and self.tv is not None
             for j, s in enumerate(self.sims):
@@ -531,10 +533,12 @@ class PybulletBatch:
                 self.tv[j] = s.site_velocity(s.fingertip)
 
     def _bind(self, ctrl: np.ndarray) -> None:
-        """Each world's client, ids and control row, fixed for the loop."""
+        """Each world's client, ids and control width (None: the row's full width,
+        taken without a slice), fixed for the loop."""
         self._ctrl = ctrl
-        self._loop = [(s, s.client, s.robot_uid, s.act_joints, s.robot_joints, j, nu, s.servo)
-                      for j, (s, nu) in enumerate(zip(self.sims, self.n_ctrl, strict=True))]
+        width = ctrl.shape[1]
+        self._loop = [(s, s.client, s.robot_uid, s.act_joints, s.robot_joints, None if nu == width else nu, s.servo)
+                      for s, nu in zip(self.sims, self.n_ctrl, strict=True)]
 
     def faults(self) -> dict[int, str]:
         """The check `step` made over every joint value; the worlds are looked at one by one only when it fails."""

@@ -128,6 +128,37 @@ def test_multi_world_stepping_equals_single_envs(backend: str) -> None:
     multi.close()
 
 
+def test_multi_world_truncates_each_world_at_its_own_horizon() -> None:
+    """A world reset part-way through is truncated a horizon after its reset,
+    the others a horizon after theirs: the flags equal each single env's at
+    every step, and the shared all-False flags cannot be written by mistake."""
+    spec = load("specs/modular/reach_positions.compo")
+    worlds = ["arm3/red", "arm4/green", "arm3s/yellow"]
+    multi = make_multi_env(spec, worlds, "mujoco")
+    singles = [make_multi_env(spec, [w], "mujoco").envs[0] for w in worlds]
+    multi.reset(seed=0)
+    for i, e in enumerate(singles):
+        e.reset(seed=i)
+    acts = [np.zeros(e.action_space.shape, dtype=np.float32) for e in singles]
+    seen = []
+    for t in range(1, 231):
+        if t == 41:  # world 1 starts a new episode 40 steps in
+            multi.reset_world(1, seed=7)
+            singles[1].reset(seed=7)
+        _, _, terminated, truncated, _ = multi.step(acts)
+        flags = [e.step(acts[i])[3] for i, e in enumerate(singles)]
+        assert list(truncated) == flags, t
+        assert not terminated.any()
+        for i in np.nonzero(truncated)[0].tolist():
+            seen.append((t, i))
+            multi.reset_world(i, seed=t)
+            singles[i].reset(seed=t)
+    assert seen == [(100, 0), (100, 2), (140, 1), (200, 0), (200, 2)]
+    with pytest.raises(ValueError, match="read-only"):
+        terminated[0] = True
+    multi.close()
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_multi_world_fault_truncates_only_that_world(backend: str) -> None:
     multi = make_multi_env(load("specs/modular/reach_positions.compo"), ["arm3/red", "arm3/green", "arm3/black"], backend)

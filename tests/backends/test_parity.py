@@ -269,9 +269,11 @@ def test_joint_arrays_write_each_world_into_its_padded_row(layout: str) -> None:
         assert not both[:, [0, 4]].any()  # rows outside the batch untouched
 
 
-def test_padded_planar_batch_equals_each_chain() -> None:
+@pytest.mark.parametrize("layout", ["separate arrays", "one buffer per pair"])
+def test_padded_planar_batch_equals_each_chain(layout: str) -> None:
     """One PlanarBatch over arms of 3, 4 and 5 links (padded to 5 columns) gives
-    each arm's own planar kinematics, and the engines' fingertips."""
+    each arm's own planar kinematics, and the engines' fingertips, whether it
+    reads and writes its arrays one call each or both halves of a pair at once."""
     from compodsl.scene import PlanarBatch, planar_chain
 
     envs = [pair(f, w)[0] for f, w in ROBOT_WORLDS]
@@ -280,14 +282,19 @@ def test_padded_planar_batch_equals_each_chain() -> None:
     width = max(len(c.offsets) for c in chains if c is not None)
     batch = PlanarBatch([c for c in chains if c is not None], width)
     rng = np.random.default_rng(5)
-    q, qd = np.zeros((len(envs), width)), np.zeros((len(envs), width))
+    k = len(envs)
+    joints, tips = np.zeros((2, k, width)), np.full((2, k, 3), np.nan)
+    if layout == "one buffer per pair":
+        (q, qd), (pos, vel) = joints, tips
+    else:
+        q, qd, pos, vel = joints[0].copy(), joints[1].copy(), tips[0].copy(), tips[1].copy()
     for j, c in enumerate(chains):
         assert c is not None
         q[j, :len(c.offsets)] = rng.uniform(-3, 3, len(c.offsets))
         qd[j, :len(c.offsets)] = rng.uniform(-2, 2, len(c.offsets))
-    pos, vel = np.full((len(envs), 3), np.nan), np.full((len(envs), 3), np.nan)
-    batch.start(pos, vel)
-    batch.write(q, qd)
+    batch.start(q, qd, pos, vel)
+    assert len(batch._inputs) == len(batch._outputs) == (1 if layout == "one buffer per pair" else 2)
+    batch.write()
     for j, (c, env) in enumerate(zip(chains, envs, strict=True)):
         assert c is not None
         n = len(c.offsets)
@@ -299,3 +306,52 @@ def test_padded_planar_batch_equals_each_chain() -> None:
         tip = env.scene.robot.fingertip  # type: ignore[union-attr]
         np.testing.assert_allclose(pos[j], env.sim.site_position(tip), atol=1e-6)
         np.testing.assert_allclose(vel[j], env.sim.site_jacobian(tip) @ qd[j, :n], atol=1e-9)
+
+
+@pytest.mark.parametrize("layout", ["separate arrays", "one buffer per pair"])
+def test_planar_batch_with_bent_links_and_an_offset_base(layout: str) -> None:
+    """Links with a sideways component (phi != 0), a base off the origin, and
+    a base at it: the batch's exponential form equals the plain cos/sin sums."""
+    from compodsl.scene import PlanarBatch, PlanarChain
+
+    chains = [PlanarChain(np.array([0.3, -0.2, 0.1]), np.array([[0.4, 0.1, 0.0], [0.0, -0.3, 0.05], [0.2, 0.2, 0.0]])),
+              PlanarChain(np.zeros(3), np.array([[0.5, 0.0, 0.0], [0.25, 0.0, 0.0]]))]
+    rng = np.random.default_rng(11)
+    k, width = len(chains), 3
+    joints, tips = np.zeros((2, k, width)), np.full((2, k, 3), np.nan)
+    if layout == "one buffer per pair":
+        (q, qd), (pos, vel) = joints, tips
+    else:
+        q, qd, pos, vel = joints[0].copy(), joints[1].copy(), tips[0].copy(), tips[1].copy()
+    batch = PlanarBatch(chains, width)
+    batch.start(q, qd, pos, vel)
+    for _ in range(3):  # the buffers are reused step after step
+        for j, c in enumerate(chains):
+            n = len(c.offsets)
+            q[j, :n], qd[j, :n] = rng.uniform(-3, 3, n), rng.uniform(-2, 2, n)
+        batch.write()
+        for j, c in enumerate(chains):
+            n = len(c.offsets)
+            p_ref, v_ref = c.tip(q[j:j + 1, :n], qd[j:j + 1, :n])
+            np.testing.assert_allclose(pos[j], p_ref[0], atol=1e-12)
+            np.testing.assert_allclose(vel[j], v_ref[0], atol=1e-12)
+
+
+def test_planar_batch_of_a_diverged_world_writes_nan_silently() -> None:
+    """A NaN joint angle gives that world a NaN fingertip (the batch reports
+    the fault) with no numpy warning, and leaves the other worlds exact."""
+    import warnings
+
+    from compodsl.scene import PlanarBatch, PlanarChain
+
+    chain = PlanarChain(np.zeros(3), np.array([[0.4, 0.0, 0.0], [0.4, 0.0, 0.0]]))
+    joints, tips = np.zeros((2, 2, 2)), np.zeros((2, 2, 3))
+    batch = PlanarBatch([chain, chain], 2)
+    batch.start(joints[0], joints[1], tips[0], tips[1])
+    joints[0, 0, 1] = np.nan
+    joints[0, 1] = [0.5, -0.25]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        batch.write(finite=False)
+    assert np.isnan(tips[0, 0, :2]).all()
+    np.testing.assert_allclose(tips[0, 1], chain.tip(joints[0, 1:], joints[1, 1:])[0][0], atol=1e-12)
