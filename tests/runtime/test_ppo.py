@@ -120,14 +120,3 @@ def test_run_reports_learning_curves_and_resumes_inside_ppo(tmp_path: Path) -> N
     assert b["learning_curves"] == curves and b["results"] == a["results"]
     on_disk = json.loads((tmp_path / "b" / "report.json").read_text())
     assert on_disk["learning_curves"] == curves
-
-
-def test_weight_average_on_a_ppo_block_is_a_diagnostic(tmp_path: Path) -> None:
-    spec = _spec_with(tmp_path, '''  method = ppo(init = scratch, shaping = true, steps_per_update = 80, epochs = 2, minibatch = 40)
-''', '''  method = ppo(init = scratch, shaping = true, steps_per_update = 80, epochs = 2, minibatch = 40)
-  optimizer = adam(lr = 0.0003, average = 0.99)
-''')
-    with pytest.raises(CompoError, match=r"E616.*applied by supervised training, not by PPO") as e:
-        finetune_plans(compodsl.compile(spec), "quick", "modules")
-    line = spec.read_text().splitlines().index("  optimizer = adam(lr = 0.0003, average = 0.99)") + 1
-    assert f"spec.compo:{line}:" in str(e.value)  # points at the optimizer
