@@ -68,7 +68,6 @@ class RunPlan:
     lr: float
     weight_decay: float
     betas: tuple[float, float]
-    average: float  # the weights' moving-average decay (0: off)
     validation: float
     patience: int
     evaluate: EvaluateSettings
@@ -202,13 +201,13 @@ def make_plan(program: Program, budget: str) -> RunPlan:
             raise CompoError(Diagnostic("E615", f"method `{kind}` is not run by `compodsl run` yet", raw["method"].span,
                                         "use `method = supervised(dagger = 2, noise = 0.1)`"))
         dagger, noise = int(m.dagger), float(m.noise)
-    lr, wd, betas, average = 1e-3, 0.0, (0.9, 0.999), 0.0
+    lr, wd, betas = 1e-3, 0.0, (0.9, 0.999)
     if "optimizer" in raw:
         kind, o = _call(raw["optimizer"], "optimizer")
         if kind != "adam":
             raise CompoError(Diagnostic("E616", f"optimizer `{kind}` is not supported by `compodsl run` yet",
                                         raw["optimizer"].span, "use `optimizer = adam(lr = 0.001)`"))
-        lr, wd, betas, average = float(o.lr), float(o.weight_decay), tuple(o.betas), float(o.average)
+        lr, wd, betas = float(o.lr), float(o.weight_decay), tuple(o.betas)
 
     e_raw = {s.name: py_value(s.value, spec) for s in eval_block.settings}
     metric_value = e_raw.get("metric")
@@ -225,7 +224,7 @@ def make_plan(program: Program, budget: str) -> RunPlan:
     validation = float(train.validation) or DEFAULT_VALIDATION
     per_round = _per_round(train.epochs, dagger + 1)
     patience = int(train.patience) if train.patience else max(3, per_round // 10)
-    return RunPlan(budget, train, tuple(experts), dagger, noise, lr, wd, betas, average, validation, patience,
+    return RunPlan(budget, train, tuple(experts), dagger, noise, lr, wd, betas, validation, patience,
                    evaluate, metric, last, baselines)
 
 
@@ -355,10 +354,6 @@ def finetune_plans(program: Program, budget: str, supervised: str | None) -> tup
                 raise CompoError(Diagnostic("E616", f"optimizer `{kind}` is not supported by `compodsl run` yet",
                                             raw["optimizer"].span, "use `optimizer = adam(lr = 0.0003)`"))
             lr, betas = float(o.lr), tuple(o.betas)
-            if float(o.average):
-                raise CompoError(Diagnostic("E616", "`average` of the weights is applied by supervised "
-                                            "training, not by PPO", raw["optimizer"].span,
-                                            "drop `average` from this block's optimizer"))
         plans.append(FinetunePlan(
             str(block.name), worlds, init, swap, bool(m.shaping), int(train.steps), int(m.steps_per_update),
             int(m.epochs), int(m.minibatch), float(m.clip), float(m.gamma), float(m.lam), float(m.entropy),

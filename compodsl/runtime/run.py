@@ -326,7 +326,7 @@ class Pipeline(Stages):
         data = {w: world_data(merge([files.read_arrays(self.data_file(k, w)) for k in range(r + 1)]),
                               plan.validation, opts.seed, w) for w in self.train_worlds}
         cfg = TrainConfig(opts.seed, r, plan.epochs_per_round, plan.train.batch, plan.lr, plan.weight_decay,
-                          plan.betas, plan.patience, plan.updates_per_round, self.precision, plan.average)
+                          plan.betas, plan.patience, plan.updates_per_round, self.precision)
         rows = sum(len(d.train_rows) for d in data.values())
         tick = self.bars.task(f"train round {r} ({rows} rows)", cfg.epochs_for(data))
         stop = None

@@ -36,12 +36,11 @@ family reads in one view per layer (`compodsl.lower.batched`).
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 import time
 import warnings
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -111,7 +110,6 @@ class TrainConfig:
     patience: int
     updates: int | None = None  # optimiser steps this round at most (caps `epochs`)
     precision: str = "fp32"  # of the training forward pass: "fp32" or "bf16" (autocast; see resolve_precision)
-    average: float = 0.0  # decay of the weights' moving average, validated and kept (0: the last step's weights)
 
     def epochs_for(self, data: dict[str, WorldData]) -> int:
         """This round's epochs: `epochs`, or fewer where `updates` runs out first."""
@@ -218,10 +216,8 @@ def train_round(program: Any, bank: Any, data: dict[str, WorldData], cfg: TrainC
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, betas=cfg.betas, fused=True)
     history = History()
     start = 0
-    # the moving average of the weights, from this round's starting weights; one buffer like the weights
-    average = flat.flat.detach().clone() if cfg.average else None
     if (state_dir / "last" / "state.json").exists():
-        start, history = _restore(bank, opt, params, state_dir, average)
+        start, history = _restore(bank, opt, params, state_dir)
     steps = steps_per_epoch(data, cfg.batch)
     has_val = all(len(d.val_rows) > 0 for d in data.values())
     for epoch in range(start, cfg.epochs_for(data)):
@@ -239,23 +235,20 @@ def train_round(program: Any, bank: Any, data: dict[str, WorldData], cfg: TrainC
             flat.zero_grad()
             loss.backward()
             opt.step()
-            if average is not None:
-                with torch.no_grad():
-                    average.lerp_(flat.flat, 1.0 - cfg.average)
             total += float(loss.detach())
         policy.eval()
-        with torch.no_grad(), _averaged(flat.flat, average):  # what is validated and kept: the average
+        with torch.no_grad():
             val = _validation_loss(policy, data) if has_val else total / steps
-            row = {"round": cfg.round, "epoch": epoch, "train_loss": total / steps, "val_loss": val,
-                   "seconds": time.perf_counter() - t0}
-            history.rows.append(row)
-            if val < history.best - 1e-12:
-                history.best, history.best_epoch, history.bad = val, epoch, 0
-                _save_bank(bank, program, state_dir / "best")
-            else:
-                history.bad += 1
-                history.done = history.bad >= cfg.patience
-        _checkpoint(bank, program, opt, params, history, epoch + 1, state_dir, average)
+        row = {"round": cfg.round, "epoch": epoch, "train_loss": total / steps, "val_loss": val,
+               "seconds": time.perf_counter() - t0}
+        history.rows.append(row)
+        if val < history.best - 1e-12:
+            history.best, history.best_epoch, history.bad = val, epoch, 0
+            _save_bank(bank, program, state_dir / "best")
+        else:
+            history.bad += 1
+            history.done = history.bad >= cfg.patience
+        _checkpoint(bank, program, opt, params, history, epoch + 1, state_dir)
         if on_epoch:
             on_epoch(row)
         if stop_after_epoch is not None and epoch + 1 >= stop_after_epoch:
@@ -269,20 +262,6 @@ class Interrupted(Exception):
     """Raised where a test asks the run to stop, as a crash would."""
 
 
-@contextlib.contextmanager
-def _averaged(weights: Tensor, average: Tensor | None) -> Iterator[None]:
-    """The weights buffer holds the moving average inside the block and its own values again after it."""
-    if average is None:
-        yield
-        return
-    own = weights.detach().clone()
-    weights.data.copy_(average)
-    try:
-        yield
-    finally:
-        weights.data.copy_(own)
-
-
 def _cycle(order: Tensor, start: int, n: int) -> Tensor:
     idx = torch.arange(start, start + n) % len(order)
     return order[idx]
@@ -293,7 +272,7 @@ def _save_bank(bank: Any, program: Any, path: Path) -> None:
 
 
 def _checkpoint(bank: Any, program: Any, opt: torch.optim.Optimizer, params: list[Tensor], history: History,
-                next_epoch: int, state_dir: Path, average: Tensor | None = None) -> None:
+                next_epoch: int, state_dir: Path) -> None:
     def fill(tmp: Path) -> None:
         ckpt.save(bank, program, tmp)
         state = opt.state_dict()
@@ -301,8 +280,6 @@ def _checkpoint(bank: Any, program: Any, opt: torch.optim.Optimizer, params: lis
         for i, s in state["state"].items():
             for k, v in s.items():
                 tensors[f"{i}.{k}"] = torch.as_tensor(v).detach().clone().contiguous()
-        if average is not None:
-            tensors["average"] = average.clone()
         save_file(tensors, str(tmp / "optimizer.safetensors"))
         meta = {"next_epoch": next_epoch, "param_groups": state["param_groups"], "history": history.rows,
                 "best": history.best if math.isfinite(history.best) else None, "best_epoch": history.best_epoch,
@@ -312,14 +289,11 @@ def _checkpoint(bank: Any, program: Any, opt: torch.optim.Optimizer, params: lis
     files.write_folder(state_dir / "last", fill)
 
 
-def _restore(bank: Any, opt: torch.optim.Optimizer, params: list[Tensor], state_dir: Path,
-             average: Tensor | None = None) -> tuple[int, History]:
+def _restore(bank: Any, opt: torch.optim.Optimizer, params: list[Tensor], state_dir: Path) -> tuple[int, History]:
     last = state_dir / "last"
     ckpt.load(bank, last)
     meta = json.loads((last / "state.json").read_text())
     tensors = load_file(str(last / "optimizer.safetensors"))
-    if average is not None:
-        average.copy_(tensors.pop("average"))
     state: dict[int, dict[str, Tensor]] = {}
     for key, v in tensors.items():
         i, _, name = key.partition(".")

@@ -209,16 +209,11 @@ class Cpv(Params):
 # ---- optimisers ------------------------------------------------------------------
 @register("optimizer", "adam")
 class Adam(Params):
-    """Adam (§3.4.3: lr 1e-3, weight decay 0.005; §4.4.2). `average`: the
-    decay of an exponential moving average of the weights (Polyak
-    averaging), which supervised training validates, keeps and hands to the
-    next DAgger round instead of the last step's weights; 0 (the thesis'
-    setting) keeps the last step's."""
+    """Adam (§3.4.3: lr 1e-3, weight decay 0.005; §4.4.2)."""
 
     lr: Positive = 1e-3
     weight_decay: float = Field(default=0.0, ge=0)
     betas: tuple[float, float] = (0.9, 0.999)
-    average: float = Field(default=0.0, ge=0, lt=1)
 
 
 @register("optimizer", "sgd")

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
@@ -106,49 +105,6 @@ def test_updates_cap_the_rounds_epochs(tmp_path: Path) -> None:
     assert cfg.epochs_for(data) == 2 and _cfg().epochs_for(data) == 60
     hist = train_round(program, program.new_bank(0), data, cfg, tmp_path / "r0")
     assert len(hist.rows) == 2
-
-
-def test_weight_average_is_what_is_validated_and_kept(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """With `average = d`, the kept weights are the moving average a_t = d a_(t-1)
-    + (1 - d) w_t of the steps' weights at the best epoch (recomputed here by
-    hand), not a step's weights; the steps themselves are the same as
-    without it; a round resumed mid-way keeps exactly the same average."""
-    program = compodsl.compile(TINY)
-    data = _noise_data(program)
-
-    def weights(bank: torch.nn.Module) -> torch.Tensor:
-        return torch.cat([p.detach().reshape(-1) for p in bank.parameters() if p.requires_grad])
-
-    def steps_of(bank: torch.nn.Module, cfg: TrainConfig, out: Path) -> tuple[Any, list[torch.Tensor]]:
-        """Train a round, recording the bank's weights after every optimiser step."""
-        seen: list[torch.Tensor] = []
-        step = torch.optim.AdamW.step
-
-        def recording(self: torch.optim.AdamW, *a: Any, **kw: Any) -> Any:
-            result = step(self, *a, **kw)
-            seen.append(weights(bank))
-            return result
-
-        with monkeypatch.context() as m:
-            m.setattr(torch.optim.AdamW, "step", recording)
-            return train_round(program, bank, data, cfg, out), seen
-
-    _, plain = steps_of(program.new_bank(0), _cfg(epochs=4, patience=10), tmp_path / "plain")
-    bank = program.new_bank(0)
-    cfg = _cfg(epochs=4, patience=10, average=0.8)
-    hist, steps = steps_of(bank, cfg, tmp_path / "avg")
-    assert len(steps) == len(plain) and all(torch.equal(a, b) for a, b in zip(steps, plain, strict=True))
-    average = weights(program.new_bank(0))
-    for w in plain[:(hist.best_epoch + 1) * (len(plain) // 4)]:
-        average = 0.8 * average + 0.2 * w
-    torch.testing.assert_close(weights(bank), average, rtol=0, atol=1e-6)
-    assert not any(torch.allclose(weights(bank), w, atol=1e-4) for w in plain)
-    with pytest.raises(Interrupted):
-        train_round(program, program.new_bank(0), data, cfg, tmp_path / "part", stop_after_epoch=2)
-    resumed_bank = program.new_bank(0)
-    resumed = train_round(program, resumed_bank, data, cfg, tmp_path / "part")
-    assert [r["val_loss"] for r in resumed.rows] == [r["val_loss"] for r in hist.rows]
-    assert torch.equal(weights(bank), weights(resumed_bank))
 
 
 def _image_data(program: compodsl.Program, n: int = 12) -> dict[str, WorldData]:
