@@ -650,6 +650,8 @@ class FileResolver:
                 loc = e["loc"]
                 by_param.setdefault(str(loc[0]) if loc else "", []).append(e)
             for param, errs in by_param.items():
+                if param and _names_nothing(data.get(param)):
+                    continue  # E101 has said so, with a suggestion; its type error would only repeat it
                 self.sink.items.append(_param_diagnostic(schema, param, errs, spans.get(param, whole), what))
             return
         for param, why in model.no_effect().items():
@@ -701,6 +703,15 @@ class FileResolver:
                 by_param.setdefault(loc, []).append(e)
         for param, errs in by_param.items():
             self.sink.items.append(_param_diagnostic(schema, param, errs, spans.get(param, whole), what))
+
+
+def _names_nothing(v: Any) -> bool:
+    """Whether a parameter's value is, or lists, a name that is bound to nothing (reported as E101)."""
+    if isinstance(v, DeclRef):
+        return v.decl_kind == "unknown"
+    if isinstance(v, (list, tuple)):
+        return any(_names_nothing(x) for x in v)
+    return False
 
 
 def fold_number(v: Any) -> int | float | None:

@@ -54,11 +54,18 @@ class CallValue:
         return f"{self.fn}(...)"
 
 
+def _a(noun: str) -> str:
+    """`a robot`, `an element`."""
+    return ("an " if noun[:1] in "aeiou" else "a ") + noun
+
+
 def describe(v: Any) -> str:
     if isinstance(v, CallValue):
-        return f"`{v.fn}(...)`, a {v.role or 'call'}"
+        return f"`{v.fn}(...)`, {_a(v.role or 'call')}"
     if isinstance(v, DeclRef):
-        return f"`{v.target}`, a {v.role or v.decl_kind}"
+        if v.decl_kind == "unknown":
+            return f"`{v.target}`, which names nothing in scope"
+        return f"`{v.target}`, {_a(v.role or v.decl_kind)}"
     if isinstance(v, PathRef):
         return f"`{v.text}`"
     if isinstance(v, bool):
@@ -80,7 +87,7 @@ def _decl(*kinds: str) -> Any:
     def check(v: Any) -> DeclRef:
         if isinstance(v, DeclRef) and (v.decl_kind in kinds or (v.role is not None and v.role in kinds)):
             return v
-        raise ValueError(f"expected the name of a {wanted}, found {describe(v)}")
+        raise ValueError(f"expected the name of {_a(wanted)}, found {describe(v)}")
 
     return BeforeValidator(check)
 
@@ -96,7 +103,7 @@ def _role(*roles: str) -> Any:
     def check(v: Any) -> CallValue:
         if isinstance(v, CallValue) and v.role in roles:
             return v
-        raise ValueError(f"expected a {wanted}, found {describe(v)}")
+        raise ValueError(f"expected {_a(wanted)}, found {describe(v)}")
 
     return BeforeValidator(check)
 

@@ -107,7 +107,7 @@ def test_semantic_errors_are_the_same_as_for_compo_and_map_to_pointers() -> None
     data["decls"][0]["value"]["kwargs"][0]["name"] = "sise"
     text = json.dumps(data, indent=2)
     diags = sorted(_errors(text), key=lambda d: d.code)
-    assert [d.code for d in diags] == ["E101", "E202", "E204"]
+    assert [d.code for d in diags] == ["E101", "E202"]  # not also E204 for the unknown name's type
     assert diags[0].message == "/decls/1/values/0/value/kwargs/0/value/target: unknown name `blok`"
     assert diags[0].hint == "did you mean `blk`?"
     assert text.splitlines()[diags[0].span.line - 1].strip() == '"target": "blok",'  # type: ignore[union-attr]
