@@ -532,6 +532,8 @@ class FileResolver:
                 return DeclRef(v.text, "dov", None, v.span)
             if kind in ("builtin", "param", "output") or v.attrs:
                 return PathRef(v.text, v.span)
+            if kind == "dov":
+                return DeclRef(v.target, kind, role, v.span, values=self._dov_value_role(v.target))
             return DeclRef(v.target, kind, role, v.span)
         if isinstance(v, ir.Call):
             k = registry.get(v.fn)
@@ -544,6 +546,26 @@ class FileResolver:
             folded = fold_number(v)
             return folded if folded is not None else PathRef("<expression>", v.span)
         raise TypeError(type(v))
+
+    def _dov_value_role(self, target: str) -> str | None:
+        """The one role all of a local dov's values have (`element`, `robot`, a task kind's
+        role...), or None when they differ or some are not known here (an imported dov)."""
+        if target not in self.symbols:
+            return None
+        roles = set()
+        for item in self.symbols[target].node.items:
+            v = item.name if isinstance(item, ast.Member) else getattr(item, "value", None)
+            if isinstance(v, ast.Call):
+                k = registry.get(v.callee.dotted)
+                roles.add(k.role if k is not None else None)
+            elif isinstance(v, ast.Name):
+                head, rest = v.parts[0], v.parts[1:]
+                dotted = head if head in self.symbols or not rest else f"{head}.{rest[0]}"
+                kind, role = self.decl_kind(ir.Ref.make(kind="ref", target=dotted, attrs=(), span=v.span))
+                roles.add(role if kind == "element" else None)
+            else:
+                roles.add(None)
+        return roles.pop() if len(roles) == 1 else None
 
     def _dov_values(self, target: str) -> list[str]:
         """Value names of a dov, local or imported (`lib.task`)."""

@@ -26,6 +26,7 @@ class DeclRef:
     decl_kind: str  # ir kind of the declaration: "element", "scene", "skill"...
     role: str | None = None  # for elements: robot / element / camera
     span: Span | None = field(default=None, compare=False)
+    values: str | None = field(default=None, compare=False)  # for a dov: its values' one role, when known
 
     def __str__(self) -> str:
         return self.target
@@ -65,6 +66,8 @@ def describe(v: Any) -> str:
     if isinstance(v, DeclRef):
         if v.decl_kind == "unknown":
             return f"`{v.target}`, which names nothing in scope"
+        if v.decl_kind == "dov" and v.values is not None:
+            return f"`{v.target}`, a dov of {v.values} values"
         return f"`{v.target}`, {_a(v.role or v.decl_kind)}"
     if isinstance(v, PathRef):
         return f"`{v.text}`"
@@ -249,8 +252,10 @@ Expr = Annotated[Any, BeforeValidator(_expression)]
 def _thing(v: Any) -> DeclRef | PathRef:
     """An object named by a declared element, a DoV whose values are
     elements (the world's value), or a skill parameter."""
-    if isinstance(v, DeclRef) and (v.decl_kind in ("element", "dov") or v.role == "element"):
+    if isinstance(v, DeclRef) and (v.decl_kind == "element" or v.role == "element"):
         return v
+    if isinstance(v, DeclRef) and v.decl_kind == "dov" and v.values in (None, "element"):
+        return v  # the world's value of a dov of elements (None: not known here, e.g. imported)
     if isinstance(v, PathRef) and v.text.isidentifier() and v.text not in _DATA_ROOTS:
         return v  # a skill parameter, bound when the skill is applied
     raise ValueError(f"expected the name of an element (or a skill parameter), found {describe(v)}")
