@@ -140,7 +140,7 @@ def curves_markdown(curves: Sequence[dict[str, Any]]) -> list[str]:
              "Task error (`task_distance()`, metres) of the training episodes, whatever the run's reward: "
              "averaged over each episode (`cost`) and over its last 5 steps (`final`). Steps to threshold: "
              f"environment steps until it is at most {THRESHOLD_FRACTION:g} x the error at the start "
-             f"({c0['threshold']:.3f} m). Plot: `plots/learning_curves.png`.", "",
+             f"({c0['threshold']:.3f} m).", "", "![learning curves](plots/learning_curves.png)", "",
              "| run | init | shaping | cost: first | best | last 3 updates | final: first | last 3 updates "
              "| steps to threshold: cost | final | steps run |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for c in curves:
@@ -231,7 +231,12 @@ def markdown(report: dict[str, Any], evaluations: Sequence[dict[str, Any]], univ
         allidx = list(range(len(ev["keys"])))
         lines.append(f"| {ev['world']} | {report_split(report, ev['world'])} | " +
                      " | ".join(_fmt(ev["values"], m, allidx) for m in cols) + " |")
-    lines += ["", *curves_markdown(report.get("learning_curves", []))]
+    lines += ["", "![evaluation](plots/evaluation.png)", "",
+              "## Training", "",
+              "Training and validation loss per epoch. The loss rises at each DAgger round (dotted): the "
+              "round adds the policy's own states, relabelled by the expert, which are harder to fit than "
+              "the expert's.", "", "![training loss](plots/training_loss.png)", "",
+              *curves_markdown(report.get("learning_curves", []))]
     if report.get("final_frames"):
         lines += ["## Final frames of the held-out episodes (Fig 3.9)", "",
                   "Methods across, test positions down; each frame is the last of that test episode.", "",

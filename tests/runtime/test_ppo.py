@@ -113,7 +113,10 @@ def test_run_reports_learning_curves_and_resumes_inside_ppo(tmp_path: Path) -> N
     assert (curves[0]["init"], curves[0]["shaping"], curves[1]["shaping"]) == ("composed", False, True)
     assert {r["metric"] for r in a["results"]} == {"object_distance(last=5)"}
     assert (tmp_path / "a" / "plots" / "learning_curves.png").stat().st_size > 0
-    assert "PPO learning curves on `arm3/horizontal`" in (tmp_path / "a" / "report.md").read_text()
+    md = (tmp_path / "a" / "report.md").read_text()
+    assert "PPO learning curves on `arm3/horizontal`" in md
+    assert "![learning curves](plots/learning_curves.png)" in md
+    assert (tmp_path / "a" / "plots" / "learning_curves.png").stat().st_size > 0
     with pytest.raises(Interrupted):
         run(RunOptions(TINY, out=tmp_path / "b", progress=False, stop_after="ppo:scratch@1"))
     b = run(RunOptions(TINY, out=tmp_path / "b", progress=False, resume=True))

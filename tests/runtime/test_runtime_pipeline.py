@@ -10,6 +10,7 @@ import errno
 import json
 import math
 import os
+import re
 import shutil
 import statistics
 import warnings
@@ -53,6 +54,10 @@ def test_quick_run_of_reach_positions(tmp_path: Path, backend: str) -> None:
         assert (out / name).stat().st_size > 0, name
     md = (out / "report.md").read_text().splitlines()
     assert "## Held-out world `arm4/black`, per test position" in md
+    # every image report.md shows is a file of the run
+    shown = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", "\n".join(md))
+    assert {"plots/evaluation.png", "plots/training_loss.png", "plots/final_frames.png"} <= set(shown)
+    assert all((out / p).stat().st_size > 0 for p in shown)
     # under the held-out mean, its standard error over the episodes (here 4 test positions)
     with (out / "metrics.csv").open() as f:
         held = [float(r["value"]) for r in csv.DictReader(f) if r["world"] == "arm4/black" and r["method"] == "composed"]
