@@ -548,10 +548,10 @@ class FileResolver:
         raise TypeError(type(v))
 
     def _dov_value_role(self, target: str) -> str | None:
-        """The one role all of a local dov's values have (`element`, `robot`, a task kind's
-        role...), or None when they differ or some are not known here (an imported dov)."""
+        """The one role all of a dov's values have (`element`, `robot`, a task kind's
+        role...), or None when they differ or some are not known here."""
         if target not in self.symbols:
-            return None
+            return self._library_dov_value_role(target)
         roles = set()
         for item in self.symbols[target].node.items:
             v = item.name if isinstance(item, ast.Member) else getattr(item, "value", None)
@@ -563,6 +563,27 @@ class FileResolver:
                 dotted = head if head in self.symbols or not rest else f"{head}.{rest[0]}"
                 kind, role = self.decl_kind(ir.Ref.make(kind="ref", target=dotted, attrs=(), span=v.span))
                 roles.add(role if kind == "element" else None)
+            else:
+                roles.add(None)
+        return roles.pop() if len(roles) == 1 else None
+
+    def _library_dov_value_role(self, target: str) -> str | None:
+        """`_dov_value_role` of an imported dov (`lib.objects`), from its resolved IR."""
+        head, _, member = target.partition(".")
+        if self.library is None or head not in self.library:
+            return None
+        lib = self.library[head]
+        dov = lib.lookup(member)
+        if not isinstance(dov, ir.Dov):
+            return None
+        roles = set()
+        for x in dov.values:
+            if isinstance(x.value, ir.Call):
+                k = registry.get(x.value.fn)
+                roles.add(k.role if k is not None else None)
+            elif isinstance(x.value, ir.Ref):
+                d = lib.lookup(x.value.target)
+                roles.add(getattr(d, "role", None) if isinstance(d, ir.Element) else None)
             else:
                 roles.add(None)
         return roles.pop() if len(roles) == 1 else None
