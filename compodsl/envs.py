@@ -736,10 +736,10 @@ class MultiWorldEnv:
         self._clock = 0
         self._deadline = self.horizon.copy()
         self._first_deadline = int(self._deadline.min()) if self.n else 0
-        self._none_due = np.zeros(self.n, dtype=bool)
-        self._none_due.flags.writeable = False
-        self._not_terminated = np.zeros(self.n, dtype=bool)  # no spec declares a terminal state
-        self._not_terminated.flags.writeable = False
+        # every world's flag False, shared and read-only: `terminated` always (no spec declares a
+        # terminal state), `truncated` on the steps where no deadline is due
+        self._all_false = np.zeros(self.n, dtype=bool)
+        self._all_false.flags.writeable = False
         by_signature: dict[tuple[Any, ...], list[int]] = {}
         for i, e in enumerate(self.envs):
             sig = (tuple((n, e.sources[k].shape, np.dtype(e.sources[k].dtype).str) for n, k in e.fields),
@@ -850,8 +850,8 @@ class MultiWorldEnv:
         if not self._identity:
             reward = reward[self.row]
         self._clock += 1
-        # the comparison only once some world's deadline is due; the other steps share one all-False array
-        truncated = self._deadline <= self._clock if self._clock >= self._first_deadline else self._none_due
+        # the comparison only once some world's deadline is due
+        truncated = self._deadline <= self._clock if self._clock >= self._first_deadline else self._all_false
         # a NaN or Inf cost makes the sum non-finite; summed as Python floats, cheaper than a numpy reduction
         if faults or not math.isfinite(sum(reward.tolist())):
             truncated = truncated.copy()
@@ -863,7 +863,7 @@ class MultiWorldEnv:
                 warnings.warn(f"world {self.envs[i].scene.world}: {why}; episode truncated", RuntimeWarning,
                               stacklevel=2)
                 truncated[i] = True
-        return self.obs, reward, self._not_terminated, truncated, {"faults": faults}
+        return self.obs, reward, self._all_false, truncated, {"faults": faults}
 
     @property
     def t(self) -> Array:

@@ -31,7 +31,7 @@ from compodsl.errors import (
 )
 from compodsl.parser import parse_source
 from compodsl.spans import Span
-from compodsl.vocabulary.types import CallValue, DeclRef, PathRef, describe
+from compodsl.vocabulary.types import CallValue, DeclRef, PathRef, describe, with_article
 
 BUILTIN_ROOTS = {
     "obs": "the current observation of the world",
@@ -470,7 +470,7 @@ class FileResolver:
         if kind in ("?", "unknown", "alias"):  # an alias alone is reported by `name`
             return
         if kind not in kinds and role not in kinds:
-            self.sink.error("E106", f"`{ref.text}` is {_a(role or kind)}, but {what} must be {_a(kinds[0])}"
+            self.sink.error("E106", f"`{ref.text}` is {with_article(role or kind)}, but {what} must be {with_article(kinds[0])}"
                             + "".join(f" or {k}" for k in kinds[1:]), node.span,
                             did_you_mean(ref.text, [n for n, s in self.symbols.items()
                                                     if s.kind in kinds or s.role in kinds]))
@@ -549,43 +549,33 @@ class FileResolver:
 
     def _dov_value_role(self, target: str) -> str | None:
         """The one role all of a dov's values have (`element`, `robot`, a task kind's
-        role...), or None when they differ or some are not known here."""
-        if target not in self.symbols:
-            return self._library_dov_value_role(target)
-        roles = set()
-        for item in self.symbols[target].node.items:
-            v = item.name if isinstance(item, ast.Member) else getattr(item, "value", None)
-            if isinstance(v, ast.Call):
-                k = registry.get(v.callee.dotted)
-                roles.add(k.role if k is not None else None)
-            elif isinstance(v, ast.Name):
-                head, rest = v.parts[0], v.parts[1:]
-                dotted = head if head in self.symbols or not rest else f"{head}.{rest[0]}"
-                kind, role = self.decl_kind(ir.Ref.make(kind="ref", target=dotted, attrs=(), span=v.span))
-                roles.add(role if kind == "element" else None)
-            else:
-                roles.add(None)
-        return roles.pop() if len(roles) == 1 else None
-
-    def _library_dov_value_role(self, target: str) -> str | None:
-        """`_dov_value_role` of an imported dov (`lib.objects`), from its resolved IR."""
-        head, _, member = target.partition(".")
-        if self.library is None or head not in self.library:
-            return None
-        lib = self.library[head]
-        dov = lib.lookup(member)
-        if not isinstance(dov, ir.Dov):
-            return None
-        roles = set()
-        for x in dov.values:
-            if isinstance(x.value, ir.Call):
-                k = registry.get(x.value.fn)
-                roles.add(k.role if k is not None else None)
-            elif isinstance(x.value, ir.Ref):
-                d = lib.lookup(x.value.target)
-                roles.add(getattr(d, "role", None) if isinstance(d, ir.Element) else None)
-            else:
-                roles.add(None)
+        role...), or None when they differ or some are not known here. A local dov is
+        read from its syntax (it may not be resolved yet), an imported one from its IR."""
+        roles: set[str | None] = set()
+        if target in self.symbols:
+            for item in self.symbols[target].node.items:
+                v = item.name if isinstance(item, ast.Member) else getattr(item, "value", None)
+                if isinstance(v, ast.Call):
+                    roles.add(_call_role(v.callee.dotted))
+                elif isinstance(v, ast.Name):
+                    head, rest = v.parts[0], v.parts[1:]
+                    dotted = head if head in self.symbols or not rest else f"{head}.{rest[0]}"
+                    kind, role = self.decl_kind(ir.Ref.make(kind="ref", target=dotted, attrs=(), span=v.span))
+                    roles.add(role if kind == "element" else None)
+                else:
+                    roles.add(None)
+        else:
+            head, _, member = target.partition(".")
+            lib = self.library.get(head) if self.library is not None else None
+            dov = lib.lookup(member) if lib is not None else None
+            if lib is None or not isinstance(dov, ir.Dov):
+                return None
+            for x in dov.values:
+                if isinstance(x.value, ir.Call):
+                    roles.add(_call_role(x.value.fn))
+                else:
+                    d = lib.lookup(x.value.target) if isinstance(x.value, ir.Ref) else None
+                    roles.add(d.role if isinstance(d, ir.Element) else None)
         return roles.pop() if len(roles) == 1 else None
 
     def _dov_values(self, target: str) -> list[str]:
@@ -616,7 +606,7 @@ class FileResolver:
             if isinstance(v, ir.Call) and not v.declared:
                 k = registry.get(v.fn)
                 if k is not None and k.role not in top_roles:
-                    self.sink.error("E205", f"`{v.fn}` is {_a(k.role)}, expected {_a(' or '.join(top_roles))}",
+                    self.sink.error("E205", f"`{v.fn}` is {with_article(k.role)}, expected {with_article(' or '.join(top_roles))}",
                                     node.span, did_you_mean(v.fn, registry.names(*top_roles)))
                     return
         self._walk_calls(v, node, roles)
@@ -651,7 +641,7 @@ class FileResolver:
         if k is None:
             return  # already reported by `call`
         if k.role not in roles:
-            self.sink.error("E205", f"`{call.fn}` is {_a(k.role)}, but {context} needs {_a(' or '.join(roles))}",
+            self.sink.error("E205", f"`{call.fn}` is {with_article(k.role)}, but {context} needs {with_article(' or '.join(roles))}",
                             node.callee.span, did_you_mean(call.fn, registry.names(*roles)))
             return
         self._walk_calls(call, node, roles)
@@ -688,14 +678,7 @@ class FileResolver:
         try:
             model = schema.model_validate(data)
         except ValidationError as err:
-            by_param: dict[str, list[Any]] = {}
-            for e in err.errors():
-                loc = e["loc"]
-                by_param.setdefault(str(loc[0]) if loc else "", []).append(e)
-            for param, errs in by_param.items():
-                if param and _names_nothing(data.get(param)):
-                    continue  # E101 has said so, with a suggestion; its type error would only repeat it
-                self.sink.items.append(_param_diagnostic(schema, param, errs, spans.get(param, whole), what))
+            self._report(err, schema, spans, whole, what)
             return
         for param, why in model.no_effect().items():
             if param in data:
@@ -738,14 +721,23 @@ class FileResolver:
         return tuple(out)
 
     def _report(self, err: ValidationError, schema: type[registry.Params], spans: dict[str, Span], whole: Span,
-                what: str, only: set[str]) -> None:
+                what: str, only: set[str] | None = None) -> None:
+        """One diagnostic per parameter with errors (of those in `only`, and unknown ones, when given)."""
         by_param: dict[str, list[Any]] = {}
         for e in err.errors():
             loc = str(e["loc"][0]) if e["loc"] else ""
-            if loc in only or e["type"] == "extra_forbidden":
+            if only is None or loc in only or e["type"] == "extra_forbidden":
                 by_param.setdefault(loc, []).append(e)
         for param, errs in by_param.items():
+            if param and all(_names_nothing(e.get("input")) for e in errs):
+                continue  # E101 has said so, with a suggestion; its type error would only repeat it
             self.sink.items.append(_param_diagnostic(schema, param, errs, spans.get(param, whole), what))
+
+
+def _call_role(fn: str) -> str | None:
+    """The registered role of a kind (`block` -> element, `planar_arm` -> robot), or None."""
+    k = registry.get(fn)
+    return k.role if k is not None else None
 
 
 def _names_nothing(v: Any) -> bool:
@@ -825,11 +817,6 @@ def _pydantic_words(e: Any) -> str:
         "is_instance_of": "expected a value of another type",
     }
     return words.get(t, str(e["msg"]).lower())
-
-
-def _a(noun: str) -> str:
-    """`a robot`, `an element`."""
-    return ("an " if noun[:1] in "aeiou" else "a ") + noun
 
 
 def _outputs(spec: ir.Spec) -> set[str]:

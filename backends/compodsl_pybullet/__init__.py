@@ -515,7 +515,7 @@ class PybulletBatch:
             else:
                 setm(uid, acts, torque, forces=forces, physicsClientId=c)
                 stepsim(physicsClientId=c)
-            s._reads = {}  # its per-step reads are stale (`_stale`), and its live arrays until its own next step
+            s._stale()  # and its live arrays stay stale until its own next step
             gathered.append(states(uid, joints, physicsClientId=c))
         per_joint = list(chain.from_iterable(gathered))  # (angle, velocity, reaction, torque) per joint
         values = list(map(_ANGLE, per_joint))

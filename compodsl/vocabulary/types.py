@@ -55,20 +55,20 @@ class CallValue:
         return f"{self.fn}(...)"
 
 
-def _a(noun: str) -> str:
+def with_article(noun: str) -> str:
     """`a robot`, `an element`."""
     return ("an " if noun[:1] in "aeiou" else "a ") + noun
 
 
 def describe(v: Any) -> str:
     if isinstance(v, CallValue):
-        return f"`{v.fn}(...)`, {_a(v.role or 'call')}"
+        return f"`{v.fn}(...)`, {with_article(v.role or 'call')}"
     if isinstance(v, DeclRef):
         if v.decl_kind == "unknown":
             return f"`{v.target}`, which names nothing in scope"
         if v.decl_kind == "dov" and v.values is not None:
             return f"`{v.target}`, a dov of {v.values} values"
-        return f"`{v.target}`, {_a(v.role or v.decl_kind)}"
+        return f"`{v.target}`, {with_article(v.role or v.decl_kind)}"
     if isinstance(v, PathRef):
         return f"`{v.text}`"
     if isinstance(v, bool):
@@ -90,7 +90,7 @@ def _decl(*kinds: str) -> Any:
     def check(v: Any) -> DeclRef:
         if isinstance(v, DeclRef) and (v.decl_kind in kinds or (v.role is not None and v.role in kinds)):
             return v
-        raise ValueError(f"expected the name of {_a(wanted)}, found {describe(v)}")
+        raise ValueError(f"expected the name of {with_article(wanted)}, found {describe(v)}")
 
     return BeforeValidator(check)
 
@@ -106,7 +106,7 @@ def _role(*roles: str) -> Any:
     def check(v: Any) -> CallValue:
         if isinstance(v, CallValue) and v.role in roles:
             return v
-        raise ValueError(f"expected {_a(wanted)}, found {describe(v)}")
+        raise ValueError(f"expected {with_article(wanted)}, found {describe(v)}")
 
     return BeforeValidator(check)
 
@@ -255,7 +255,7 @@ def _thing(v: Any) -> DeclRef | PathRef:
     if isinstance(v, DeclRef) and (v.decl_kind == "element" or v.role == "element"):
         return v
     if isinstance(v, DeclRef) and v.decl_kind == "dov" and v.values in (None, "element"):
-        return v  # the world's value of a dov of elements (None: not known here, e.g. imported)
+        return v  # the world's value of a dov of elements (None: its values' roles differ or are not known)
     if isinstance(v, PathRef) and v.text.isidentifier() and v.text not in _DATA_ROOTS:
         return v  # a skill parameter, bound when the skill is applied
     raise ValueError(f"expected the name of an element (or a skill parameter), found {describe(v)}")
