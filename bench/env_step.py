@@ -22,7 +22,10 @@ alternating short rounds of candidate and baseline.
 Goals: (a) >= 0.6, (b) >= 0.8. For PyBullet the bench also measures the
 API floor: the fewest binding calls any env needs per world and step (set
 torques, step, read the joints) against the raw step, once for one world and
-once for the 16; no env over PyBullet's Python API can beat it.
+once for the 16; no env over PyBullet's Python API can beat it. Every
+PyBullet call here, raw or not, passes its arguments positionally, the
+fastest form (PyBullet parses keywords in about twice the time; the env's
+calls are positional too).
 
     python bench/env_step.py [--steps N] [--repeats R]
 """
@@ -58,7 +61,7 @@ def raw_stepper(env: CompoEnv, backend: str):  # type: ignore[no-untyped-def]
     import pybullet as p
 
     c = env.sim.client  # type: ignore[attr-defined]
-    return lambda: p.stepSimulation(physicsClientId=c)
+    return lambda: p.stepSimulation(c)  # positional: PyBullet's fastest form of the call
 
 
 def paired_rates(candidate, baseline, steps: int, rounds: int) -> tuple[float, float, float]:  # type: ignore[no-untyped-def]
@@ -107,12 +110,13 @@ def bench_backend(spec: compodsl.ir.Spec, backend: str, steps: int, repeats: int
         sim = env.sim
         c, uid, acts, joints = sim.client, sim.robot_uid, sim.act_joints, sim.robot_joints  # type: ignore[attr-defined]
         forces = [TORQUE[backend]] * len(acts)
+        z = [0.0] * len(acts)  # the targets and gains TORQUE_CONTROL ignores, so that every argument is positional
 
         def floor_loop(n: int) -> None:
             for _ in range(n):
-                p.setJointMotorControlArray(uid, acts, p.TORQUE_CONTROL, forces=forces, physicsClientId=c)
-                p.stepSimulation(physicsClientId=c)
-                p.getJointStates(uid, joints, physicsClientId=c)
+                p.setJointMotorControlArray(uid, acts, p.TORQUE_CONTROL, z, z, forces, z, z, c)
+                p.stepSimulation(c)
+                p.getJointStates(uid, joints, c)
 
         _, _, floor_ratio = paired_rates(floor_loop, raw_loop, steps, repeats)
 
@@ -141,14 +145,14 @@ def bench_backend(spec: compodsl.ir.Spec, backend: str, steps: int, repeats: int
         import pybullet as p
 
         plan = [(e.sim.client, e.sim.robot_uid, e.sim.act_joints, e.sim.robot_joints,  # type: ignore[attr-defined]
-                 [TORQUE[backend]] * len(e.sim.act_joints)) for e in envs]  # type: ignore[attr-defined]
+                 [TORQUE[backend]] * len(e.sim.act_joints), [0.0] * len(e.sim.act_joints)) for e in envs]  # type: ignore[attr-defined]
 
         def floor16_loop(n: int) -> None:
             for _ in range(n):
-                for c, uid, acts, joints, forces in plan:
-                    p.setJointMotorControlArray(uid, acts, p.TORQUE_CONTROL, forces=forces, physicsClientId=c)
-                    p.stepSimulation(physicsClientId=c)
-                    p.getJointStates(uid, joints, physicsClientId=c)
+                for c, uid, acts, joints, forces, z in plan:
+                    p.setJointMotorControlArray(uid, acts, p.TORQUE_CONTROL, z, z, forces, z, z, c)
+                    p.stepSimulation(c)
+                    p.getJointStates(uid, joints, c)
 
         _, _, vec_floor_ratio = paired_rates(floor16_loop, raw16_loop, max(1, steps // 16), repeats)
     multi.close()

@@ -27,7 +27,6 @@ import json
 import math
 import tempfile
 from collections.abc import Sequence
-from itertools import chain
 from operator import itemgetter
 from pathlib import Path
 from typing import Any
@@ -165,6 +164,10 @@ class PybulletSim:
         acts = scene.actuators
         self.n_ctrl = len(acts)
         self.act_joints = [self.joints[a.joint][1] for a in acts]
+        # setJointMotorControlArray's targets and gains, which TORQUE_CONTROL reads none of: passed so
+        # that the hot calls are positional, which PyBullet parses in half the time of keywords
+        # (docs/backends.md, session 19)
+        self._unused = [0.0] * len(acts)
         self.act_low = np.array([a.ctrl_range[0] for a in acts])
         self.act_high = np.array([a.ctrl_range[1] for a in acts])
         self.force_low = np.array([a.force_range[0] for a in acts])
@@ -251,14 +254,15 @@ class PybulletSim:
                 q, qd = self._joint_state(self.act_joints)
                 target = np.clip(ctrl, self.act_low, self.act_high)
                 tau = np.clip(self.kp * (target - q) - self.kv * qd, self.force_low, self.force_high)
-                p.setJointMotorControlArray(uid, self.act_joints, p.TORQUE_CONTROL, forces=tau.tolist(),
-                                            physicsClientId=c)
-                p.stepSimulation(physicsClientId=c)
+                z = self._unused
+                p.setJointMotorControlArray(uid, self.act_joints, p.TORQUE_CONTROL, z, z, tau.tolist(), z, z, c)
+                p.stepSimulation(c)
         else:
             if self.n_ctrl:
                 forces = ctrl if type(ctrl) is list else list(map(float, ctrl))
-                p.setJointMotorControlArray(uid, self.act_joints, p.TORQUE_CONTROL, forces=forces, physicsClientId=c)
-            p.stepSimulation(physicsClientId=c)
+                z = self._unused
+                p.setJointMotorControlArray(uid, self.act_joints, p.TORQUE_CONTROL, z, z, forces, z, z, c)
+            p.stepSimulation(c)
         self._stale()
         self._refresh()
 
@@ -267,7 +271,7 @@ class PybulletSim:
         if self.robot_uid < 0:
             self._reads["joints"] = (self._live_q, self._live_qd)
             return
-        states = p.getJointStates(self.robot_uid, self.robot_joints, physicsClientId=self.client)
+        states = p.getJointStates(self.robot_uid, self.robot_joints, self.client)
         q, qd = list(map(_ANGLE, states)), list(map(_VELOCITY, states))
         self._norms = (math.hypot(*q), math.hypot(*qd))
         if self._want_tip:
@@ -506,18 +510,20 @@ class PybulletBatch:
             self._bind(ctrl)
         setm, stepsim, states = p.setJointMotorControlArray, p.stepSimulation, p.getJointStates
         torque = p.TORQUE_CONTROL
-        gathered = []
-        for (s, c, uid, acts, joints, nu, servo), forces in zip(self._loop, ctrl.tolist()):  # one conversion for all
+        per_joint: list[Any] = []  # (angle, velocity, reaction, torque) per joint, world after world
+        gather = per_joint.extend
+        # positional arguments throughout (`PybulletSim._unused`)
+        for (s, c, uid, acts, z, joints, nu, servo), forces in zip(self._loop, ctrl.tolist()):  # one conversion
             if nu is not None:
                 forces = forces[:nu]
             if servo:
                 s.step(forces)
             else:
-                setm(uid, acts, torque, forces=forces, physicsClientId=c)
-                stepsim(physicsClientId=c)
-            s._stale()  # and its live arrays stay stale until its own next step
-            gathered.append(states(uid, joints, physicsClientId=c))
-        per_joint = list(chain.from_iterable(gathered))  # (angle, velocity, reaction, torque) per joint
+                setm(uid, acts, torque, z, z, forces, z, z, c)
+                stepsim(c)
+            if s._reads:  # forget this step's reads, if any were made (a test is cheaper than the call)
+                s._stale()  # and its live arrays stay stale until its own next step
+            gather(states(uid, joints, c))
         values = list(map(_ANGLE, per_joint))
         values.extend(map(_VELOCITY, per_joint))
         self.joints.write(values)
@@ -537,7 +543,8 @@ class PybulletBatch:
         taken without a slice), fixed for the loop."""
         self._ctrl = ctrl
         width = ctrl.shape[1]
-        self._loop = [(s, s.client, s.robot_uid, s.act_joints, s.robot_joints, None if nu == width else nu, s.servo)
+        self._loop = [(s, s.client, s.robot_uid, s.act_joints, s._unused, s.robot_joints, None if nu == width else nu,
+                       s.servo)
                       for s, nu in zip(self.sims, self.n_ctrl, strict=True)]
 
     def faults(self) -> dict[int, str]:
