@@ -686,30 +686,63 @@ def _plan_costs(env: CompoEnv) -> list[tuple[float, str, str]] | None:
 
 class _PlannedCosts:
     """The planned costs (`_plan_costs`) of a range of rows, bound to their
-    batch arrays: each term's value per row goes into one column of a buffer
-    (`w * |a - b|` as a row-wise dot product and a square root, `w *
-    ctrl . ctrl` as one dot product) and the rows' rewards are one
-    matrix-vector product with the negated weights; a fixed handful of numpy
-    calls however many rows there are."""
+    batch arrays. Every term is a weighted squared norm or the root of one:
+    `w * |a - b|` of the difference a - b, `w * ctrl . ctrl` of the
+    controls. Those vectors are the slots of one (terms, rows, width)
+    buffer, so a step is one subtraction per distance, one `vecdot` for
+    every squared norm, one `sqrt` for every distance and one product that
+    weighs and sums the terms and, given `order` (world -> row), puts the
+    rewards in world order: four numpy calls for a distance and an effort,
+    however many rows. A numpy call on arrays this small costs its dispatch
+    (docs/backends.md), so the count is the cost.
 
-    def __init__(self, plan: list[tuple[float, str, str]], arrays: dict[str, Array], ctrl: Array) -> None:
-        k = len(ctrl)
-        self.terms = np.zeros((k, len(plan)))
-        self.negated_weights = -np.array([w for w, _, _ in plan], dtype=float)
-        self.distances = [(arrays[a], arrays[b], np.zeros((k, arrays[a].shape[1])), self.terms[:, t])
-                          for t, (_, a, b) in enumerate(plan) if a]
-        self.efforts = [self.terms[:, t] for t, (_, a, _) in enumerate(plan) if not a]
-        self.ctrl = ctrl
+    The controls are squared where they live when the caller keeps them in
+    `controls` (the buffer's last slot); `square(ctrl)` names them otherwise,
+    and they are copied in each step."""
+
+    # up to this many rows the reordering is folded into the product (its matrix grows with rows
+    # squared; at 48 rows a product and an indexed read already measured faster)
+    FOLD_ROWS = 32
+
+    def __init__(self, plan: list[tuple[float, str, str]], arrays: dict[str, Array], rows: int, width: int,
+                 order: Array | None = None) -> None:
+        distances = [(a, b) for _, a, b in plan if a]
+        effort = sum(w for w, a, _ in plan if not a)
+        has_effort = any(not a for _, a, _ in plan)
+        slots = len(distances) + has_effort
+        self.vectors = np.zeros((slots, rows, max(width, 3 if distances else 0)))
+        self.squares = np.zeros((slots, rows))
+        self.differences = [(arrays[a], arrays[b], self.vectors[t, :, :3]) for t, (a, b) in enumerate(distances)]
+        self.roots = self.squares[:len(distances)]
+        self.controls = self.vectors[-1, :, :width] if has_effort else None
+        self._copy: tuple[Array, Array] | None = None
+        weights = -np.array([w for w, a, _ in plan if a] + ([effort] if has_effort else []), dtype=float)
+        self.order = order
+        if order is not None and rows <= self.FOLD_ROWS:
+            # reward[i] = sum over slots s of weights[s] * squares[s, order[i]]: one (slots * rows, rows) product
+            mix = np.zeros((slots, rows, rows))
+            mix[:, order, np.arange(rows)] = weights[:, None]
+            self.product: tuple[Array, Array] = (self.squares.reshape(-1), mix.reshape(slots * rows, rows))
+            self.order = None
+        else:
+            self.product = (weights, self.squares)
+
+    def square(self, ctrl: Array) -> None:
+        """The control rows to square, if they are not `controls` itself."""
+        if self.controls is not None and ctrl is not self.controls:
+            self._copy = (self.controls, ctrl)
 
     def rewards(self) -> Array:
-        """Minus each row's cost, a fresh array."""
-        for a, b, d, out in self.distances:
-            np.subtract(a, b, out=d)
-            np.vecdot(d, d, out=out)
-            np.sqrt(out, out=out)
-        for out in self.efforts:
-            np.vecdot(self.ctrl, self.ctrl, out=out)
-        return self.terms @ self.negated_weights
+        """Minus each row's cost (in world order where `order` was given), a fresh array."""
+        for a, b, out in self.differences:
+            np.subtract(a, b, out=out)
+        if self._copy is not None:
+            np.copyto(*self._copy)
+        np.vecdot(self.vectors, self.vectors, out=self.squares)
+        if len(self.roots):
+            np.sqrt(self.roots, out=self.roots)
+        reward = self.product[0] @ self.product[1]
+        return reward if self.order is None else reward[self.order]
 
 
 class MultiWorldEnv:
@@ -784,11 +817,21 @@ class MultiWorldEnv:
         # the clip writes `ctrl` directly
         sizes = [len(e._low) for e in self.envs]
         width = max(sizes, default=0)
-        self.ctrl = np.zeros((self.n, width))
+        self._identity = self.order == list(range(self.n))
+        # costs: every row's at once, in world order, where all groups plan the same terms; the
+        # controls then live in the costs' buffer, squared where they are, when that keeps them one
+        # contiguous (worlds, width) array (the distances' vectors are no wider than the controls)
+        plans = [g.cost_plan for g in self.groups]
+        shared = plans[0] if plans and all(p is not None and p == plans[0] for p in plans) else None
+        self._rewards = (None if shared is None else
+                         _PlannedCosts(shared, self.storage, self.n, width, None if self._identity else self.row))
+        home = self._rewards.controls if self._rewards is not None else None
+        self.ctrl = home if home is not None and home.flags.c_contiguous else np.zeros((self.n, width))
+        if self._rewards is not None:
+            self._rewards.square(self.ctrl)
         self._in = np.zeros(sum(sizes))
         self._low = np.concatenate([e._low for e in self.envs]) if sizes else self._in.copy()
         self._high = np.concatenate([e._high for e in self.envs]) if sizes else self._in.copy()
-        self._identity = self.order == list(range(self.n))
         if self._identity and all(n == width for n in sizes):
             self._clipped, self._scatter = self.ctrl.reshape(-1), None
         else:
@@ -807,12 +850,11 @@ class MultiWorldEnv:
         # what no batch stepper gathers is read world by world
         self._reads = [(g.buffers[key], j, e.sources[key].read) for g in self.groups for j, e in enumerate(g.envs)
                        for key in g.keys if key not in g.static and key not in segment[e.backend].gathered]
-        plans = [g.cost_plan for g in self.groups]
-        shared = plans[0] if plans and all(p is not None and p == plans[0] for p in plans) else None
-        self._rewards = None if shared is None else _PlannedCosts(shared, self.storage, self.ctrl)
         self._group_rewards = [None if g.cost_plan is None or shared is not None else
-                               _PlannedCosts(g.cost_plan, g.buffers, self.ctrl[g.rows, :g.n_ctrl])
-                               for g in self.groups]
+                               _PlannedCosts(g.cost_plan, g.buffers, len(g.envs), g.n_ctrl) for g in self.groups]
+        for g, planned in zip(self.groups, self._group_rewards, strict=True):
+            if planned is not None:
+                planned.square(self.ctrl[g.rows, :g.n_ctrl])
 
     def reset(self, seed: int | None = None) -> list[dict[str, Array]]:
         """Reset every world (world i with seed + i)."""
@@ -846,9 +888,7 @@ class MultiWorldEnv:
                 faults.update({self.order[r]: why for r, why in f.items()})
         for buf, j, read in self._reads:
             buf[j] = read()
-        reward = self._rows_rewards()
-        if not self._identity:
-            reward = reward[self.row]
+        reward = self._world_rewards()
         self._clock += 1
         # the comparison only once some world's deadline is due
         truncated = self._deadline <= self._clock if self._clock >= self._first_deadline else self._all_false
@@ -870,8 +910,8 @@ class MultiWorldEnv:
         """Each world's steps since its reset."""
         return self._clock - (self._deadline - self.horizon)
 
-    def _rows_rewards(self) -> Array:
-        """Every row's reward (minus its cost), in row order: one set of batch
+    def _world_rewards(self) -> Array:
+        """Every world's reward (minus its cost), in world order: one set of batch
         operations for all rows when every group has the same planned costs,
         else group by group."""
         if self._rewards is not None:
@@ -884,7 +924,7 @@ class MultiWorldEnv:
                 ctrl = self.ctrl[g.rows, :g.n_ctrl]
                 for j in range(len(g.envs)):
                     reward[g.rows.start + j] = -g.closure_cost(j, ctrl[j])
-        return reward
+        return reward if self._identity else reward[self.row]
 
     def close(self) -> None:
         for e in self.envs:

@@ -234,3 +234,32 @@ def test_multi_world_env_over_both_backends_equals_single_envs() -> None:
     multi.close()
     for e in singles:
         e.close()
+
+
+@pytest.mark.parametrize("rows, width", [(5, 4), (5, 2), (40, 4)])
+def test_planned_costs_equal_the_hand_computation(rows: int, width: int) -> None:
+    """The batched costs, w * |a - b| and w * ctrl . ctrl, against numpy's norms:
+    controls squared in place (as wide as the distances' vectors or wider) or
+    copied in (narrower), rewards in world order through the folded product
+    (few rows) or an indexed read (many), over two steps on reused buffers."""
+    from compodsl.envs import _PlannedCosts
+
+    rng = np.random.default_rng(rows + width)
+    arrays = {k: rng.normal(size=(rows, 3)) for k in ("tip", "goal", "box")}
+    plan = [(1.0, "tip", "goal"), (0.1, "", ""), (0.5, "box", "goal"), (0.2, "", "")]
+    order = rng.permutation(rows)  # world -> row
+    costs = _PlannedCosts(plan, arrays, rows, width, order)
+    assert (costs.order is None) == (rows <= _PlannedCosts.FOLD_ROWS)  # folded, or read by index
+    in_place = costs.controls is not None and costs.controls.flags.c_contiguous
+    assert in_place == (width >= 3)
+    ctrl = costs.controls if in_place else np.zeros((rows, width))
+    assert ctrl is not None
+    costs.square(ctrl)
+    for _ in range(2):
+        for a in arrays.values():
+            a[:] = rng.normal(size=a.shape)
+        ctrl[:] = rng.normal(size=ctrl.shape)
+        effort = (ctrl ** 2).sum(axis=1)
+        by_row = -(np.linalg.norm(arrays["tip"] - arrays["goal"], axis=1) + 0.1 * effort
+                   + 0.5 * np.linalg.norm(arrays["box"] - arrays["goal"], axis=1) + 0.2 * effort)
+        np.testing.assert_allclose(costs.rewards(), by_row[order], rtol=1e-12)
