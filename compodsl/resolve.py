@@ -927,16 +927,36 @@ class Loader:
         for c in candidates:
             if c.is_file():
                 if not any(_under(c, root) for root in self.roots):
-                    roots = ", ".join(_display(r) for r in self.roots)
-                    self.diagnostics.append(Diagnostic(
-                        "E105", f"import \"{d.path}\" leaves the allowed folders ({roots})", d.span,
-                        "keep libraries inside the project or add their folder with --lib / COMPODSL_PATH"))
+                    self.diagnostics.append(_escape(d, c, self.roots))
                     return None
                 return c
         searched = ", ".join(_display(c.parent) for c in candidates)
         self.diagnostics.append(Diagnostic("E103", f"cannot find \"{d.path}\" (looked in {searched})", d.span,
                                            "check the path, or add a library folder with --lib / COMPODSL_PATH"))
         return None
+
+
+def _escape(d: ast.Import, target: Path, roots: list[Path]) -> Diagnostic:
+    """E105 for an import of `target`, outside `roots` (the project first): which folders an
+    import may reach, why those, and what to change."""
+    marked = (roots[0] / PROJECT_FILE).is_file()
+    project = _folder(roots[0])
+    where = (f"the project ({project}, marked by its {PROJECT_FILE})" if marked else
+             f"the spec's own folder ({project}: no {PROJECT_FILE} above it marks a project)")
+    if len(roots) > 1:
+        where += " and the library folders (" + ", ".join(_folder(r) for r in roots[1:]) + ")"
+    if marked:
+        hint = (f"move the library inside the project, or add its folder ({_folder(target.parent)}) "
+                "with --lib / COMPODSL_PATH or the [library] path of the project's " + PROJECT_FILE)
+    else:
+        hint = (f"put a {PROJECT_FILE} in a folder above both files to make it the project, or add the "
+                f"library's folder ({_folder(target.parent)}) with --lib / COMPODSL_PATH")
+    return Diagnostic("E105", f"import \"{d.path}\" leaves {where}", d.span, hint)
+
+
+def _folder(path: Path) -> str:
+    shown = _display(path)
+    return "the current folder" if shown == "." else shown
 
 
 def json_source_file(text: str, file: str) -> ast.SourceFile:
