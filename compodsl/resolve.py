@@ -133,8 +133,28 @@ class FileResolver:
                 continue
             if out is not None:
                 decls.append(out)
+        self._check_block_names(decls)
         return ir.Spec.make(version=self.src.version, file=self.src.span.file, decls=tuple(decls),
                             library=dict(self.library or {}), span=self.src.span, kind="spec")
+
+    def _check_block_names(self, decls: list[Any]) -> None:
+        """A train block's `after` and an evaluate block's `runs` name train blocks of this
+        file: a name that is none would otherwise pass `check` and be skipped, or fail, at run time."""
+        names = [d.name for d in decls if isinstance(d, ir.Train) and d.name]
+        for d in decls:
+            if not isinstance(d, (ir.Train, ir.Evaluate)):
+                continue
+            key = "after" if isinstance(d, ir.Train) else "runs"
+            for s in (*d.settings, *(x for b in d.budgets for x in b.settings)):
+                if s.name != key or not isinstance(s.value, ir.List):
+                    continue
+                for item in s.value.items:
+                    if isinstance(item, ir.String) and item.value not in names:
+                        hint = did_you_mean(item.value, names) or (
+                            "train blocks here: " + ", ".join(f"`{n}`" for n in names) if names
+                            else "name a train block (`train NAME { ... }`) to refer to it")
+                        self.sink.error("E115", f"`{key}` names `{item.value}`, which is no train block of this "
+                                        "file", item.span, hint)
 
     def decl(self, d: ast.Decl) -> Any:
         method = getattr(self, "d_" + type(d).__name__.lower())
