@@ -15,6 +15,7 @@ CASES = {
     "shape_mismatch": "E331",
     "concat_mismatch": "E337",
     "bad_pattern": "E113",
+    "bad_listed_world": "E113",
     "arithmetic_mismatch": "E341",
     "task_reads": "E442",
 }
@@ -34,6 +35,16 @@ def test_golden(name: str) -> None:
     text, codes = rendered(name)
     assert CASES[name] in codes
     check_golden(f"{name}.txt", text)
+
+
+def test_listed_worlds_are_checked_at_their_names() -> None:
+    """`worlds = [...]` of train and evaluate blocks: each misspelt or short world name is
+    reported at its own string, with the nearest value."""
+    text, codes = rendered("bad_listed_world")
+    assert codes == ["E113", "E110", "E113"]
+    assert "world `arm2/blu`: dov `task` has no value `blu`" in text and "did you mean `blue`?" in text
+    assert "world `arm3` names 1 value(s) but universe `reach` has 2 dov(s)" in text
+    assert "world `arm4/green`: dov `robot` has no value `arm4`" in text
 
 
 def test_coverage_names_world_module_and_fix() -> None:
