@@ -11,6 +11,7 @@ that leave the allowed roots.
 
 from __future__ import annotations
 
+import difflib
 import os
 import tomllib
 from collections.abc import Iterable, Sequence
@@ -425,7 +426,7 @@ class FileResolver:
         if k is not None and not rest and k.role not in ("settings", "layer"):
             return ir.Ref.make(kind="ref", target=head, attrs=(), span=n.span)  # a bare kind: `random`
         self.sink.error("E101", f"unknown name `{n.dotted}`", Span(n.span.file, n.span.line, n.span.column,
-                        n.span.line, n.span.column + len(head)), did_you_mean(head, self.in_scope()))
+                        n.span.line, n.span.column + len(head)), _suggest_name(head, self.in_scope()))
         return ir.Ref.make(kind="ref", target=head, attrs=rest, span=n.span)
 
     def check_member(self, alias: str, member: str, n: ast.Name) -> None:
@@ -752,6 +753,19 @@ class FileResolver:
             if param and all(_names_nothing(e.get("input")) for e in errs):
                 continue  # E101 has said so, with a suggestion; its type error would only repeat it
             self.sink.items.append(_param_diagnostic(schema, param, errs, spans.get(param, whole), what))
+
+
+# The roles whose kinds a spec writes as bare names, not calls: `init = scratch`, `random`.
+BARE_ROLES = ("init", "baseline")
+
+
+def _suggest_name(name: str, in_scope: list[str]) -> str | None:
+    """E101's hint: the names in scope, and the kinds written bare (`init = composed`,
+    `baselines = [random]`) where one is closer than anything in scope."""
+    local = difflib.get_close_matches(name, sorted(set(in_scope)), n=1, cutoff=0.6)
+    best = difflib.SequenceMatcher(None, name, local[0]).ratio() if local else 0.0
+    bare = [n for n in registry.names(*BARE_ROLES) if difflib.SequenceMatcher(None, name, n).ratio() > best]
+    return did_you_mean(name, [*in_scope, *bare])
 
 
 def _call_role(fn: str) -> str | None:

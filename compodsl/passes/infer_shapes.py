@@ -20,7 +20,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 from compodsl import ir, registry
-from compodsl.errors import CompileError, Diagnostic, DiagnosticSink
+from compodsl.errors import CompileError, Diagnostic, DiagnosticSink, did_you_mean
 from compodsl.evaluate import call_data, owner_of, params, py_value, setting
 from compodsl.passes.build_dags import OBS_ROOTS, ModuleGraph, expr_text
 from compodsl.passes.check_coverage import Family
@@ -400,9 +400,12 @@ class ShapeInference:
         images = [f for f in self.fields.values() if len(f.fact.shapes[0]) == 3]
         if ref.attrs and all(a in TIME_SELECTORS for a in ref.attrs) and len(images) == 1:
             return images[0].fact
+        if not self.fields:
+            raise ShapeMismatch(f"`{ref.text}` names no observation field of this universe",
+                                "add `observe = [...]` to the universe")
+        close = did_you_mean(ref.attrs[-1], self.fields) if ref.attrs else None
         raise ShapeMismatch(f"`{ref.text}` names no observation field of this universe",
-                            "its fields: " + ", ".join(self.fields) if self.fields else
-                            "add `observe = [...]` to the universe")
+                            (close + " " if close else "") + "its fields: " + ", ".join(self.fields))
 
     def _side_fact(self, side: str, ref: ir.Ref) -> Fact:
         fs = [f for f in self.fields.values() if f.side == side]

@@ -16,6 +16,7 @@ CASES = {
     "concat_mismatch": "E337",
     "bad_pattern": "E113",
     "bad_listed_world": "E113",
+    "bad_obs_field": "E335",
     "arithmetic_mismatch": "E341",
     "task_reads": "E442",
 }
@@ -45,6 +46,11 @@ def test_listed_worlds_are_checked_at_their_names() -> None:
     assert "world `arm2/blu`: dov `task` has no value `blu`" in text and "did you mean `blue`?" in text
     assert "world `arm3` names 1 value(s) but universe `reach` has 2 dov(s)" in text
     assert "world `arm4/green`: dov `robot` has no value `arm4`" in text
+
+
+def test_a_misspelt_observation_field_is_offered_the_nearest() -> None:
+    text, _ = rendered("bad_obs_field")
+    assert "hint: did you mean `targets`? its fields: qpos, qvel, ee, targets" in text
 
 
 def test_coverage_names_world_module_and_fix() -> None:
