@@ -707,8 +707,8 @@ class _PlannedCosts:
     def __init__(self, plan: list[tuple[float, str, str]], arrays: dict[str, Array], rows: int, width: int,
                  order: Array | None = None) -> None:
         distances = [(a, b) for _, a, b in plan if a]
-        effort = sum(w for w, a, _ in plan if not a)
-        has_effort = any(not a for _, a, _ in plan)
+        efforts = [w for w, a, _ in plan if not a]  # every effort squares the same controls: one slot
+        has_effort = bool(efforts)
         slots = len(distances) + has_effort
         self.vectors = np.zeros((slots, rows, max(width, 3 if distances else 0)))
         self.squares = np.zeros((slots, rows))
@@ -716,7 +716,7 @@ class _PlannedCosts:
         self.roots = self.squares[:len(distances)]
         self.controls = self.vectors[-1, :, :width] if has_effort else None
         self._copy: tuple[Array, Array] | None = None
-        weights = -np.array([w for w, a, _ in plan if a] + ([effort] if has_effort else []), dtype=float)
+        weights = -np.array([w for w, a, _ in plan if a] + ([sum(efforts)] if has_effort else []), dtype=float)
         self.order = order
         if order is not None and rows <= self.FOLD_ROWS:
             # reward[i] = sum over slots s of weights[s] * squares[s, order[i]]: one (slots * rows, rows) product
@@ -811,10 +811,6 @@ class MultiWorldEnv:
         self._where = {int(i): (g, j) for g in self.groups for j, i in enumerate(g.index)}
         self.obs = [{name: g.buffers[key][j] for name, key in g.field_keys.items()} for g, j in
                     (self._where[i] for i in range(self.n))]
-        # controls: the worlds' actions concatenated as given (world order) and clipped in one
-        # operation, then scattered to their rows of `ctrl` (one indexed assignment, which also
-        # puts the worlds in row order); when every world is its own row and as wide as `ctrl`,
-        # the clip writes `ctrl` directly
         sizes = [len(e._low) for e in self.envs]
         width = max(sizes, default=0)
         self._identity = self.order == list(range(self.n))
@@ -829,6 +825,16 @@ class MultiWorldEnv:
         self.ctrl = home if home is not None and home.flags.c_contiguous else np.zeros((self.n, width))
         if self._rewards is not None:
             self._rewards.square(self.ctrl)
+        # else group by group, each squaring its rows of the controls where its plan allows
+        self._group_rewards = [None if g.cost_plan is None or shared is not None else
+                               _PlannedCosts(g.cost_plan, g.buffers, len(g.envs), g.n_ctrl) for g in self.groups]
+        for g, planned in zip(self.groups, self._group_rewards, strict=True):
+            if planned is not None:
+                planned.square(self.ctrl[g.rows, :g.n_ctrl])
+        # controls: the worlds' actions concatenated as given (world order) and clipped in one
+        # operation, then scattered to their rows of `ctrl` (one indexed assignment, which also
+        # puts the worlds in row order); when every world is its own row and as wide as `ctrl`,
+        # the clip writes `ctrl` directly
         self._in = np.zeros(sum(sizes))
         self._low = np.concatenate([e._low for e in self.envs]) if sizes else self._in.copy()
         self._high = np.concatenate([e._high for e in self.envs]) if sizes else self._in.copy()
@@ -850,11 +856,6 @@ class MultiWorldEnv:
         # what no batch stepper gathers is read world by world
         self._reads = [(g.buffers[key], j, e.sources[key].read) for g in self.groups for j, e in enumerate(g.envs)
                        for key in g.keys if key not in g.static and key not in segment[e.backend].gathered]
-        self._group_rewards = [None if g.cost_plan is None or shared is not None else
-                               _PlannedCosts(g.cost_plan, g.buffers, len(g.envs), g.n_ctrl) for g in self.groups]
-        for g, planned in zip(self.groups, self._group_rewards, strict=True):
-            if planned is not None:
-                planned.square(self.ctrl[g.rows, :g.n_ctrl])
 
     def reset(self, seed: int | None = None) -> list[dict[str, Array]]:
         """Reset every world (world i with seed + i)."""

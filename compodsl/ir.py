@@ -398,6 +398,14 @@ class Evaluate(Node):
     cases: tuple[Case, ...] = ()
 
 
+def listed_strings(block: Train | Evaluate, name: str) -> Iterator[String]:
+    """The strings of a run block's list setting `name` (`after`, `runs`, `worlds`), in the
+    block's own settings and then its budgets'."""
+    for s in (*block.settings, *(x for b in block.budgets for x in b.settings)):
+        if s.name == name and isinstance(s.value, List):
+            yield from (item for item in s.value.items if isinstance(item, String))
+
+
 Decl = Annotated[
     Union[
         Import, Let, Element, Scene, Observation, Cost, Dov, Universe, Arch, Module,

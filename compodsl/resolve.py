@@ -146,16 +146,13 @@ class FileResolver:
             if not isinstance(d, (ir.Train, ir.Evaluate)):
                 continue
             key = "after" if isinstance(d, ir.Train) else "runs"
-            for s in (*d.settings, *(x for b in d.budgets for x in b.settings)):
-                if s.name != key or not isinstance(s.value, ir.List):
-                    continue
-                for item in s.value.items:
-                    if isinstance(item, ir.String) and item.value not in names:
-                        hint = did_you_mean(item.value, names) or (
-                            "train blocks here: " + ", ".join(f"`{n}`" for n in names) if names
-                            else "name a train block (`train NAME { ... }`) to refer to it")
-                        self.sink.error("E115", f"`{key}` names `{item.value}`, which is no train block of this "
-                                        "file", item.span, hint)
+            for item in ir.listed_strings(d, key):
+                if item.value not in names:
+                    hint = did_you_mean(item.value, names) or (
+                        "train blocks here: " + ", ".join(f"`{n}`" for n in names) if names
+                        else "name a train block (`train NAME { ... }`) to refer to it")
+                    self.sink.error("E115", f"`{key}` names `{item.value}`, which is no train block of this file",
+                                    item.span, hint)
 
     def decl(self, d: ast.Decl) -> Any:
         method = getattr(self, "d_" + type(d).__name__.lower())

@@ -22,6 +22,7 @@ from typing import Literal
 from compodsl import ir
 from compodsl.errors import CompoError, Diagnostic, did_you_mean
 from compodsl.evaluate import nested_params, py_value, setting
+from compodsl.spans import Span
 
 Split = Literal["train", "holdout"]
 
@@ -92,17 +93,18 @@ class WorldSpace:
             i = i * len(idx) + idx[v]
         return i
 
-    def world(self, name: str) -> World:
-        """Parse `arm4/black` into a World, with a diagnostic naming what is wrong."""
+    def world(self, name: str, span: Span | None = None) -> World:
+        """Parse `arm4/black` into a World, with a diagnostic naming what is wrong (at
+        `span`, where the name was written)."""
         parts = tuple(name.split("/"))
         if len(parts) != len(self.dovs):
-            raise CompoError(Diagnostic("E110", f"world `{name}` names {len(parts)} value(s), universe "
-                                        f"`{self.universe.name}` has {len(self.dovs)} dov(s)", None,
-                                        "write one value per dov: " + "/".join(self.dovs)))
-        for dov, idx, v in zip(self.dovs, self._index, parts):
+            raise CompoError(Diagnostic("E110", f"world `{name}` names {len(parts)} value(s) but universe "
+                                        f"`{self.universe.name}` has {len(self.dovs)} dov(s)", span,
+                                        "write one value per dov, in order: " + "/".join(self.dovs)))
+        for dov, idx, v in zip(self.dovs, self._index, parts, strict=True):
             if v not in idx:
-                raise CompoError(Diagnostic("E113", f"dov `{dov}` has no value `{v}`", None,
-                                            did_you_mean(v, idx) or "its values: " + ", ".join(idx)))
+                raise CompoError(Diagnostic("E113", f"world `{name}`: dov `{dov}` has no value `{v}`", span,
+                                            did_you_mean(v, idx) or "its values: " + ", ".join(list(idx)[:12])))
         return World(self.dovs, parts)
 
     @cached_property

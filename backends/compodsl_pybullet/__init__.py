@@ -248,19 +248,17 @@ class PybulletSim:
         self._refresh()
 
     def step(self, ctrl: Sequence[float] | np.ndarray) -> None:
-        c, uid = self.client, self.robot_uid
+        c, uid, z = self.client, self.robot_uid, self._unused  # z: the ignored targets and gains
         if self.servo:
             for _ in range(self.substeps):
                 q, qd = self._joint_state(self.act_joints)
                 target = np.clip(ctrl, self.act_low, self.act_high)
                 tau = np.clip(self.kp * (target - q) - self.kv * qd, self.force_low, self.force_high)
-                z = self._unused
                 p.setJointMotorControlArray(uid, self.act_joints, p.TORQUE_CONTROL, z, z, tau.tolist(), z, z, c)
                 p.stepSimulation(c)
         else:
             if self.n_ctrl:
                 forces = ctrl if type(ctrl) is list else list(map(float, ctrl))
-                z = self._unused
                 p.setJointMotorControlArray(uid, self.act_joints, p.TORQUE_CONTROL, z, z, forces, z, z, c)
             p.stepSimulation(c)
         self._stale()

@@ -400,12 +400,11 @@ class ShapeInference:
         images = [f for f in self.fields.values() if len(f.fact.shapes[0]) == 3]
         if ref.attrs and all(a in TIME_SELECTORS for a in ref.attrs) and len(images) == 1:
             return images[0].fact
+        what = f"`{ref.text}` names no observation field of this universe"
         if not self.fields:
-            raise ShapeMismatch(f"`{ref.text}` names no observation field of this universe",
-                                "add `observe = [...]` to the universe")
+            raise ShapeMismatch(what, "add `observe = [...]` to the universe")
         close = did_you_mean(ref.attrs[-1], self.fields) if ref.attrs else None
-        raise ShapeMismatch(f"`{ref.text}` names no observation field of this universe",
-                            (close + " " if close else "") + "its fields: " + ", ".join(self.fields))
+        raise ShapeMismatch(what, (close + " " if close else "") + "its fields: " + ", ".join(self.fields))
 
     def _side_fact(self, side: str, ref: ir.Ref) -> Fact:
         fs = [f for f in self.fields.values() if f.side == side]

@@ -15,9 +15,9 @@ from dataclasses import dataclass
 from functools import cached_property
 
 from compodsl import ir
-from compodsl.errors import CompileError, DiagnosticSink, did_you_mean
+from compodsl.errors import CompileError, CompoError, DiagnosticSink, did_you_mean
 from compodsl.passes.state import Compilation
-from compodsl.worlds import Split, World
+from compodsl.worlds import Split, World, WorldSpace
 
 Box = tuple[int | None, ...]  # a value index per DoV, None for `*`
 
@@ -199,32 +199,22 @@ def _boxes(patterns: tuple[ir.WorldPattern, ...], dovs: tuple[str, ...], values:
     return tuple(out)
 
 
-def _listed_worlds(spec: ir.Spec, u: ir.Universe, dovs: tuple[str, ...], values: tuple[tuple[str, ...], ...],
-                   sink: DiagnosticSink) -> None:
+def _listed_worlds(spec: ir.Spec, space: WorldSpace, sink: DiagnosticSink) -> None:
     """World names listed by train and evaluate blocks of this universe (`worlds = ["arm3/red"]`;
-    a block without `universe` runs on the file's first) name worlds it has: E110 / E113 at
-    the name, here rather than when the run is planned, where the span is lost."""
+    a block without `universe` runs on the file's first) parse in its world space
+    (`WorldSpace.world`): E110 / E113 at the name, here rather than when the run is planned."""
+    u = space.universe
     first = next(iter(spec.of_kind(ir.Universe)), None)
     for b in (*spec.of_kind(ir.Train), *spec.of_kind(ir.Evaluate)):
-        settings = (*b.settings, *(x for budget in b.budgets for x in budget.settings))
-        named = next((x.value for x in settings if x.name == "universe"), None)
+        named = next((x.value for x in (*b.settings, *(y for bb in b.budgets for y in bb.settings))
+                      if x.name == "universe"), None)
         if (named.target if isinstance(named, ir.Ref) else first.name if first else None) != u.name:
             continue
-        for x in settings:
-            if x.name != "worlds" or not isinstance(x.value, ir.List):
-                continue
-            for item in x.value.items:
-                if not isinstance(item, ir.String):
-                    continue
-                parts = item.value.split("/")
-                if len(parts) != len(dovs):
-                    sink.error("E110", f"world `{item.value}` names {len(parts)} value(s) but universe `{u.name}` "
-                               f"has {len(dovs)} dov(s)", item.span, "write one value per dov, in order: " + "/".join(dovs))
-                    continue
-                for dov, vals, part in zip(dovs, values, parts, strict=True):
-                    if part not in vals:
-                        sink.error("E113", f"world `{item.value}`: dov `{dov}` has no value `{part}`", item.span,
-                                   did_you_mean(part, vals) or "its values: " + ", ".join(vals[:12]))
+        for item in ir.listed_strings(b, "worlds"):
+            try:
+                space.world(item.value, item.span)
+            except CompoError as e:
+                sink.items.extend(e.diagnostics)
 
 
 def resolve_splits(c: Compilation) -> Compilation:
@@ -249,7 +239,7 @@ def resolve_splits(c: Compilation) -> Compilation:
         else:
             i = dovs.index(r.dov)
             rule = SplitRule(i, values[i].index(r.value), r.keep, span)
-    _listed_worlds(c.spec, u, dovs, values, sink)
+    _listed_worlds(c.spec, w.space, sink)
     sink.raise_if_any(CompileError)
     plan = SplitPlan(dovs, values, holdout, train, rule)
     if plan.count("train") == 0:
