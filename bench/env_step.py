@@ -5,7 +5,9 @@ substeps (control_dt / timestep physics steps per control step):
 
 (a) single env: `CompoEnv.step` (clip action, step, build the Dict
     observation, decomposed cost) against a bare loop of `mj_step(m, d,
-    substeps)` / `stepSimulation()` on that env's own model;
+    substeps)` / `stepSimulation()` on that env's own model (for the damped
+    arms, which PyBullet steps in short calls, `PybulletSim.calls` of them
+    per control step, as the env does);
 (b) 16 worlds: `MultiWorldEnv.step` (batched observations and costs) against
     a bare loop stepping the same 16 models once each.
 
@@ -60,8 +62,15 @@ def raw_stepper(env: CompoEnv, backend: str):  # type: ignore[no-untyped-def]
         return lambda: mujoco.mj_step(m, d, n)
     import pybullet as p
 
-    c = env.sim.client  # type: ignore[attr-defined]
-    return lambda: p.stepSimulation(c)  # positional: PyBullet's fastest form of the call
+    c, calls = env.sim.client, env.sim.calls  # type: ignore[attr-defined]
+    if calls == 1:
+        return lambda: p.stepSimulation(c)  # positional: PyBullet's fastest form of the call
+    steps = range(calls)  # a damped scene steps in short calls (`PybulletSim.ticks`): the same physics
+
+    def stepper() -> None:
+        for _ in steps:
+            p.stepSimulation(c)
+    return stepper
 
 
 def paired_rates(candidate, baseline, steps: int, rounds: int) -> tuple[float, float, float]:  # type: ignore[no-untyped-def]
@@ -109,13 +118,15 @@ def bench_backend(spec: compodsl.ir.Spec, backend: str, steps: int, repeats: int
 
         sim = env.sim
         c, uid, acts, joints = sim.client, sim.robot_uid, sim.act_joints, sim.robot_joints  # type: ignore[attr-defined]
+        calls = range(sim.calls)  # type: ignore[attr-defined]
         forces = [TORQUE[backend]] * len(acts)
         z = [0.0] * len(acts)  # the targets and gains TORQUE_CONTROL ignores, so that every argument is positional
 
         def floor_loop(n: int) -> None:
             for _ in range(n):
-                p.setJointMotorControlArray(uid, acts, p.TORQUE_CONTROL, z, z, forces, z, z, c)
-                p.stepSimulation(c)
+                for _ in calls:  # torques are cleared after every call
+                    p.setJointMotorControlArray(uid, acts, p.TORQUE_CONTROL, z, z, forces, z, z, c)
+                    p.stepSimulation(c)
                 p.getJointStates(uid, joints, c)
 
         _, _, floor_ratio = paired_rates(floor_loop, raw_loop, steps, repeats)
@@ -145,13 +156,15 @@ def bench_backend(spec: compodsl.ir.Spec, backend: str, steps: int, repeats: int
         import pybullet as p
 
         plan = [(e.sim.client, e.sim.robot_uid, e.sim.act_joints, e.sim.robot_joints,  # type: ignore[attr-defined]
-                 [TORQUE[backend]] * len(e.sim.act_joints), [0.0] * len(e.sim.act_joints)) for e in envs]  # type: ignore[attr-defined]
+                 [TORQUE[backend]] * len(e.sim.act_joints), [0.0] * len(e.sim.act_joints),  # type: ignore[attr-defined]
+                 range(e.sim.calls)) for e in envs]  # type: ignore[attr-defined]
 
         def floor16_loop(n: int) -> None:
             for _ in range(n):
-                for c, uid, acts, joints, forces, z in plan:
-                    p.setJointMotorControlArray(uid, acts, p.TORQUE_CONTROL, z, z, forces, z, z, c)
-                    p.stepSimulation(c)
+                for c, uid, acts, joints, forces, z, calls in plan:
+                    for _ in calls:
+                        p.setJointMotorControlArray(uid, acts, p.TORQUE_CONTROL, z, z, forces, z, z, c)
+                        p.stepSimulation(c)
                     p.getJointStates(uid, joints, c)
 
         _, _, vec_floor_ratio = paired_rates(floor16_loop, raw16_loop, max(1, steps // 16), repeats)

@@ -14,7 +14,13 @@ Every place where Bullet's defaults differ from the core's conventions
   torque actuator is pure torque, as in MuJoCo;
 - time: `fixedTimeStep = timestep * substeps` with `numSubSteps = substeps`,
   so one `stepSimulation` is one control step of `substeps` physics steps of
-  the scene's timestep, with the torque held over all of them;
+  the scene's timestep, with the torque held over all of them. A scene with
+  a damped joint steps in short `stepSimulation` calls instead, the torque
+  set before each (`PybulletSim.ticks`): Bullet turns joint damping into a
+  torque once per call, from the velocity at its start (explicit), where
+  MuJoCo's Euler integrates damping implicitly; over a whole control step
+  a damped arm oscillates, and even one call per physics step is unstable
+  for a damped 4-link arm's fastest mode;
 - position servos: PyBullet's POSITION_CONTROL is a constraint, not MuJoCo's
   PD force; the servo force `kp (target - q) - kv qd`, clipped to the force
   range, is computed here and applied as a torque every physics step;
@@ -122,11 +128,6 @@ class PybulletSim:
         p.resetSimulation(physicsClientId=c)
         p.setGravity(0, 0, s.gravity, physicsClientId=c)
         self.servo = any(a.mode == "position" for a in scene.actuators)
-        if self.servo:  # the servo force is recomputed every physics step
-            p.setPhysicsEngineParameter(fixedTimeStep=s.timestep, numSubSteps=0, physicsClientId=c)
-        else:
-            p.setPhysicsEngineParameter(fixedTimeStep=s.timestep * self.substeps, numSubSteps=self.substeps,
-                                        physicsClientId=c)
         p.setPhysicsEngineParameter(deterministicOverlappingPairs=1, physicsClientId=c)
         self.uids: dict[str, int] = {}
         self.links: dict[str, tuple[int, int]] = {}  # body/site name -> (uid, link)
@@ -179,6 +180,15 @@ class PybulletSim:
         # -> a body's movable joints' (angles, velocities); "joints" -> the robot's.
         self._reads: dict[Any, Any] = {}
         self._movable_joints: dict[int, tuple[list[int], list[int]]] = {}
+        # Bullet steps per physics step; servo forces and damping are recomputed before each (module docstring)
+        self.ticks, damped = self._damping_ticks()
+        self.stepwise = self.servo or damped
+        self.calls = self.substeps * self.ticks if self.stepwise else 1  # stepSimulation calls per control step
+        if self.stepwise:
+            p.setPhysicsEngineParameter(fixedTimeStep=s.timestep / self.ticks, numSubSteps=0, physicsClientId=c)
+        else:
+            p.setPhysicsEngineParameter(fixedTimeStep=s.timestep * self.substeps, numSubSteps=self.substeps,
+                                        physicsClientId=c)
         self.root_link = {el.name: el.body.name for el in scene.elements if el.body is not None}
         self.static_pos: dict[str, tuple[float, float, float]] = {}
         self._fault: str | None = None
@@ -195,6 +205,29 @@ class PybulletSim:
         self._want_tip = False
         self._chain = planar_chain(robot)
         self._norms = (0.0, 0.0)  # |q|, |qd| of the last read, for the fault check
+
+    def _damping_ticks(self) -> tuple[int, bool]:
+        """How many `stepSimulation` calls one physics step of a damped scene takes, and
+        whether the scene has a damped joint.
+
+        Bullet applies a joint's damping d as an explicit torque -d qd, which is
+        stable (and within a few per cent of MuJoCo's implicit damping) while
+        d h / lambda <= 1 for the call's step h and the smallest eigenvalue
+        lambda of the body's joint-space inertia. That eigenvalue is taken at
+        zero joint angles, where a planar chain's is smallest (straight, its
+        links' inertia adds up least about the joints): 1 call for a damped
+        3-link arm, 3 for the 4-link arm."""
+        c, h = self.client, self.scene.settings.timestep
+        damped, worst = False, 0.0
+        for uid in self.uids.values():
+            movable, _ = self._movable(uid)
+            damping = [p.getJointInfo(uid, j, physicsClientId=c)[6] for j in movable]
+            if not any(d > 0 for d in damping):
+                continue
+            damped = True
+            inertia = np.array(p.calculateMassMatrix(uid, [0.0] * len(movable), physicsClientId=c))
+            worst = max(worst, max(damping) * h / float(np.linalg.eigvalsh(inertia).min()))
+        return max(1, math.ceil(worst)), damped
 
     def _normalise(self, uid: int, el: SceneElement) -> None:
         """Bullet's defaults off: damping, velocity motors; friction and collision classes from the scene."""
@@ -250,17 +283,18 @@ class PybulletSim:
     def step(self, ctrl: Sequence[float] | np.ndarray) -> None:
         c, uid, z = self.client, self.robot_uid, self._unused  # z: the ignored targets and gains
         if self.servo:
-            for _ in range(self.substeps):
+            for _ in range(self.substeps * self.ticks):
                 q, qd = self._joint_state(self.act_joints)
                 target = np.clip(ctrl, self.act_low, self.act_high)
                 tau = np.clip(self.kp * (target - q) - self.kv * qd, self.force_low, self.force_high)
                 p.setJointMotorControlArray(uid, self.act_joints, p.TORQUE_CONTROL, z, z, tau.tolist(), z, z, c)
                 p.stepSimulation(c)
         else:
-            if self.n_ctrl:
-                forces = ctrl if type(ctrl) is list else list(map(float, ctrl))
-                p.setJointMotorControlArray(uid, self.act_joints, p.TORQUE_CONTROL, z, z, forces, z, z, c)
-            p.stepSimulation(c)
+            forces = (ctrl if type(ctrl) is list else list(map(float, ctrl))) if self.n_ctrl else None
+            for _ in range(self.calls):  # Bullet clears the torques after each call
+                if forces is not None:
+                    p.setJointMotorControlArray(uid, self.act_joints, p.TORQUE_CONTROL, z, z, forces, z, z, c)
+                p.stepSimulation(c)
         self._stale()
         self._refresh()
 
@@ -471,7 +505,8 @@ class PybulletBatch:
     caller's batch arrays (`outputs`: robot-state kind -> C-contiguous
     (worlds, ...) array; joint arrays as wide as the widest robot, padding left
     zero). Each world costs the fewest binding calls PyBullet allows (set
-    torques, step, one joint-state read); the values of all worlds become the
+    torques, step, one joint-state read; a damped scene sets and steps once per
+    Bullet step, `PybulletSim.calls`); the values of all worlds become the
     batch arrays in one conversion per array, and planar arms get their
     fingertips from the core's planar kinematics for all worlds at once."""
 
@@ -511,14 +546,18 @@ class PybulletBatch:
         per_joint: list[Any] = []  # (angle, velocity, reaction, torque) per joint, world after world
         gather = per_joint.extend
         # positional arguments throughout (`PybulletSim._unused`)
-        for (s, c, uid, acts, z, joints, nu, servo), forces in zip(self._loop, ctrl.tolist()):  # one conversion
+        for (s, c, uid, acts, z, joints, nu, servo, calls), forces in zip(self._loop, ctrl.tolist()):  # one conversion
             if nu is not None:
                 forces = forces[:nu]
             if servo:
                 s.step(forces)
-            else:
+            elif calls == 1:
                 setm(uid, acts, torque, z, z, forces, z, z, c)
                 stepsim(c)
+            else:  # a damped scene: a call per Bullet step, the torques set before each (`PybulletSim.ticks`)
+                for _ in range(calls):
+                    setm(uid, acts, torque, z, z, forces, z, z, c)
+                    stepsim(c)
             if s._reads:  # forget this step's reads, if any were made (a test is cheaper than the call)
                 s._stale()  # and its live arrays stay stale until its own next step
             gather(states(uid, joints, c))
@@ -542,7 +581,7 @@ class PybulletBatch:
         self._ctrl = ctrl
         width = ctrl.shape[1]
         self._loop = [(s, s.client, s.robot_uid, s.act_joints, s._unused, s.robot_joints, None if nu == width else nu,
-                       s.servo)
+                       s.servo, s.calls)
                       for s, nu in zip(self.sims, self.n_ctrl, strict=True)]
 
     def faults(self) -> dict[int, str]:

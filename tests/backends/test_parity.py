@@ -100,11 +100,16 @@ def test_joint_limits_and_actuator_ranges_agree(spec_file: str, world: str) -> N
     assert mj.action_space == pb.action_space
 
 
-@pytest.mark.parametrize("spec_file,world", ROBOT_WORLDS[:3])
+# the arms of ROBOT_WORLDS[:3] without joint damping (which the engines integrate differently:
+# `test_damped_arms_move_alike`)
+UNDAMPED_ARM_WORLDS = [("specs/modular/visual_manipulation.compo", w) for w in ("arm3/reach", "arm3s/reach", "arm4/reach")]
+
+
+@pytest.mark.parametrize("spec_file,world", UNDAMPED_ARM_WORLDS)
 def test_free_arm_dynamics_agree(spec_file: str, world: str) -> None:
     """Away from contacts and joint limits (where the engines' constraint models
     differ) both integrate semi-implicit Euler on the same explicit inertia:
-    torque-driven trajectories agree closely."""
+    torque-driven trajectories of undamped arms agree closely."""
     mj, pb = pair(spec_file, world)
     mj.reset(seed=0)
     pb.reset(seed=0)
@@ -355,3 +360,45 @@ def test_planar_batch_of_a_diverged_world_writes_nan_silently() -> None:
         batch.write(finite=False)
     assert np.isnan(tips[0, 0, :2]).all()
     np.testing.assert_allclose(tips[0, 1], chain.tip(joints[0, 1:], joints[1, 1:])[0][0], atol=1e-12)
+
+
+DAMPED_SPEC = """compodsl 1
+
+robot arm3 = planar_arm(links = [0.4, 0.4, 0.4], damping = 1.0)
+robot arm4 = planar_arm(links = [0.3, 0.3, 0.3, 0.3], damping = 1.0)
+element ground = floor(size = [4, 4])
+element goal = target(size = 0.1, place = [0.5, 0.5, 0])
+scene s { ground goal gravity = 0 timestep = 0.01 }
+observation state { intrinsic qpos = joint_positions() intrinsic qvel = joint_velocities() }
+dov robot { arm3 arm4 }
+dov task { goal = reach(target = goal) }
+universe u = robot * task { scene = s observe = state horizon = 50 control_dt = 0.05 }
+"""
+
+
+@pytest.mark.parametrize("world,calls", [("arm3/goal", 1), ("arm4/goal", 3)])
+def test_damped_arms_move_alike(tmp_path, world: str, calls: int) -> None:  # type: ignore[no-untyped-def]
+    """Joint damping (the GPS fork's arms): MuJoCo integrates it implicitly, Bullet
+    applies it once per stepSimulation, explicitly; in short enough calls
+    (`PybulletSim.ticks`) a torque pulse and the coast after it give nearly the
+    same joint velocities. Not to undamped arms' 1e-4: the two schemes differ by
+    their own step error (shorter Bullet calls converge on the continuous
+    motion, not on MuJoCo's Euler step; docs/backends.md)."""
+    import compodsl
+    from compodsl.envs import make_env
+
+    f = tmp_path / "damped.compo"
+    f.write_text(DAMPED_SPEC)
+    spec = compodsl.load(f)
+    mj, pb = (make_env(spec, world, b) for b in ("mujoco", "pybullet"))
+    assert pb.sim.ticks == calls  # type: ignore[attr-defined]
+    velocities = []
+    for env in (mj, pb):
+        env.reset(seed=3)
+        rows = []
+        for t in range(40):
+            obs, *_ = env.step(np.full(env.action_space.shape, 1.0 if t < 10 else 0.0, dtype=np.float32))
+            rows.append(obs["qvel"].copy())
+        velocities.append(np.array(rows))
+    assert np.abs(velocities[0]).max() > 0.5  # the pulse moved the arm
+    np.testing.assert_allclose(velocities[1], velocities[0], atol=0.05)
