@@ -99,10 +99,13 @@ class OperationalSpace:
     arm cannot follow an unbounded PD without overshooting):
     `a = kv (v* - v)`, `v* = clip(kp/kv (x* - x), max_speed)`. It becomes
     joint torques through the damped least-squares inverse of the Jacobian
-    and the joint-space inertia: `tau = M J⁺ a + bias`, with
+    and the joint-space inertia: `tau = M J⁺ a + bias + D qd`, with
     `J⁺ = Jᵀ (J Jᵀ + λ² I)⁻¹`, plus joint damping in J's null space so a
-    redundant arm does not drift. When the torque exceeds the actuator
-    limits the whole vector is scaled down, keeping its direction.
+    redundant arm does not drift. `bias` (Coriolis, gravity) and `D qd`
+    (the joints' own damping, `joint_damping`, as the scene declares it)
+    are the model's forces other than inertia, cancelled so that the arm
+    moves as the commanded acceleration says. When the torque exceeds the
+    actuator limits the whole vector is scaled down, keeping its direction.
     """
 
     sim: Any
@@ -114,10 +117,13 @@ class OperationalSpace:
     damping: float = 0.05
     max_speed: float = 1.0
     lookahead: float = 0.3
+    joint_damping: Array | None = None  # per robot joint, N m s/rad (None: none)
     dynamics: bool = field(init=False, default=False)  # the backend answers mass_matrix / bias_torques
+    damped: bool = field(init=False, default=False)
 
     def __post_init__(self) -> None:
         self.dynamics = isinstance(self.sim, DynamicsSim)  # once: a runtime protocol check costs ~15 us
+        self.damped = self.joint_damping is not None and bool(np.any(self.joint_damping > 0))
 
     def torque(self, target: Sequence[float] | Array, null: Array | None = None) -> Array:
         """Joint torques towards `target` (one controller: a batch of one, `osc_torques`)."""
@@ -125,12 +131,14 @@ class OperationalSpace:
 
     def state(self) -> tuple[Array, Array, Array, Array, Array | None, Array | None]:
         """What the controller reads from the backend: fingertip position, velocity and
-        Jacobian, joint velocities, and the inertia and bias torques (None without dynamics)."""
+        Jacobian, joint velocities, and the inertia and the torques to compensate (None
+        without dynamics): the bias (Coriolis, gravity) and the joints' damping."""
         sim = self.sim
         x, v = sim.site_position(self.tip), sim.site_velocity(self.tip)
         jac, qd = sim.site_jacobian(self.tip), sim.qvel()
         if self.dynamics:
-            return x, v, jac, qd, sim.mass_matrix(), sim.bias_torques()
+            bias = sim.bias_torques()
+            return x, v, jac, qd, sim.mass_matrix(), bias + self.joint_damping * qd if self.damped else bias
         return x, v, jac, qd, None, None
 
 
@@ -231,7 +239,8 @@ def controller(scene: Scene, sim: Any, gain: float, damping: float) -> Operation
     low = np.array([a.ctrl_range[0] for a in acts])
     high = np.array([a.ctrl_range[1] for a in acts])
     base = np.array(robot.body.pos if robot.body is not None else (0.0, 0.0, 0.0), dtype=float)
-    return OperationalSpace(sim, robot.fingertip, low, high, base, gain, damping)
+    joint_damping = np.array([j.damping for j in robot.joints], dtype=float)
+    return OperationalSpace(sim, robot.fingertip, low, high, base, gain, damping, joint_damping=joint_damping)
 
 
 def _target(scene: Scene) -> str:

@@ -1,7 +1,8 @@
 """Batched operational-space control (`osc_torques`, `act_all`) equals the
 controller written out for one robot at a time, as the docstring of
 `OperationalSpace` states it (the Jacobian's zero row dropped, an explicit
-damped pseudo-inverse), on 3- and 4-joint arms in one batch."""
+damped pseudo-inverse, the joints' damping compensated), on 3- and 4-joint
+arms in one batch."""
 
 from __future__ import annotations
 
@@ -43,7 +44,7 @@ def one_robot(osc, target):  # type: ignore[no-untyped-def]
     j = jac[rows]
     pinv = j.T @ np.linalg.inv(j @ j.T + osc.damping**2 * np.eye(len(j)))
     qdd = pinv @ accel[rows] - (np.eye(len(qd)) - pinv @ j) @ (kv * qd)
-    tau = sim.mass_matrix() @ qdd + sim.bias_torques()
+    tau = sim.mass_matrix() @ qdd + sim.bias_torques() + np.array([j.damping for j in sim.scene.robot.joints]) * qd
     over = max(max(t / h if t > 0 else t / lo if t < 0 else 0.0 for t, lo, h in zip(tau, osc.low, osc.high)), 1.0)
     return tau / over
 

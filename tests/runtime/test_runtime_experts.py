@@ -43,6 +43,31 @@ def test_reach_expert_reaches_every_target(program: compodsl.program.Program, ba
     assert len(worst) == 2 * len(program.worlds)
 
 
+@pytest.mark.parametrize("backend", ["mujoco", "pybullet"])
+def test_the_controller_compensates_joint_damping(program: compodsl.program.Program, backend: str) -> None:
+    """tau = M qdd + bias + D qd: a damped arm (the spec's arms, damping 1) gets its
+    joints' damping torque on top of what the same controller without it commands."""
+    from dataclasses import replace
+
+    from compodsl.runtime.experts import controller, osc_torques
+
+    env = program.make_env(program.world("arm3/red"), backend)
+    env.reset(seed=0)
+    env.sim.set_joint_positions([0.3, -0.4, 0.5])
+    for _ in range(2):  # a little motion, well inside the torque limits
+        env.step(np.array([0.2, -0.1, 0.1], dtype=np.float32))
+    damped = controller(env.scene, env.sim, 8.0, 0.05)
+    assert damped.damped and np.all(damped.joint_damping == 1.0)
+    undamped = replace(damped, joint_damping=None)
+    target = env.sim.site_position(env.scene.robot.fingertip) + np.array([0.02, 0.0, 0.0])
+    [with_d], [without_d] = osc_torques([damped], [target]), osc_torques([undamped], [target])
+    assert np.abs(with_d).max() < 2.0  # not scaled into the limits
+    qd = env.sim.qvel()
+    assert np.abs(qd).max() > 0.01
+    np.testing.assert_allclose(with_d - without_d, 1.0 * qd, atol=1e-9)
+    env.close()
+
+
 def test_torques_are_scaled_not_clipped() -> None:
     low, high = np.array([-2.0, -2.0]), np.array([2.0, 2.0])
     tau = _scale_into(np.array([4.0, -1.0]), low, high)

@@ -37,7 +37,8 @@ def test_spec_expert_reaches_and_holds(spec: str, backend: str) -> None:
         expert = build_expert(kind, params, env.scene, env.sim)
         for seed in range(3):
             dists, gap = expert_episode(env, expert, 200 + seed)
-            # reached within three quarters of the horizon, and still there over its last 10 steps
-            assert min(dists[: 3 * len(dists) // 4]) <= gap + TOLERANCE, (world.name, seed, dists[::10])
+            # reached before its last 10 steps, and still there over them (the damped arms swing round to
+            # a target behind them, 2.1 m away, in about 80 of the 100 steps)
+            assert min(dists[:-10]) <= gap + TOLERANCE, (world.name, seed, dists[::10])
             assert max(dists[-10:]) <= gap + TOLERANCE, (world.name, seed, dists[-10:])
         env.close()

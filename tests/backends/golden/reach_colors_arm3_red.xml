@@ -31,15 +31,15 @@
     </body>
     <body name="arm3/red/arm3/link0">
       <inertial pos="0.2 0 0" mass="2.01062" diaginertia="0.0016085 0.0276125 0.0276125"/>
-      <joint name="arm3/red/arm3/joint0" range="-3.14159 3.14159" limited="true"/>
+      <joint name="arm3/red/arm3/joint0" range="-3.14159 3.14159" damping="1" limited="true"/>
       <geom name="arm3/red/arm3/link0/geom" size="0.04 0.2" pos="0.2 0 0" quat="0.707107 0 0.707107 0" type="capsule" contype="2" conaffinity="0" rgba="1 1 1 1" mass="0"/>
       <body name="arm3/red/arm3/link1" pos="0.4 0 0">
         <inertial pos="0.2 0 0" mass="2.01062" diaginertia="0.0016085 0.0276125 0.0276125"/>
-        <joint name="arm3/red/arm3/joint1" range="-3.14159 3.14159" limited="true"/>
+        <joint name="arm3/red/arm3/joint1" range="-3.14159 3.14159" damping="1" limited="true"/>
         <geom name="arm3/red/arm3/link1/geom" size="0.04 0.2" pos="0.2 0 0" quat="0.707107 0 0.707107 0" type="capsule" contype="2" conaffinity="0" rgba="1 1 1 1" mass="0"/>
         <body name="arm3/red/arm3/link2" pos="0.4 0 0">
           <inertial pos="0.2 0 0" mass="2.01062" diaginertia="0.0016085 0.0276125 0.0276125"/>
-          <joint name="arm3/red/arm3/joint2" range="-3.14159 3.14159" limited="true"/>
+          <joint name="arm3/red/arm3/joint2" range="-3.14159 3.14159" damping="1" limited="true"/>
           <geom name="arm3/red/arm3/link2/geom" size="0.04 0.2" pos="0.2 0 0" quat="0.707107 0 0.707107 0" type="capsule" contype="2" conaffinity="0" rgba="1 1 1 1" mass="0"/>
           <site name="arm3/red/arm3/fingertip" size="0.01" pos="0.4 0 0" rgba="0 0 0 0"/>
         </body>
