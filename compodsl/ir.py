@@ -398,10 +398,17 @@ class Evaluate(Node):
     cases: tuple[Case, ...] = ()
 
 
+def run_settings(block: Train | Evaluate) -> Iterator[Setting]:
+    """A run block's settings: its own, then its budgets'."""
+    yield from block.settings
+    for b in block.budgets:
+        yield from b.settings
+
+
 def listed_strings(block: Train | Evaluate, name: str) -> Iterator[String]:
     """The strings of a run block's list setting `name` (`after`, `runs`, `worlds`), in the
     block's own settings and then its budgets'."""
-    for s in (*block.settings, *(x for b in block.budgets for x in b.settings)):
+    for s in run_settings(block):
         if s.name == name and isinstance(s.value, List):
             yield from (item for item in s.value.items if isinstance(item, String))
 

@@ -181,10 +181,11 @@ class PybulletSim:
         self._reads: dict[Any, Any] = {}
         self._movable_joints: dict[int, tuple[list[int], list[int]]] = {}
         # Bullet steps per physics step; servo forces and damping are recomputed before each (module docstring)
-        self.ticks, damped = self._damping_ticks()
-        self.stepwise = self.servo or damped
-        self.calls = self.substeps * self.ticks if self.stepwise else 1  # stepSimulation calls per control step
-        if self.stepwise:
+        stiffness = self._damping_stiffness()
+        self.ticks = max(1, math.ceil(stiffness))
+        stepwise = self.servo or stiffness > 0
+        self.calls = self.substeps * self.ticks if stepwise else 1  # stepSimulation calls per control step
+        if stepwise:
             p.setPhysicsEngineParameter(fixedTimeStep=s.timestep / self.ticks, numSubSteps=0, physicsClientId=c)
         else:
             p.setPhysicsEngineParameter(fixedTimeStep=s.timestep * self.substeps, numSubSteps=self.substeps,
@@ -206,9 +207,9 @@ class PybulletSim:
         self._chain = planar_chain(robot)
         self._norms = (0.0, 0.0)  # |q|, |qd| of the last read, for the fault check
 
-    def _damping_ticks(self) -> tuple[int, bool]:
-        """How many `stepSimulation` calls one physics step of a damped scene takes, and
-        whether the scene has a damped joint.
+    def _damping_stiffness(self) -> float:
+        """The largest d h / lambda over the scene's damped bodies (0: nothing is damped),
+        whose ceiling is how many `stepSimulation` calls one physics step takes (`ticks`).
 
         Bullet applies a joint's damping d as an explicit torque -d qd, which is
         stable (and within a few per cent of MuJoCo's implicit damping) while
@@ -218,16 +219,14 @@ class PybulletSim:
         links' inertia adds up least about the joints): 1 call for a damped
         3-link arm, 3 for the 4-link arm."""
         c, h = self.client, self.scene.settings.timestep
-        damped, worst = False, 0.0
+        worst = 0.0
         for uid in self.uids.values():
             movable, _ = self._movable(uid)
-            damping = [p.getJointInfo(uid, j, physicsClientId=c)[6] for j in movable]
-            if not any(d > 0 for d in damping):
-                continue
-            damped = True
-            inertia = np.array(p.calculateMassMatrix(uid, [0.0] * len(movable), physicsClientId=c))
-            worst = max(worst, max(damping) * h / float(np.linalg.eigvalsh(inertia).min()))
-        return max(1, math.ceil(worst)), damped
+            damping = max((p.getJointInfo(uid, j, physicsClientId=c)[6] for j in movable), default=0.0)
+            if damping > 0:
+                inertia = np.array(p.calculateMassMatrix(uid, [0.0] * len(movable), physicsClientId=c))
+                worst = max(worst, damping * h / float(np.linalg.eigvalsh(inertia).min()))
+        return worst
 
     def _normalise(self, uid: int, el: SceneElement) -> None:
         """Bullet's defaults off: damping, velocity motors; friction and collision classes from the scene."""
@@ -283,7 +282,7 @@ class PybulletSim:
     def step(self, ctrl: Sequence[float] | np.ndarray) -> None:
         c, uid, z = self.client, self.robot_uid, self._unused  # z: the ignored targets and gains
         if self.servo:
-            for _ in range(self.substeps * self.ticks):
+            for _ in range(self.calls):
                 q, qd = self._joint_state(self.act_joints)
                 target = np.clip(ctrl, self.act_low, self.act_high)
                 tau = np.clip(self.kp * (target - q) - self.kv * qd, self.force_low, self.force_high)

@@ -206,8 +206,7 @@ def _listed_worlds(spec: ir.Spec, space: WorldSpace, sink: DiagnosticSink) -> No
     u = space.universe
     first = next(iter(spec.of_kind(ir.Universe)), None)
     for b in (*spec.of_kind(ir.Train), *spec.of_kind(ir.Evaluate)):
-        named = next((x.value for x in (*b.settings, *(y for bb in b.budgets for y in bb.settings))
-                      if x.name == "universe"), None)
+        named = next((x.value for x in ir.run_settings(b) if x.name == "universe"), None)
         if (named.target if isinstance(named, ir.Ref) else first.name if first else None) != u.name:
             continue
         for item in ir.listed_strings(b, "worlds"):

@@ -117,13 +117,17 @@ class OperationalSpace:
     damping: float = 0.05
     max_speed: float = 1.0
     lookahead: float = 0.3
-    joint_damping: Array | None = None  # per robot joint, N m s/rad (None: none)
+    joint_damping: Array | None = None  # per robot joint, N m s/rad (None, or all zero: undamped)
     dynamics: bool = field(init=False, default=False)  # the backend answers mass_matrix / bias_torques
-    damped: bool = field(init=False, default=False)
 
     def __post_init__(self) -> None:
         self.dynamics = isinstance(self.sim, DynamicsSim)  # once: a runtime protocol check costs ~15 us
-        self.damped = self.joint_damping is not None and bool(np.any(self.joint_damping > 0))
+        if self.joint_damping is not None and not np.any(self.joint_damping):
+            self.joint_damping = None  # nothing to compensate: the hot path skips the product
+
+    @property
+    def damped(self) -> bool:
+        return self.joint_damping is not None
 
     def torque(self, target: Sequence[float] | Array, null: Array | None = None) -> Array:
         """Joint torques towards `target` (one controller: a batch of one, `osc_torques`)."""
@@ -138,7 +142,8 @@ class OperationalSpace:
         jac, qd = sim.site_jacobian(self.tip), sim.qvel()
         if self.dynamics:
             bias = sim.bias_torques()
-            return x, v, jac, qd, sim.mass_matrix(), bias + self.joint_damping * qd if self.damped else bias
+            damping = self.joint_damping
+            return x, v, jac, qd, sim.mass_matrix(), bias if damping is None else bias + damping * qd
         return x, v, jac, qd, None, None
 
 
