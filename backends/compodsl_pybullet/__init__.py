@@ -89,7 +89,7 @@ class PybulletBackend:
         return PybulletSim(scene, self.urdfs(scene), Path(self._tmp.name))
 
     def export(self, scene: Scene, out: Path) -> list[Path]:
-        """One URDF per element, plus `<world>__scene.json` saying where each goes
+        """One URDF per element (with the OBJ meshes it draws), plus `<world>__scene.json` saying where each goes
         (base pose with xyzw quaternion, fixed base, the URDF load flags) and the
         physics settings, so the world can be rebuilt with PyBullet alone."""
         out.mkdir(parents=True, exist_ok=True)
@@ -102,6 +102,10 @@ class PybulletBackend:
             path = out / f"{stem}__{name}.urdf"
             path.write_text(u.text)
             files.append(path)
+            for mesh, text in u.meshes.items():
+                if out / mesh not in files:
+                    (out / mesh).write_text(text)
+                    files.append(out / mesh)
             quat = el.body.quat if el.body.joint is None or el.body.joint.type == "free" else (1.0, 0.0, 0.0, 0.0)
             bodies.append({"element": name, "urdf": path.name, "basePosition": list(state.positions.get(name, el.body.pos)),
                            "baseOrientation": list(wxyz_to_xyzw(quat)), "useFixedBase": u.fixed_base,
@@ -138,6 +142,9 @@ class PybulletSim:
         for name, u in urdfs.items():
             el = scene.element(name)
             path = tmp / f"{abs(hash(u.text))}.urdf"
+            for mesh, text in u.meshes.items():  # content-named: an existing file is this one
+                if not (tmp / mesh).exists():
+                    (tmp / mesh).write_text(text)
             if not path.exists():
                 path.write_text(u.text)
             root = el.body
@@ -453,6 +460,12 @@ class PybulletSim:
         view = p.computeViewMatrix(list(camera.pos), list(camera.look_at), list(camera.up), physicsClientId=self.client)
         proj = p.computeProjectionMatrixFOV(camera.fovy, camera.width / camera.height, camera.near, camera.far,
                                             physicsClientId=self.client)
+        # TinyRenderer's image lay half a pixel right of and above the camera's projection, where
+        # MuJoCo's is centred on it (blocks' pixel centroids, docs/backends.md *images*). A shear of
+        # half a pixel in x and y (column-major m[0][2], m[1][2]) moves it back.
+        proj = list(proj)
+        proj[8] += 1.0 / camera.width
+        proj[9] += 1.0 / camera.height
         return view, proj
 
     def _light(self) -> dict[str, object]:

@@ -13,7 +13,9 @@ URDF roll-pitch-yaw; inertia is written in full and loaded with
 `URDF_USE_INERTIA_FROM_FILE` (Bullet would otherwise recompute it from the
 collision shapes); massless links get an explicit zero inertial (Bullet
 gives a link without one a mass of 1 kg); a site is a massless link on a
-fixed joint.
+fixed joint. A capsule or cylinder is drawn as an OBJ mesh with true normals
+(`meshes.py`: TinyRenderer shades its own round primitives wrongly) and
+collides as the primitive.
 """
 
 from __future__ import annotations
@@ -22,6 +24,8 @@ from dataclasses import dataclass, field
 from xml.sax.saxutils import quoteattr
 
 from compodsl.scene import Body, Geom, Scene, SceneElement, quat_to_rpy
+
+from .meshes import visual_mesh
 
 
 @dataclass
@@ -35,6 +39,9 @@ class UrdfLinks:
     fixed_base: bool = True
     # link index -> element name that owns it (a mounted tool is its own element)
     owner: dict[int, str] = field(default_factory=dict)
+    # file name -> OBJ text of the visual meshes the URDF names (`meshes.py`), to be
+    # written beside it
+    meshes: dict[str, str] = field(default_factory=dict)
 
 
 def _f(v: float) -> str:
@@ -58,7 +65,8 @@ ZERO_INERTIAL = ('<inertial><mass value="0"/>'
                  '<inertia ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"/></inertial>')
 
 
-def _link(name: str, body: Body | None) -> str:
+def _link(name: str, body: Body | None, meshes: dict[str, str]) -> str:
+    """A link's URDF; the visual meshes it names are added to `meshes`."""
     parts = [f"<link name={quoteattr(name)}>"]
     if body is not None and body.inertial is not None:
         i = body.inertial
@@ -69,7 +77,11 @@ def _link(name: str, body: Body | None) -> str:
         parts.append(ZERO_INERTIAL)
     for g in body.geoms if body is not None else ():
         rgba = " ".join(_f(c) for c in g.rgba)
-        parts.append(f"<visual name={quoteattr(g.name)}>{_origin(g.pos, g.quat)}<geometry>{_geometry(g)}</geometry>"
+        mesh = visual_mesh(g)
+        if mesh is not None:
+            meshes[mesh[0]] = mesh[1]
+        shape = _geometry(g) if mesh is None else f"<mesh filename={quoteattr(mesh[0])}/>"
+        parts.append(f"<visual name={quoteattr(g.name)}>{_origin(g.pos, g.quat)}<geometry>{shape}</geometry>"
                      f'<material name={quoteattr(g.name + "/material")}><color rgba="{rgba}"/></material></visual>')
         if g.collision != "none":
             parts.append(f"<collision name={quoteattr(g.name)}>{_origin(g.pos, g.quat)}"
@@ -106,7 +118,7 @@ def element_urdf(scene: Scene, el: SceneElement) -> UrdfLinks:
     def add_children(body: Body, owner: str) -> None:
         nonlocal index
         for s in body.sites:
-            links.append(_link(s.name, None))
+            links.append(_link(s.name, None, out.meshes))
             joints.append(_joint(s.name + "/weld", "fixed", body.name, s.name,
                                  Body(s.name, s.pos)))
             out.links[s.name] = index
@@ -119,7 +131,7 @@ def element_urdf(scene: Scene, el: SceneElement) -> UrdfLinks:
             if kind == "revolute" and c.joint is not None and c.joint.range is None:
                 kind = "continuous"
             jname = c.joint.name if c.joint is not None else c.name + "/weld"
-            links.append(_link(c.name, c))
+            links.append(_link(c.name, c, out.meshes))
             joints.append(_joint(jname, kind, body.name, c.name, c))
             out.links[c.name] = index
             out.joints[jname] = index
@@ -129,13 +141,13 @@ def element_urdf(scene: Scene, el: SceneElement) -> UrdfLinks:
 
     if root.joint is not None and root.joint.type in ("hinge", "slide", "planar"):
         base = el.path + "/base"
-        links.append(_link(base, None))
+        links.append(_link(base, None, out.meshes))
         out.links[base] = -1
         out.owner[-1] = el.name
         parent, axis, jname, quat = base, None, root.joint.name, root.quat
         if root.joint.type == "planar":  # base -x slide-> massless link -y slide-> the root body; the first slide takes the root's turn
             between, jx = root.name + "/x", root.joint.name + "/x"
-            links.append(_link(between, None))
+            links.append(_link(between, None, out.meshes))
             joints.append(_joint(jx, "prismatic", base, between, Body(between, quat=root.quat, joint=root.joint),
                                  (1.0, 0.0, 0.0)))
             out.links[between], out.joints[jx], out.owner[index] = index, index, el.name
@@ -147,7 +159,7 @@ def element_urdf(scene: Scene, el: SceneElement) -> UrdfLinks:
         kind = "revolute" if root.joint.type == "hinge" else "prismatic"
         if kind == "revolute" and root.joint.range is None:
             kind = "continuous"
-        links.append(_link(root.name, root))
+        links.append(_link(root.name, root, out.meshes))
         joints.append(_joint(jname, kind, parent, root.name, shifted, axis))
         out.links[root.name] = index
         out.joints[jname] = index
@@ -156,7 +168,7 @@ def element_urdf(scene: Scene, el: SceneElement) -> UrdfLinks:
         add_children(root, el.name)
         out.fixed_base = True
     else:
-        links.append(_link(root.name, root))
+        links.append(_link(root.name, root, out.meshes))
         out.links[root.name] = -1
         out.owner[-1] = el.name
         add_children(root, el.name)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 from importlib.metadata import EntryPoint
@@ -158,6 +159,8 @@ def test_exported_urdf_loads_with_pybullet_alone(tmp_path: Path) -> None:
     # arm3/peg: floor, hole, arm with the peg welded on; arm4/push: floor, block, goal, arm
     assert len(files) == 7
     assert "arm3/peg/tip_peg/tip" in (tmp_path / "arm3_peg__arm3.urdf").read_text()
+    named = {m for f in files for m in re.findall(r'<mesh filename="([^"]+)"', f.read_text())}
+    assert named and named == {p.name for p in tmp_path.glob("*.obj")}  # each arm link's and the peg's visual
     code = ("import pybullet as p, sys\n"
             "c = p.connect(p.DIRECT)\n"
             "for f in sys.argv[1:]:\n"
@@ -178,6 +181,31 @@ def test_exported_urdf_loads_with_pybullet_alone(tmp_path: Path) -> None:
     r = subprocess.run([sys.executable, "-c", code, str(tmp_path / "arm3_peg__scene.json")], capture_output=True,
                        text=True)
     assert r.returncode == 0 and "ok 3" in r.stdout, r.stderr
+
+
+@pytest.mark.parametrize("shape", ["capsule", "cylinder"])
+def test_round_visual_meshes_have_outward_unit_normals(shape: str) -> None:
+    """The OBJ drawn for a capsule or cylinder: every vertex inside the shape's surface to
+    1e-9, every normal of unit length and pointing away from the axis segment."""
+    from compodsl_pybullet.meshes import visual_mesh
+
+    from compodsl.scene import Geom
+
+    radius, half = 0.04, 0.2
+    mesh = visual_mesh(Geom("g", shape, (radius, half)))
+    assert mesh is not None and mesh[0].endswith(".obj")
+    lines = [ln.split() for ln in mesh[1].splitlines()]
+    v = np.array([[float(x) for x in ln[1:]] for ln in lines if ln[0] == "v"])
+    n = np.array([[float(x) for x in ln[1:]] for ln in lines if ln[0] == "vn"])
+    faces = [ln[1:] for ln in lines if ln[0] == "f"]
+    assert len(v) == len(n) and len(faces) >= 64
+    assert np.allclose(np.linalg.norm(n, axis=1), 1, atol=1e-5)
+    axis_point = np.stack([np.zeros(len(v)), np.zeros(len(v)), np.clip(v[:, 2], -half, half)], axis=1)
+    out = v - axis_point
+    if shape == "capsule":
+        assert np.allclose(np.linalg.norm(out, axis=1), radius, atol=1e-6)
+    assert (np.einsum("ij,ij->i", out, n) >= -1e-9).all()
+    assert all(int(i.split("//")[0]) <= len(v) for f in faces for i in f)
 
 
 def test_golden_mjcf(reach_colors: compodsl.ir.Spec, tmp_path: Path) -> None:
@@ -273,6 +301,44 @@ def test_both_renderers_draw_each_element_alike(spec_file: str, world: str) -> N
     assert set(mj) == set(pb) and len(mj) >= 3
     apart = {n: float(np.abs(mj[n] - pb[n]).max()) for n in mj}
     assert max(apart.values()) <= 40, f"{world}: grey levels apart per element: {apart}"
+
+
+def test_both_renderers_put_each_block_on_the_same_pixels() -> None:
+    """Each block's pixels (by segmentation) have the same centroid in both images, to 0.1
+    pixel. TinyRenderer's unshifted projection put them 0.49 px right and 0.49 px above
+    MuJoCo's (docs/backends.md, session 21)."""
+    centroids = {}
+    for backend in BACKENDS:
+        env = env_for(REACH_COLORS, "arm4/black", backend)
+        cam, found = env.scene.cameras[0], []
+        for seed in range(4):
+            env.reset(seed=seed)
+            seg = env.sim.segmentation(cam)
+            for i, e in enumerate(env.scene.elements):
+                if e.kind == "block":
+                    rows, cols = np.nonzero(seg == i + 1)
+                    found.append((cols.mean(), rows.mean()))
+        centroids[backend] = np.array(found)
+    mj, pb = (centroids[b] for b in BACKENDS)
+    assert len(mj) == 16
+    assert np.abs(mj - pb).max() <= 0.1, f"block centroids apart (px): {np.abs(mj - pb).max(axis=0)}"
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_white_arm_is_drawn_one_shade_along_its_links(backend: str) -> None:
+    """The white arm's darkest pixel is within 20 grey levels of the floor. TinyRenderer's own
+    capsules faded to the ambient term along each link (153 against the floor's 215), a dark
+    dashed line that pybullet-trained task modules read twice as much as MuJoCo-trained ones
+    read MuJoCo's faint arm (docs/results/chapter3.md, session 21)."""
+    env = env_for(REACH_COLORS, "arm4/black", backend)
+    env.reset(seed=0)
+    cam = env.scene.cameras[0]
+    grey, seg = env.sim.render(cam).astype(float).mean(axis=-1), env.sim.segmentation(cam)
+    names = [e.name for e in env.scene.elements]
+    assert env.scene.robot is not None
+    arm, floor = grey[seg == names.index(env.scene.robot.name) + 1], grey[seg == names.index("ground") + 1]
+    assert arm.size >= 20
+    assert floor.mean() - arm.min() <= 20, f"arm down to {arm.min()} against the floor's {floor.mean():.0f}"
 
 
 def test_render_cli_writes_a_grid(tmp_path: Path) -> None:
