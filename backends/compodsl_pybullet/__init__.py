@@ -91,7 +91,8 @@ class PybulletBackend:
     def export(self, scene: Scene, out: Path) -> list[Path]:
         """One URDF per element (with the OBJ meshes it draws), plus `<world>__scene.json` saying where each goes
         (base pose with xyzw quaternion, fixed base, the URDF load flags) and the
-        physics settings, so the world can be rebuilt with PyBullet alone."""
+        physics settings, with the stepSimulation calls per control step (several
+        short ones for a damped scene), so the world can be rebuilt with PyBullet alone."""
         out.mkdir(parents=True, exist_ok=True)
         stem = scene.world.replace("/", "_")
         files, bodies = [], []
@@ -111,8 +112,15 @@ class PybulletBackend:
                            "baseOrientation": list(wxyz_to_xyzw(quat)), "useFixedBase": u.fixed_base,
                            "flags": "URDF_USE_INERTIA_FROM_FILE"})
         s = scene.settings
-        manifest = {"world": scene.world, "gravity": [0.0, 0.0, s.gravity], "fixedTimeStep": s.timestep * s.substeps,
-                    "numSubSteps": s.substeps, "bodies": bodies}
+        sim = self.build(scene)  # how the backend steps this world (`PybulletSim.calls`)
+        calls, stepwise = sim.calls, sim.calls > 1 or sim.servo
+        sim.close()
+        manifest = {"world": scene.world, "gravity": [0.0, 0.0, s.gravity],
+                    "fixedTimeStep": s.timestep / (calls // s.substeps) if stepwise else s.timestep * s.substeps,
+                    "numSubSteps": 0 if stepwise else s.substeps,
+                    # stepSimulation calls per control step; a torque is set again before each one
+                    # (Bullet clears it after every call), and a damped joint needs the short calls
+                    "callsPerControlStep": calls, "bodies": bodies}
         path = out / f"{stem}__scene.json"
         path.write_text(json.dumps(manifest, indent=2) + "\n")
         return [*files, path]

@@ -181,6 +181,19 @@ def test_exported_urdf_loads_with_pybullet_alone(tmp_path: Path) -> None:
     r = subprocess.run([sys.executable, "-c", code, str(tmp_path / "arm3_peg__scene.json")], capture_output=True,
                        text=True)
     assert r.returncode == 0 and "ok 3" in r.stdout, r.stderr
+    assert manifest["callsPerControlStep"] == 1  # undamped: one call, Bullet's substeps within it
+
+
+def test_exported_manifest_says_a_damped_arm_steps_in_short_calls(tmp_path: Path) -> None:
+    """reach_colors' damped 4-link arm: 3 calls per physics step of 0.01 s, 5 physics steps per
+    control step (`PybulletSim.ticks`); one call per control step made it oscillate."""
+    out = cli("export", REACH_COLORS, "--backend", "pybullet", "--world", "arm4/black", "-o", str(tmp_path))
+    assert out.returncode == 0, out.stderr
+    import json
+
+    manifest = json.loads((tmp_path / "arm4_black__scene.json").read_text())
+    assert manifest["callsPerControlStep"] == 15 and manifest["numSubSteps"] == 0
+    assert manifest["fixedTimeStep"] == pytest.approx(0.01 / 3)
 
 
 @pytest.mark.parametrize("shape", ["capsule", "cylinder"])
