@@ -35,7 +35,7 @@ from torch import Tensor, nn
 
 from compodsl import ir
 from compodsl.datasets import PairedDataset
-from compodsl.errors import CompoError, Diagnostic
+from compodsl.errors import CompoError, Diagnostic, did_you_mean
 from compodsl.evaluate import params, settings_model
 from compodsl.lower.arith import evaluate
 from compodsl.lower.losses import ConstraintLoss, constraint_losses
@@ -218,13 +218,11 @@ def train_settings(spec: ir.Spec, budget: str | None = None) -> TrainSettings:
     if not blocks:
         raise CpvError(Diagnostic("E642", "the spec has no `train` block", spec.span, "add `train { ... }`"))
     block = blocks[0]
-    settings = {s.name: s for s in block.settings}
-    if budget is not None:
-        chosen = next((b for b in block.budgets if b.name == budget), None)
-        if chosen is None:
-            raise CpvError(Diagnostic("E643", f"the train block has no budget `{budget}`", block.span,
-                                      "its budgets: " + ", ".join(b.name for b in block.budgets)))
-        settings.update({s.name: s for s in chosen.settings})
+    settings = ir.at_budget(block, budget)
+    if settings is None:
+        names = [b.name for b in block.budgets]
+        raise CpvError(Diagnostic("E643", f"the train block has no budget `{budget}`", block.span,
+                                  did_you_mean(str(budget), names) or "its budgets: " + ", ".join(names)))
     ts = settings_model("train", tuple(settings.values()), spec)
     assert isinstance(ts, TrainSettings)
     return ts

@@ -405,6 +405,19 @@ def run_settings(block: Train | Evaluate) -> Iterator[Setting]:
         yield from b.settings
 
 
+def at_budget(block: Train | Evaluate, budget: str | None) -> dict[str, Setting] | None:
+    """A run block's settings by name, budget `budget`'s overriding the block's own
+    (budget None: the block's own); None when the block has no budget of that name."""
+    settings = {s.name: s for s in block.settings}
+    if budget is None:
+        return settings
+    chosen = next((b for b in block.budgets if b.name == budget), None)
+    if chosen is None:
+        return None
+    settings.update({s.name: s for s in chosen.settings})
+    return settings
+
+
 def listed_strings(block: Train | Evaluate, name: str) -> Iterator[String]:
     """The strings of a run block's list setting `name` (`after`, `runs`, `worlds`), in the
     block's own settings and then its budgets'."""

@@ -152,15 +152,13 @@ def _one(spec: ir.Spec, cls: type[Any], what: str) -> Any:
 
 
 def _with_budget(block: ir.Train | ir.Evaluate, budget: str, required: bool) -> tuple[ir.Setting, ...]:
-    settings = {s.name: s for s in block.settings}
-    names = [b.name for b in block.budgets]
-    chosen = next((b for b in block.budgets if b.name == budget), None)
-    if chosen is None:
+    settings = ir.at_budget(block, budget)
+    if settings is None:
         if required and block.budgets:
+            names = [b.name for b in block.budgets]
             raise CompoError(Diagnostic("E611", f"the `{block.kind}` block has no budget `{budget}`", block.span,
                                         did_you_mean(budget, names) or "its budgets: " + ", ".join(names)))
-        return tuple(settings.values())
-    settings.update({s.name: s for s in chosen.settings})
+        return block.settings
     return tuple(settings.values())
 
 

@@ -113,10 +113,9 @@ def evaluate_settings(spec: ir.Spec, budget: str) -> tuple[EvaluateSettings, boo
     (an `episodes` setting in the block or the budget)."""
     blocks = spec.of_kind(ir.Evaluate)
     block = blocks[0]
-    settings = {s.name: s for s in block.settings}
-    chosen = next((b for b in block.budgets if b.name == budget), None)
-    if chosen is not None:
-        settings.update({s.name: s for s in chosen.settings})
+    settings = ir.at_budget(block, budget)
+    if settings is None:  # a budget the block does not name: its own settings
+        settings = {s.name: s for s in block.settings}
     ev = settings_model("evaluate", tuple(settings.values()), spec)
     assert isinstance(ev, EvaluateSettings)
     return ev, "episodes" in settings

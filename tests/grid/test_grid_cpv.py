@@ -147,8 +147,12 @@ def test_budgets_override_the_train_block(full: Program) -> None:
     quick, whole = cpv.train_settings(full.spec, "quick"), cpv.train_settings(full.spec, "full")
     assert (quick.demos, quick.epochs) == (200, 1) and (whole.demos, whole.epochs) == (40000, 24)
     assert [c.target for c in quick.constraints] == ["imitation", "homomorphism", "pair"]
-    with pytest.raises(CompoError, match="no budget `huge`"):
+    with pytest.raises(CompoError, match="no budget `huge`") as e:
         cpv.train_settings(full.spec, "huge")
+    assert "its budgets: quick, full" in str(e.value)
+    with pytest.raises(CompoError, match="no budget `qiuck`") as e:
+        cpv.train_settings(full.spec, "qiuck")
+    assert "`quick`" in str(e.value.diagnostics[0].hint)
 
 
 @pytest.mark.parametrize("case", ["four_skills", "one_plus_one", "two_two"])
