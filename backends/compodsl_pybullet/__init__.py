@@ -92,11 +92,17 @@ class PybulletBackend:
         """One URDF per element (with the OBJ meshes it draws), plus `<world>__scene.json` saying where each goes
         (base pose with xyzw quaternion, fixed base, the URDF load flags) and the
         physics settings, with the stepSimulation calls per control step (several
-        short ones for a damped scene), so the world can be rebuilt with PyBullet alone."""
+        short ones for a damped scene) and per body what the backend sets after
+        loading it (`after_load`: Bullet's base damping and velocity motors off, each
+        link's friction and collision filter), so the world can be rebuilt with
+        PyBullet alone."""
         out.mkdir(parents=True, exist_ok=True)
         stem = scene.world.replace("/", "_")
         files, bodies = [], []
         state = scene.default_state()
+        sim = self.build(scene)  # how the backend sets the world up and steps it (`PybulletSim.calls`)
+        calls, stepwise, after_load = sim.calls, sim.calls > 1 or sim.servo, sim.after_load
+        sim.close()
         for name, u in self.urdfs(scene).items():
             el = scene.element(name)
             assert el.body is not None
@@ -110,11 +116,8 @@ class PybulletBackend:
             quat = el.body.quat if el.body.joint is None or el.body.joint.type == "free" else (1.0, 0.0, 0.0, 0.0)
             bodies.append({"element": name, "urdf": path.name, "basePosition": list(state.positions.get(name, el.body.pos)),
                            "baseOrientation": list(wxyz_to_xyzw(quat)), "useFixedBase": u.fixed_base,
-                           "flags": "URDF_USE_INERTIA_FROM_FILE"})
+                           "flags": "URDF_USE_INERTIA_FROM_FILE", "after_load": after_load[name]})
         s = scene.settings
-        sim = self.build(scene)  # how the backend steps this world (`PybulletSim.calls`)
-        calls, stepwise = sim.calls, sim.calls > 1 or sim.servo
-        sim.close()
         manifest = {"world": scene.world, "gravity": [0.0, 0.0, s.gravity],
                     "fixedTimeStep": s.timestep / (calls // s.substeps) if stepwise else s.timestep * s.substeps,
                     "numSubSteps": 0 if stepwise else s.substeps,
@@ -145,6 +148,7 @@ class PybulletSim:
         self.links: dict[str, tuple[int, int]] = {}  # body/site name -> (uid, link)
         self.joints: dict[str, tuple[int, int]] = {}
         self.fixed: dict[str, bool] = {}
+        self.after_load: dict[str, dict[str, Any]] = {}  # element -> what `_normalise` set on its body
         seg: dict[tuple[int, int], int] = {}
         index = {e.name: i for i, e in enumerate(scene.elements)}
         for name, u in urdfs.items():
@@ -172,7 +176,7 @@ class PybulletSim:
                 self.joints[jname] = (uid, ji)
             for li, owner in u.owner.items():
                 seg[(uid, li)] = index[owner] + 1
-            self._normalise(uid, el)
+            self.after_load[name] = self._normalise(uid, el)
         self.seg_lut = seg
         robot = scene.robot
         self.robot_uid = self.uids[robot.name] if robot is not None and robot.name in self.uids else -1
@@ -243,9 +247,12 @@ class PybulletSim:
                 worst = max(worst, damping * h / float(np.linalg.eigvalsh(inertia).min()))
         return worst
 
-    def _normalise(self, uid: int, el: SceneElement) -> None:
-        """Bullet's defaults off: damping, velocity motors; friction and collision classes from the scene."""
+    def _normalise(self, uid: int, el: SceneElement) -> dict[str, Any]:
+        """Bullet's defaults off: damping, velocity motors; friction and collision classes from the scene.
+        Returns the calls' values, which an export's manifest lists (`after_load`)."""
         c = self.client
+        links: dict[str, dict[str, float | int]] = {}
+        motors_off: list[int] = []
         geoms = {}
         assert el.body is not None
         for b in el.body.walk():
@@ -266,11 +273,15 @@ class PybulletSim:
             cls = max((g.collision for g in gs), key=lambda k: COLLISION_BITS[k][0], default="none")
             group, mask = COLLISION_BITS[cls]
             p.setCollisionFilterGroupMask(uid, li, group, mask, physicsClientId=c)
+            links[str(li)] = {"lateralFriction": gs[0].friction if gs else 1.0, "collisionFilterGroup": group,
+                              "collisionFilterMask": mask}
         for j in range(p.getNumJoints(uid, physicsClientId=c)):
             info = p.getJointInfo(uid, j, physicsClientId=c)
             if info[2] != p.JOINT_FIXED:
                 p.setJointMotorControl2(uid, j, p.VELOCITY_CONTROL, force=0.0, physicsClientId=c)
                 p.changeDynamics(uid, j, jointDamping=float(info[6]), physicsClientId=c)
+                motors_off.append(j)
+        return {"linearDamping": 0.0, "angularDamping": 0.0, "velocityMotorsOff": motors_off, "links": links}
 
     # -- control
     def reset(self, state: InitialState) -> None:

@@ -184,6 +184,54 @@ def test_exported_urdf_loads_with_pybullet_alone(tmp_path: Path) -> None:
     assert manifest["callsPerControlStep"] == 1  # undamped: one call, Bullet's substeps within it
 
 
+REBUILD = """
+import json, os, sys, pybullet as p
+m = json.load(open(sys.argv[1])); d = os.path.dirname(sys.argv[1])
+p.connect(p.DIRECT)
+p.setGravity(*m["gravity"])
+p.setPhysicsEngineParameter(fixedTimeStep=m["fixedTimeStep"], numSubSteps=m["numSubSteps"])
+ids = {}
+for b in m["bodies"]:
+    uid = ids[b["element"]] = p.loadURDF(os.path.join(d, b["urdf"]), b["basePosition"], b["baseOrientation"],
+                                        useFixedBase=b["useFixedBase"], flags=p.URDF_USE_INERTIA_FROM_FILE)
+    a = b["after_load"]
+    p.changeDynamics(uid, -1, linearDamping=a["linearDamping"], angularDamping=a["angularDamping"])
+    for link, set_up in a["links"].items():
+        p.changeDynamics(uid, int(link), lateralFriction=set_up["lateralFriction"])
+        p.setCollisionFilterGroupMask(uid, int(link), set_up["collisionFilterGroup"], set_up["collisionFilterMask"])
+    for j in a["velocityMotorsOff"]:
+        p.setJointMotorControl2(uid, j, p.VELOCITY_CONTROL, force=0)
+arm = ids[sys.argv[2]]
+joints = next(b for b in m["bodies"] if b["element"] == sys.argv[2])["after_load"]["velocityMotorsOff"]
+for _ in range(20):
+    for _ in range(m["callsPerControlStep"]):  # Bullet clears torques after every call
+        p.setJointMotorControlArray(arm, joints, p.TORQUE_CONTROL, forces=[0.5] * len(joints))
+        p.stepSimulation()
+print(repr([s[0] for s in p.getJointStates(arm, joints)]))
+"""
+
+
+@pytest.mark.parametrize(("spec_file", "world", "arm"), [(REACH_COLORS, "arm4/black", "arm4"),
+                                                          ("specs/modular/visual_manipulation.compo", "arm3/push", "arm3")])
+def test_the_exported_manifest_rebuilds_the_same_motion(spec_file: str, world: str, arm: str, tmp_path: Path) -> None:
+    """PyBullet alone, following the manifest (load, `after_load`, `callsPerControlStep`), moves the arm
+    exactly as the backend does: the same joint angles, bit for bit, after 20 control steps of a
+    constant torque. Without `after_load` Bullet's velocity motors hold the arm (reach_colors' first
+    joint at 0.025 rad against the backend's -0.074); with the motors off but Bullet's other defaults
+    it is 2.5e-4 rad off (session 21)."""
+    out = cli("export", spec_file, "--backend", "pybullet", "--world", world, "-o", str(tmp_path))
+    assert out.returncode == 0, out.stderr
+    r = subprocess.run([sys.executable, "-c", REBUILD, str(tmp_path / f"{world.replace('/', '_')}__scene.json"), arm],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    scene = lower(load(spec_file), world)
+    sim = backends.get_backend("pybullet").build(scene)
+    sim.reset(scene.default_state())
+    for _ in range(20):
+        sim.step(np.full(sim.n_ctrl, 0.5))
+    assert r.stdout.strip().splitlines()[-1] == repr(sim.qpos().tolist())
+
+
 def test_exported_manifest_says_a_damped_arm_steps_in_short_calls(tmp_path: Path) -> None:
     """reach_colors' damped 4-link arm: 3 calls per physics step of 0.01 s, 5 physics steps per
     control step (`PybulletSim.ticks`); one call per control step made it oscillate."""
