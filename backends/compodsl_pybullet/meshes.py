@@ -10,7 +10,12 @@ with true per-vertex normals, of the same size and placement; the collision
 shape stays the primitive, so the physics is unchanged.
 
 `visual_mesh(geom)` returns the file name and OBJ text; the names are
-content-derived, so one file serves every link of the same size.
+content-derived, so one file serves every link of the same size. The meshes
+are coarse, 8 sides and 2 rings per hemisphere: TinyRenderer's cost grows with
+triangles, and at 16 sides and 4 rings reach_colors' 80 x 64 frames rendered
+15% slower than with Bullet's primitives, at 8 and 2 1.5% slower
+(`docs/results/chapter3/probes/render_cost.py`, session 21), with the arm
+drawn alike (216 grey levels against 218).
 """
 
 from __future__ import annotations
@@ -20,8 +25,8 @@ import math
 
 from compodsl.scene import Geom
 
-SEGMENTS = 16  # around the axis
-RINGS = 4  # per hemisphere, pole to equator
+SEGMENTS = 8  # sides around the axis
+RINGS = 2  # per hemisphere, pole to equator
 
 
 def _obj(rows: list[tuple[float, float, float]], segments: int) -> str:

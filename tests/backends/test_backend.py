@@ -248,7 +248,7 @@ def test_exported_manifest_says_a_damped_arm_steps_in_short_calls(tmp_path: Path
 def test_round_visual_meshes_have_outward_unit_normals(shape: str) -> None:
     """The OBJ drawn for a capsule or cylinder: every vertex inside the shape's surface to
     1e-9, every normal of unit length and pointing away from the axis segment."""
-    from compodsl_pybullet.meshes import visual_mesh
+    from compodsl_pybullet.meshes import RINGS, SEGMENTS, visual_mesh
 
     from compodsl.scene import Geom
 
@@ -259,7 +259,8 @@ def test_round_visual_meshes_have_outward_unit_normals(shape: str) -> None:
     v = np.array([[float(x) for x in ln[1:]] for ln in lines if ln[0] == "v"])
     n = np.array([[float(x) for x in ln[1:]] for ln in lines if ln[0] == "vn"])
     faces = [ln[1:] for ln in lines if ln[0] == "f"]
-    assert len(v) == len(n) and len(faces) >= 64
+    bands = 2 * RINGS + 1 if shape == "capsule" else 3  # rings of quads: hemispheres and side; or caps and side
+    assert len(v) == len(n) and len(faces) == 2 * SEGMENTS * bands
     assert np.allclose(np.linalg.norm(n, axis=1), 1, atol=1e-5)
     axis_point = np.stack([np.zeros(len(v)), np.zeros(len(v)), np.clip(v[:, 2], -half, half)], axis=1)
     out = v - axis_point
