@@ -218,11 +218,12 @@ def train_settings(spec: ir.Spec, budget: str | None = None) -> TrainSettings:
     if not blocks:
         raise CpvError(Diagnostic("E642", "the spec has no `train` block", spec.span, "add `train { ... }`"))
     block = blocks[0]
-    settings = ir.at_budget(block, budget)
-    if settings is None:
+    chosen = ir.budget_named(block, budget)
+    if budget is not None and chosen is None:
         names = [b.name for b in block.budgets]
         raise CpvError(Diagnostic("E643", f"the train block has no budget `{budget}`", block.span,
-                                  did_you_mean(str(budget), names) or "its budgets: " + ", ".join(names)))
+                                  did_you_mean(budget, names) or "its budgets: " + ", ".join(names)))
+    settings = ir.at_budget(block, chosen)
     ts = settings_model("train", tuple(settings.values()), spec)
     assert isinstance(ts, TrainSettings)
     return ts

@@ -405,16 +405,16 @@ def run_settings(block: Train | Evaluate) -> Iterator[Setting]:
         yield from b.settings
 
 
-def at_budget(block: Train | Evaluate, budget: str | None) -> dict[str, Setting] | None:
-    """A run block's settings by name, budget `budget`'s overriding the block's own
-    (budget None: the block's own); None when the block has no budget of that name."""
+def budget_named(block: Train | Evaluate, name: str | None) -> Budget | None:
+    """The run block's budget of that name, if it has one."""
+    return next((b for b in block.budgets if b.name == name), None)
+
+
+def at_budget(block: Train | Evaluate, budget: Budget | None) -> dict[str, Setting]:
+    """A run block's settings by name, the budget's (if any) overriding the block's own."""
     settings = {s.name: s for s in block.settings}
-    if budget is None:
-        return settings
-    chosen = next((b for b in block.budgets if b.name == budget), None)
-    if chosen is None:
-        return None
-    settings.update({s.name: s for s in chosen.settings})
+    if budget is not None:
+        settings.update({s.name: s for s in budget.settings})
     return settings
 
 

@@ -152,14 +152,12 @@ def _one(spec: ir.Spec, cls: type[Any], what: str) -> Any:
 
 
 def _with_budget(block: ir.Train | ir.Evaluate, budget: str, required: bool) -> tuple[ir.Setting, ...]:
-    settings = ir.at_budget(block, budget)
-    if settings is None:
-        if required and block.budgets:
-            names = [b.name for b in block.budgets]
-            raise CompoError(Diagnostic("E611", f"the `{block.kind}` block has no budget `{budget}`", block.span,
-                                        did_you_mean(budget, names) or "its budgets: " + ", ".join(names)))
-        return block.settings
-    return tuple(settings.values())
+    chosen = ir.budget_named(block, budget)
+    if chosen is None and required and block.budgets:
+        names = [b.name for b in block.budgets]
+        raise CompoError(Diagnostic("E611", f"the `{block.kind}` block has no budget `{budget}`", block.span,
+                                    did_you_mean(budget, names) or "its budgets: " + ", ".join(names)))
+    return tuple(ir.at_budget(block, chosen).values())
 
 
 def _call(value: Any, role: str) -> tuple[str, Any]:

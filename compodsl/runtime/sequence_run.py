@@ -113,9 +113,7 @@ def evaluate_settings(spec: ir.Spec, budget: str) -> tuple[EvaluateSettings, boo
     (an `episodes` setting in the block or the budget)."""
     blocks = spec.of_kind(ir.Evaluate)
     block = blocks[0]
-    settings = ir.at_budget(block, budget)
-    if settings is None:  # a budget the block does not name: its own settings
-        settings = {s.name: s for s in block.settings}
+    settings = ir.at_budget(block, ir.budget_named(block, budget))  # a budget it does not name: its own
     ev = settings_model("evaluate", tuple(settings.values()), spec)
     assert isinstance(ev, EvaluateSettings)
     return ev, "episodes" in settings
