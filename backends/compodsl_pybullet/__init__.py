@@ -60,6 +60,7 @@ p = import_pybullet()  # `import pybullet`, without its banner in the CLI's outp
 __all__ = ["PybulletBackend", "PybulletSim"]
 
 # (group, mask) per collision class; a pair collides if (g1 & m2) and (g2 & m1).
+NO_BASE_DAMPING = {"linearDamping": 0.0, "angularDamping": 0.0}  # Bullet damps every multibody by default
 COLLISION_BITS = {"none": (0, 0), "ground": (1, 4), "robot": (2, 4), "object": (4, 7), "slider": (4, 6)}
 
 # Kinds this backend refuses, with why; everything the core lowers is supported.
@@ -100,10 +101,10 @@ class PybulletBackend:
         stem = scene.world.replace("/", "_")
         files, bodies = [], []
         state = scene.default_state()
-        sim = self.build(scene)  # how the backend sets the world up and steps it (`PybulletSim.calls`)
-        calls, stepwise, after_load = sim.calls, sim.calls > 1 or sim.servo, sim.after_load
+        urdfs = self.urdfs(scene)
+        sim = PybulletSim(scene, urdfs, Path(self._tmp.name))  # how the backend sets the world up and steps it
         sim.close()
-        for name, u in self.urdfs(scene).items():
+        for name, u in urdfs.items():
             el = scene.element(name)
             assert el.body is not None
             path = out / f"{stem}__{name}.urdf"
@@ -116,14 +117,11 @@ class PybulletBackend:
             quat = el.body.quat if el.body.joint is None or el.body.joint.type == "free" else (1.0, 0.0, 0.0, 0.0)
             bodies.append({"element": name, "urdf": path.name, "basePosition": list(state.positions.get(name, el.body.pos)),
                            "baseOrientation": list(wxyz_to_xyzw(quat)), "useFixedBase": u.fixed_base,
-                           "flags": "URDF_USE_INERTIA_FROM_FILE", "after_load": after_load[name]})
-        s = scene.settings
-        manifest = {"world": scene.world, "gravity": [0.0, 0.0, s.gravity],
-                    "fixedTimeStep": s.timestep / (calls // s.substeps) if stepwise else s.timestep * s.substeps,
-                    "numSubSteps": 0 if stepwise else s.substeps,
+                           "flags": "URDF_USE_INERTIA_FROM_FILE", "after_load": sim.after_load[name]})
+        manifest = {"world": scene.world, "gravity": [0.0, 0.0, scene.settings.gravity], **sim.stepping,
                     # stepSimulation calls per control step; a torque is set again before each one
                     # (Bullet clears it after every call), and a damped joint needs the short calls
-                    "callsPerControlStep": calls, "bodies": bodies}
+                    "callsPerControlStep": sim.calls, "bodies": bodies}
         path = out / f"{stem}__scene.json"
         path.write_text(json.dumps(manifest, indent=2) + "\n")
         return [*files, path]
@@ -204,11 +202,11 @@ class PybulletSim:
         self.ticks = max(1, math.ceil(stiffness))
         stepwise = self.servo or stiffness > 0
         self.calls = self.substeps * self.ticks if stepwise else 1  # stepSimulation calls per control step
-        if stepwise:
-            p.setPhysicsEngineParameter(fixedTimeStep=s.timestep / self.ticks, numSubSteps=0, physicsClientId=c)
-        else:
-            p.setPhysicsEngineParameter(fixedTimeStep=s.timestep * self.substeps, numSubSteps=self.substeps,
-                                        physicsClientId=c)
+        # Bullet's step, also what an export's manifest gives
+        self.stepping: dict[str, float | int] = (
+            {"fixedTimeStep": s.timestep / self.ticks, "numSubSteps": 0} if stepwise
+            else {"fixedTimeStep": s.timestep * self.substeps, "numSubSteps": self.substeps})
+        p.setPhysicsEngineParameter(**self.stepping, physicsClientId=c)
         self.root_link = {el.name: el.body.name for el in scene.elements if el.body is not None}
         self.static_pos: dict[str, tuple[float, float, float]] = {}
         self._fault: str | None = None
@@ -268,20 +266,20 @@ class PybulletSim:
             # ignores lateralFriction on every link but the base (pybullet 3.2.7), and
             # the links kept Bullet's default of 0.5. Damping is the multibody's, set once.
             if li == -1:
-                p.changeDynamics(uid, li, linearDamping=0.0, angularDamping=0.0, physicsClientId=c)
-            p.changeDynamics(uid, li, lateralFriction=gs[0].friction if gs else 1.0, physicsClientId=c)
+                p.changeDynamics(uid, li, **NO_BASE_DAMPING, physicsClientId=c)
+            friction = gs[0].friction if gs else 1.0
+            p.changeDynamics(uid, li, lateralFriction=friction, physicsClientId=c)
             cls = max((g.collision for g in gs), key=lambda k: COLLISION_BITS[k][0], default="none")
             group, mask = COLLISION_BITS[cls]
             p.setCollisionFilterGroupMask(uid, li, group, mask, physicsClientId=c)
-            links[str(li)] = {"lateralFriction": gs[0].friction if gs else 1.0, "collisionFilterGroup": group,
-                              "collisionFilterMask": mask}
+            links[str(li)] = {"lateralFriction": friction, "collisionFilterGroup": group, "collisionFilterMask": mask}
         for j in range(p.getNumJoints(uid, physicsClientId=c)):
             info = p.getJointInfo(uid, j, physicsClientId=c)
             if info[2] != p.JOINT_FIXED:
                 p.setJointMotorControl2(uid, j, p.VELOCITY_CONTROL, force=0.0, physicsClientId=c)
                 p.changeDynamics(uid, j, jointDamping=float(info[6]), physicsClientId=c)
                 motors_off.append(j)
-        return {"linearDamping": 0.0, "angularDamping": 0.0, "velocityMotorsOff": motors_off, "links": links}
+        return {**NO_BASE_DAMPING, "velocityMotorsOff": motors_off, "links": links}
 
     # -- control
     def reset(self, state: InitialState) -> None:
