@@ -1,9 +1,10 @@
 """Visual meshes for the round shapes TinyRenderer shades wrongly.
 
 TinyRenderer draws its own capsule and cylinder primitives with normals that
-tilt along the axis, so a white arm link lit from any direction fades to the
-ambient term (153 grey levels) over half its length, where MuJoCo draws it
-one shade end to end (measured: `docs/backends.md`, *images*). A policy's
+tilt along the axis: a white arm link under its default light fades from 234
+grey levels to the ambient term (153) over half its length, and lit from
+straight above still from 242 to 156, where MuJoCo draws it one shade end to
+end (session 21, `docs/backends.md`, *round visuals*). A policy's
 image module then sees a dark dashed line where the other engine draws a
 faint one. So the URDF's visual of each capsule and cylinder is an OBJ mesh
 with true per-vertex normals, of the same size and placement; the collision
@@ -54,14 +55,10 @@ def _obj(rows: list[tuple[float, float, float]], segments: int) -> str:
 
 def capsule_obj(radius: float, half: float) -> str:
     """A capsule along z: hemispheres of `radius` on a cylinder from -half to +half."""
-    rows = []
-    for i in range(RINGS + 1):
-        phi = -math.pi / 2 + (math.pi / 2) * i / RINGS
-        rows.append((radius * math.cos(phi), -half + radius * math.sin(phi), math.sin(phi)))
-    for i in range(RINGS + 1):
-        phi = (math.pi / 2) * i / RINGS
-        rows.append((radius * math.cos(phi), half + radius * math.sin(phi), math.sin(phi)))
-    return _obj(rows, SEGMENTS)
+    steps = [math.pi / 2 * i / RINGS for i in range(RINGS + 1)]
+    hemispheres = ((-half, [phi - math.pi / 2 for phi in steps]), (half, steps))  # latitudes, bottom pole to top
+    return _obj([(radius * math.cos(phi), centre + radius * math.sin(phi), math.sin(phi))
+                 for centre, latitudes in hemispheres for phi in latitudes], SEGMENTS)
 
 
 def cylinder_obj(radius: float, half: float) -> str:

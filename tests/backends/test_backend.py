@@ -246,8 +246,8 @@ def test_exported_manifest_says_a_damped_arm_steps_in_short_calls(tmp_path: Path
 
 @pytest.mark.parametrize("shape", ["capsule", "cylinder"])
 def test_round_visual_meshes_have_outward_unit_normals(shape: str) -> None:
-    """The OBJ drawn for a capsule or cylinder: every vertex inside the shape's surface to
-    1e-9, every normal of unit length and pointing away from the axis segment."""
+    """The OBJ drawn for a capsule or cylinder: as many faces as its rings make, every normal of
+    unit length and none pointing towards the axis segment, a capsule's vertices on its surface."""
     from compodsl_pybullet.meshes import RINGS, SEGMENTS, visual_mesh
 
     from compodsl.scene import Geom
