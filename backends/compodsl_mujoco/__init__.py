@@ -13,18 +13,33 @@ offscreen buffer): MuJoCo's defaults render ~25 frames/s here, these ~2,000.
 from __future__ import annotations
 
 import math
+import os
 import re
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import mujoco
 import numpy as np
 
 from compodsl.backend import Capabilities, joint_arrays, scene_elements
 from compodsl.envs import OBSERVATIONS
 from compodsl.errors import BackendError, Diagnostic
 from compodsl.scene import Body, Camera, Geom, InitialState, Scene, SceneElement
+
+
+def _headless_default() -> None:
+    """MuJoCo picks its OpenGL platform when it is imported. Without a display (a
+    server, CI) its default, GLFW, has no context to render into and the first render
+    fails; EGL renders offscreen (Mesa's software EGL is enough), so it is the default
+    there. A MUJOCO_GL the user set is kept."""
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+_headless_default()
+
+import mujoco  # noqa: E402 - after the platform is chosen
 
 __all__ = ["MujocoBackend", "MujocoSim"]
 

@@ -381,7 +381,8 @@ class Pipeline(Stages):
             results = self.pool.map(final_frames, jobs, partial(_tick_world, [j.eval for j in jobs], tick))
         except Exception as e:  # noqa: BLE001 - frames are an illustration; a machine without GL still gets its numbers
             print(f"warning: final frames not rendered ({type(e).__name__}: {e}); "
-                  "headless MuJoCo needs MUJOCO_GL=egl", file=sys.stderr)
+                  f"MuJoCo rendered with MUJOCO_GL={os.environ.get('MUJOCO_GL', '(unset)')}; headless it needs egl or osmesa",
+                  file=sys.stderr)
             return
         frames.write_frames(self.out, results, positions)
 

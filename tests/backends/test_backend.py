@@ -29,6 +29,25 @@ def cli(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-m", "compodsl", *args], capture_output=True, text=True, cwd=ROOT, env=env)
 
 
+HEADLESS_RENDER = """
+import os, numpy as np, compodsl
+from compodsl.envs import make_env
+env = make_env(compodsl.load("specs/modular/reach_colors.compo"), "arm3/red", "mujoco")
+obs, _ = env.reset(seed=0)
+print(os.environ["MUJOCO_GL"], int(np.asarray(obs["image"]).max()))
+"""
+
+
+def test_mujoco_renders_without_a_display_or_mujoco_gl() -> None:
+    """A new user on a server (no DISPLAY, no MUJOCO_GL): the backend chooses EGL itself,
+    so the first image renders instead of failing in GLFW (session 22)."""
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "MUJOCO_GL")}
+    r = subprocess.run([sys.executable, "-c", HEADLESS_RENDER], capture_output=True, text=True, cwd=ROOT, env=env)
+    assert r.returncode == 0, r.stderr[-2000:]
+    gl, brightest = r.stdout.split()
+    assert gl == "egl" and int(brightest) > 100
+
+
 def test_plugins_are_discovered_through_entry_points() -> None:
     assert {"mujoco", "pybullet"} <= set(backends.available())
     for name in BACKENDS:
