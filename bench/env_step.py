@@ -6,8 +6,9 @@ substeps (control_dt / timestep physics steps per control step):
 (a) single env: `CompoEnv.step` (clip action, step, build the Dict
     observation, decomposed cost) against a bare loop of `mj_step(m, d,
     substeps)` / `stepSimulation()` on that env's own model (for the damped
-    arms, which PyBullet steps in short calls, `PybulletSim.calls` of them
-    per control step, as the env does);
+    arms, which PyBullet steps once per physics step with MuJoCo's implicit
+    damping torque set before each, `PybulletSim._physics_step`, as the env
+    does);
 (b) 16 worlds: `MultiWorldEnv.step` (batched observations and costs) against
     a bare loop stepping the same 16 models once each.
 
@@ -62,15 +63,38 @@ def raw_stepper(env: CompoEnv, backend: str):  # type: ignore[no-untyped-def]
         return lambda: mujoco.mj_step(m, d, n)
     import pybullet as p
 
-    c, calls = env.sim.client, env.sim.calls  # type: ignore[attr-defined]
+    sim = env.sim
+    c, calls = sim.client, sim.calls  # type: ignore[attr-defined]
     if calls == 1:
         return lambda: p.stepSimulation(c)  # positional: PyBullet's fastest form of the call
-    steps = range(calls)  # a damped scene steps in short calls (`PybulletSim.ticks`): the same physics
+    # a damped scene: a call per physics step with the damping torque set before it
+    # (`PybulletSim._physics_step`, `_implicit_damping`): the same physics
+    steps, physics_step, zero = range(calls), sim._physics_step, [0.0] * sim.n_ctrl  # type: ignore[attr-defined]
 
     def stepper() -> None:
         for _ in steps:
-            p.stepSimulation(c)
+            physics_step(zero)
     return stepper
+
+
+def physics_steps(sim, forces: list[float]):  # type: ignore[no-untyped-def]
+    """One control step's fewest PyBullet calls for a world with these torques: set them and
+    step (once, or per physics step with a damped scene's damping torque, `PybulletSim._physics_step`)."""
+    import pybullet as p
+
+    c, uid, acts, calls = sim.client, sim.robot_uid, sim.act_joints, range(sim.calls)
+    z = [0.0] * len(acts)  # the targets and gains TORQUE_CONTROL ignores, so that every argument is positional
+    if sim.calls == 1:
+        def once() -> None:
+            p.setJointMotorControlArray(uid, acts, p.TORQUE_CONTROL, z, z, forces, z, z, c)
+            p.stepSimulation(c)
+        return once
+    physics_step = sim._physics_step
+
+    def per_physics_step() -> None:
+        for _ in calls:  # torques are cleared after every call
+            physics_step(forces)
+    return per_physics_step
 
 
 def paired_rates(candidate, baseline, steps: int, rounds: int) -> tuple[float, float, float]:  # type: ignore[no-untyped-def]
@@ -118,15 +142,11 @@ def bench_backend(spec: compodsl.ir.Spec, backend: str, steps: int, repeats: int
 
         sim = env.sim
         c, uid, acts, joints = sim.client, sim.robot_uid, sim.act_joints, sim.robot_joints  # type: ignore[attr-defined]
-        calls = range(sim.calls)  # type: ignore[attr-defined]
-        forces = [TORQUE[backend]] * len(acts)
-        z = [0.0] * len(acts)  # the targets and gains TORQUE_CONTROL ignores, so that every argument is positional
+        physics = physics_steps(sim, [TORQUE[backend]] * len(acts))
 
         def floor_loop(n: int) -> None:
             for _ in range(n):
-                for _ in calls:  # torques are cleared after every call
-                    p.setJointMotorControlArray(uid, acts, p.TORQUE_CONTROL, z, z, forces, z, z, c)
-                    p.stepSimulation(c)
+                physics()
                 p.getJointStates(uid, joints, c)
 
         _, _, floor_ratio = paired_rates(floor_loop, raw_loop, steps, repeats)
@@ -155,16 +175,13 @@ def bench_backend(spec: compodsl.ir.Spec, backend: str, steps: int, repeats: int
         # The same fewest calls for each of the 16 worlds: what bounds any batch over PyBullet's Python API.
         import pybullet as p
 
-        plan = [(e.sim.client, e.sim.robot_uid, e.sim.act_joints, e.sim.robot_joints,  # type: ignore[attr-defined]
-                 [TORQUE[backend]] * len(e.sim.act_joints), [0.0] * len(e.sim.act_joints),  # type: ignore[attr-defined]
-                 range(e.sim.calls)) for e in envs]  # type: ignore[attr-defined]
+        plan = [(e.sim.client, e.sim.robot_uid, e.sim.robot_joints,  # type: ignore[attr-defined]
+                 physics_steps(e.sim, [TORQUE[backend]] * len(e.sim.act_joints))) for e in envs]  # type: ignore[attr-defined]
 
         def floor16_loop(n: int) -> None:
             for _ in range(n):
-                for c, uid, acts, joints, forces, z, calls in plan:
-                    for _ in calls:
-                        p.setJointMotorControlArray(uid, acts, p.TORQUE_CONTROL, z, z, forces, z, z, c)
-                        p.stepSimulation(c)
+                for c, uid, joints, physics in plan:
+                    physics()
                     p.getJointStates(uid, joints, c)
 
         _, _, vec_floor_ratio = paired_rates(floor16_loop, raw16_loop, max(1, steps // 16), repeats)

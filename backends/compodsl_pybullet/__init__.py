@@ -35,7 +35,7 @@ import tempfile
 from collections.abc import Sequence
 from operator import itemgetter
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -92,11 +92,13 @@ class PybulletBackend:
     def export(self, scene: Scene, out: Path) -> list[Path]:
         """One URDF per element (with the OBJ meshes it draws), plus `<world>__scene.json` saying where each goes
         (base pose with xyzw quaternion, fixed base, the URDF load flags) and the
-        physics settings, with the stepSimulation calls per control step (several
-        short ones for a damped scene) and per body what the backend sets after
-        loading it (`after_load`: Bullet's base damping and velocity motors off, each
-        link's friction and collision filter), so the world can be rebuilt with
-        PyBullet alone."""
+        physics settings, with the stepSimulation calls per control step (one per
+        physics step for a damped scene, the torques set before each) and per body
+        what the backend sets after loading it (`after_load`: Bullet's base damping,
+        joint damping and velocity motors off, each link's friction and collision
+        filter) and, for a damped body, its joints' damping, which the backend
+        applies before every call as MuJoCo integrates it (`implicitDamping`,
+        `PybulletSim._implicit_damping`), so the world can be rebuilt with PyBullet alone."""
         out.mkdir(parents=True, exist_ok=True)
         stem = scene.world.replace("/", "_")
         files, bodies = [], []
@@ -115,12 +117,16 @@ class PybulletBackend:
                     (out / mesh).write_text(text)
                     files.append(out / mesh)
             quat = el.body.quat if el.body.joint is None or el.body.joint.type == "free" else (1.0, 0.0, 0.0, 0.0)
-            bodies.append({"element": name, "urdf": path.name, "basePosition": list(state.positions.get(name, el.body.pos)),
-                           "baseOrientation": list(wxyz_to_xyzw(quat)), "useFixedBase": u.fixed_base,
-                           "flags": "URDF_USE_INERTIA_FROM_FILE", "after_load": sim.after_load[name]})
+            body = {"element": name, "urdf": path.name, "basePosition": list(state.positions.get(name, el.body.pos)),
+                    "baseOrientation": list(wxyz_to_xyzw(quat)), "useFixedBase": u.fixed_base,
+                    "flags": "URDF_USE_INERTIA_FROM_FILE", "after_load": sim.after_load[name]}
+            damped = next((b for b in sim.damped if b.uid == sim.uids[name]), None)
+            if damped is not None:
+                body["implicitDamping"] = {"joints": damped.joints, "damping": damped.damping}
+            bodies.append(body)
         manifest = {"world": scene.world, "gravity": [0.0, 0.0, scene.settings.gravity], **sim.stepping,
                     # stepSimulation calls per control step; a torque is set again before each one
-                    # (Bullet clears it after every call), and a damped joint needs the short calls
+                    # (Bullet clears it after every call), a damped body's damping torque recomputed
                     "callsPerControlStep": sim.calls, "bodies": bodies}
         path = out / f"{stem}__scene.json"
         path.write_text(json.dumps(manifest, indent=2) + "\n")
@@ -128,6 +134,38 @@ class PybulletBackend:
 
 
 _ANGLE, _VELOCITY = itemgetter(0), itemgetter(1)  # of a getJointStates entry
+
+
+def _solve(b: list[float], a: list[list[float]]) -> list[float]:
+    """x with a x = b, by Gaussian elimination without pivoting (a is symmetric positive
+    definite: a mass matrix plus a non-negative diagonal), on Python floats."""
+    n = len(b)
+    a, b = [list(row) for row in a], list(b)
+    for k in range(n):
+        ak, bk = a[k], b[k]
+        for i in range(k + 1, n):
+            ai = a[i]
+            f = ai[k] / ak[k]
+            for j in range(k + 1, n):
+                ai[j] -= f * ak[j]
+            b[i] -= f * bk
+    x = [0.0] * n
+    for i in range(n - 1, -1, -1):
+        ai, s = a[i], b[i]
+        for j in range(i + 1, n):
+            s -= ai[j] * x[j]
+        x[i] = s / ai[i]
+    return x
+
+
+class DampedBody(NamedTuple):
+    """A body with damped joints, whose damping `PybulletSim._implicit_damping` applies."""
+
+    uid: int
+    joints: list[int]  # its movable joints, the order of PyBullet's dynamics calls
+    damping: list[float]  # per joint, from its URDF
+    actuated: list[int] | None  # the robot's actuators' places among `joints` (None: not the robot)
+    unused: list[float]  # zeros, one per joint: the targets and gains TORQUE_CONTROL ignores, inverse dynamics' qdd
 
 
 class PybulletSim:
@@ -147,6 +185,7 @@ class PybulletSim:
         self.joints: dict[str, tuple[int, int]] = {}
         self.fixed: dict[str, bool] = {}
         self.after_load: dict[str, dict[str, Any]] = {}  # element -> what `_normalise` set on its body
+        self._joint_damping: dict[int, list[float]] = {}  # body -> its movable joints' damping, where any is damped
         seg: dict[tuple[int, int], int] = {}
         index = {e.name: i for i, e in enumerate(scene.elements)}
         for name, u in urdfs.items():
@@ -197,14 +236,17 @@ class PybulletSim:
         # -> a body's movable joints' (angles, velocities); "joints" -> the robot's.
         self._reads: dict[Any, Any] = {}
         self._movable_joints: dict[int, tuple[list[int], list[int]]] = {}
-        # Bullet steps per physics step; servo forces and damping are recomputed before each (module docstring)
-        stiffness = self._damping_stiffness()
-        self.ticks = max(1, math.ceil(stiffness))
-        stepwise = self.servo or stiffness > 0
-        self.calls = self.substeps * self.ticks if stepwise else 1  # stepSimulation calls per control step
+        # Damped bodies: Bullet's own joint damping is off (`_normalise`); the damping is applied here
+        # as MuJoCo's Euler integrates it, implicitly (`_implicit_damping`)
+        self.damped = [DampedBody(uid, joints, d, [joints.index(j) for j in self.act_joints] if uid == self.robot_uid
+                                  else None, [0.0] * len(joints))
+                       for uid, d in self._joint_damping.items() for joints in [self._movable(uid)[0]]]
+        stepwise = self.servo or bool(self.damped)
+        # stepSimulation calls per control step: one per physics step where torques are recomputed before each
+        self.calls = self.substeps if stepwise else 1
         # Bullet's step, also what an export's manifest gives
         self.stepping: dict[str, float | int] = (
-            {"fixedTimeStep": s.timestep / self.ticks, "numSubSteps": 0} if stepwise
+            {"fixedTimeStep": s.timestep, "numSubSteps": 0} if stepwise
             else {"fixedTimeStep": s.timestep * self.substeps, "numSubSteps": self.substeps})
         p.setPhysicsEngineParameter(**self.stepping, physicsClientId=c)
         self.root_link = {el.name: el.body.name for el in scene.elements if el.body is not None}
@@ -223,27 +265,6 @@ class PybulletSim:
         self._want_tip = False
         self._chain = planar_chain(robot)
         self._norms = (0.0, 0.0)  # |q|, |qd| of the last read, for the fault check
-
-    def _damping_stiffness(self) -> float:
-        """The largest d h / lambda over the scene's damped bodies (0: nothing is damped),
-        whose ceiling is how many `stepSimulation` calls one physics step takes (`ticks`).
-
-        Bullet applies a joint's damping d as an explicit torque -d qd, which is
-        stable (and within a few per cent of MuJoCo's implicit damping) while
-        d h / lambda <= 1 for the call's step h and the smallest eigenvalue
-        lambda of the body's joint-space inertia. That eigenvalue is taken at
-        zero joint angles, where a planar chain's is smallest (straight, its
-        links' inertia adds up least about the joints): 1 call for a damped
-        3-link arm, 3 for the 4-link arm."""
-        c, h = self.client, self.scene.settings.timestep
-        worst = 0.0
-        for uid in self.uids.values():
-            movable, _ = self._movable(uid)
-            damping = max((p.getJointInfo(uid, j, physicsClientId=c)[6] for j in movable), default=0.0)
-            if damping > 0:
-                inertia = np.array(p.calculateMassMatrix(uid, [0.0] * len(movable), physicsClientId=c))
-                worst = max(worst, damping * h / float(np.linalg.eigvalsh(inertia).min()))
-        return worst
 
     def _normalise(self, uid: int, el: SceneElement) -> dict[str, Any]:
         """Bullet's defaults off: damping, velocity motors; friction and collision classes from the scene.
@@ -273,13 +294,19 @@ class PybulletSim:
             group, mask = COLLISION_BITS[cls]
             p.setCollisionFilterGroupMask(uid, li, group, mask, physicsClientId=c)
             links[str(li)] = {"lateralFriction": friction, "collisionFilterGroup": group, "collisionFilterMask": mask}
+        damping: list[float] = []
         for j in range(p.getNumJoints(uid, physicsClientId=c)):
             info = p.getJointInfo(uid, j, physicsClientId=c)
             if info[2] != p.JOINT_FIXED:
                 p.setJointMotorControl2(uid, j, p.VELOCITY_CONTROL, force=0.0, physicsClientId=c)
-                p.changeDynamics(uid, j, jointDamping=float(info[6]), physicsClientId=c)
+                # Bullet's explicit damping off: `_implicit_damping` applies the URDF's instead
+                p.changeDynamics(uid, j, jointDamping=0.0, physicsClientId=c)
                 motors_off.append(j)
-        return {**NO_BASE_DAMPING, "velocityMotorsOff": motors_off, "links": links}
+                damping.append(float(info[6]))
+        if any(damping):
+            self._joint_damping[uid] = damping
+        return {**NO_BASE_DAMPING, "velocityMotorsOff": motors_off, "jointDampingOff": motors_off if any(damping) else [],
+                "links": links}
 
     # -- control
     def reset(self, state: InitialState) -> None:
@@ -305,21 +332,57 @@ class PybulletSim:
 
     def step(self, ctrl: Sequence[float] | np.ndarray) -> None:
         c, uid, z = self.client, self.robot_uid, self._unused  # z: the ignored targets and gains
-        if self.servo:
+        tau: list[float] = ctrl if type(ctrl) is list else list(map(float, ctrl))
+        if self.servo:  # the servo's force and the damping recomputed before every physics step
+            target = np.clip(tau, self.act_low, self.act_high)
             for _ in range(self.calls):
                 q, qd = self._joint_state(self.act_joints)
-                target = np.clip(ctrl, self.act_low, self.act_high)
-                tau = np.clip(self.kp * (target - q) - self.kv * qd, self.force_low, self.force_high)
-                p.setJointMotorControlArray(uid, self.act_joints, p.TORQUE_CONTROL, z, z, tau.tolist(), z, z, c)
-                p.stepSimulation(c)
+                self._physics_step(np.clip(self.kp * (target - q) - self.kv * qd, self.force_low, self.force_high).tolist())
+        elif self.damped:  # the damping recomputed before every physics step
+            for _ in range(self.calls):
+                self._physics_step(tau)
         else:
-            forces = (ctrl if type(ctrl) is list else list(map(float, ctrl))) if self.n_ctrl else None
-            for _ in range(self.calls):  # Bullet clears the torques after each call
-                if forces is not None:
-                    p.setJointMotorControlArray(uid, self.act_joints, p.TORQUE_CONTROL, z, z, forces, z, z, c)
-                p.stepSimulation(c)
+            if self.n_ctrl:
+                p.setJointMotorControlArray(uid, self.act_joints, p.TORQUE_CONTROL, z, z, tau, z, z, c)
+            p.stepSimulation(c)
         self._stale()
         self._refresh()
+
+    def _physics_step(self, tau: list[float]) -> None:
+        """One stepSimulation of one physics step: the actuators' torques `tau`, and each
+        damped body's damping torque as MuJoCo's Euler integrates it (`_implicit_damping`)."""
+        c, uid, z = self.client, self.robot_uid, self._unused
+        robot_set = False
+        for b in self.damped:
+            applied = [0.0] * len(b.joints)
+            if b.actuated is not None:
+                for i, t in zip(b.actuated, tau):
+                    applied[i] = t
+                robot_set = True
+            total = [a + t for a, t in zip(applied, self._implicit_damping(b, applied))]
+            p.setJointMotorControlArray(b.uid, b.joints, p.TORQUE_CONTROL, b.unused, b.unused, total, b.unused,
+                                        b.unused, c)
+        if self.n_ctrl and not robot_set:
+            p.setJointMotorControlArray(uid, self.act_joints, p.TORQUE_CONTROL, z, z, tau, z, z, c)
+        p.stepSimulation(c)
+
+    def _implicit_damping(self, body: DampedBody, applied: list[float]) -> list[float]:
+        """The damping torque -D v' at the step's end velocity v' = v + h a, where
+        (M + h D) a = applied - bias - D v: MuJoCo's Euler step with implicit damping,
+        which Bullet's explicit step then reproduces to rounding (`test_damped_arms_move_alike`).
+        Bullet's own joint damping, -D v from the start velocity, is unstable at MuJoCo's
+        timestep for a damped 4-link arm's fastest mode and a few per cent off MuJoCo in
+        shorter steps (docs/backends.md, *time*). Contact forces, which MuJoCo's solve
+        includes, are not known before the step and are left out of a."""
+        c, h, d = self.client, self.scene.settings.timestep, body.damping
+        states = p.getJointStates(body.uid, body.joints, c)
+        q, v = list(map(_ANGLE, states)), list(map(_VELOCITY, states))
+        mass = p.calculateMassMatrix(body.uid, q, physicsClientId=c)
+        bias = p.calculateInverseDynamics(body.uid, q, v, body.unused, physicsClientId=c)
+        # in Python floats: for a handful of joints numpy's call overhead is several times the arithmetic
+        system = [[m + h * di if i == j else m for j, m in enumerate(row)] for i, (row, di) in enumerate(zip(mass, d))]
+        acc = _solve([f - b - di * vi for f, b, di, vi in zip(applied, bias, d, v)], system)
+        return [-di * (vi + h * ai) for di, vi, ai in zip(d, v, acc)]
 
     def _refresh(self) -> None:
         """Read the robot's joints (one call) into the live arrays; the fingertip too when asked for."""
@@ -575,18 +638,14 @@ class PybulletBatch:
         per_joint: list[Any] = []  # (angle, velocity, reaction, torque) per joint, world after world
         gather = per_joint.extend
         # positional arguments throughout (`PybulletSim._unused`)
-        for (s, c, uid, acts, z, joints, nu, servo, calls), forces in zip(self._loop, ctrl.tolist()):  # one conversion
+        for (s, c, uid, acts, z, joints, nu, stepwise), forces in zip(self._loop, ctrl.tolist()):  # one conversion
             if nu is not None:
                 forces = forces[:nu]
-            if servo:
+            if stepwise:  # servos or damping: torques recomputed every physics step
                 s.step(forces)
-            elif calls == 1:
+            else:
                 setm(uid, acts, torque, z, z, forces, z, z, c)
                 stepsim(c)
-            else:  # a damped scene: a call per Bullet step, the torques set before each (`PybulletSim.ticks`)
-                for _ in range(calls):
-                    setm(uid, acts, torque, z, z, forces, z, z, c)
-                    stepsim(c)
             if s._reads:  # forget this step's reads, if any were made (a test is cheaper than the call)
                 s._stale()  # and its live arrays stay stale until its own next step
             gather(states(uid, joints, c))
@@ -610,7 +669,7 @@ class PybulletBatch:
         self._ctrl = ctrl
         width = ctrl.shape[1]
         self._loop = [(s, s.client, s.robot_uid, s.act_joints, s._unused, s.robot_joints, None if nu == width else nu,
-                       s.servo, s.calls)
+                       s.servo or bool(s.damped))
                       for s, nu in zip(self.sims, self.n_ctrl, strict=True)]
 
     def faults(self) -> dict[int, str]:

@@ -204,7 +204,7 @@ def test_exported_urdf_loads_with_pybullet_alone(tmp_path: Path) -> None:
 
 
 REBUILD = """
-import json, os, sys, pybullet as p
+import json, os, sys, numpy as np, pybullet as p
 m = json.load(open(sys.argv[1])); d = os.path.dirname(sys.argv[1])
 p.connect(p.DIRECT)
 p.setGravity(*m["gravity"])
@@ -220,24 +220,40 @@ for b in m["bodies"]:
         p.setCollisionFilterGroupMask(uid, int(link), set_up["collisionFilterGroup"], set_up["collisionFilterMask"])
     for j in a["velocityMotorsOff"]:
         p.setJointMotorControl2(uid, j, p.VELOCITY_CONTROL, force=0)
+    for j in a["jointDampingOff"]:
+        p.changeDynamics(uid, j, jointDamping=0)
 arm = ids[sys.argv[2]]
 joints = next(b for b in m["bodies"] if b["element"] == sys.argv[2])["after_load"]["velocityMotorsOff"]
+damped = [(ids[b["element"]], b["implicitDamping"]) for b in m["bodies"] if "implicitDamping" in b]
+
+def torques(uid, js, applied, dmp):  # the damping torque at the step's end velocity, as MuJoCo's Euler has it
+    st = p.getJointStates(uid, js); q, v = [s[0] for s in st], np.array([s[1] for s in st])
+    mass, bias = np.array(p.calculateMassMatrix(uid, q)), np.array(p.calculateInverseDynamics(uid, q, list(v), [0.0] * len(q)))
+    acc = np.linalg.solve(mass + m["fixedTimeStep"] * np.diag(dmp), applied - bias - dmp * v)
+    return applied - dmp * (v + m["fixedTimeStep"] * acc)
+
 for _ in range(20):
     for _ in range(m["callsPerControlStep"]):  # Bullet clears torques after every call
-        p.setJointMotorControlArray(arm, joints, p.TORQUE_CONTROL, forces=[0.5] * len(joints))
+        forces = {arm: np.full(len(joints), 0.5)}
+        for uid, dmp in damped:
+            forces[uid] = torques(uid, dmp["joints"], forces.get(uid, np.zeros(len(dmp["joints"]))), np.array(dmp["damping"]))
+        for uid, f in forces.items():
+            js = joints if uid == arm else next(dmp["joints"] for u, dmp in damped if u == uid)
+            p.setJointMotorControlArray(uid, js, p.TORQUE_CONTROL, forces=list(f))
         p.stepSimulation()
-print(repr([s[0] for s in p.getJointStates(arm, joints)]))
+print(json.dumps([s[0] for s in p.getJointStates(arm, joints)]))
 """
 
 
 @pytest.mark.parametrize(("spec_file", "world", "arm"), [(REACH_COLORS, "arm4/black", "arm4"),
                                                           ("specs/modular/visual_manipulation.compo", "arm3/push", "arm3")])
 def test_the_exported_manifest_rebuilds_the_same_motion(spec_file: str, world: str, arm: str, tmp_path: Path) -> None:
-    """PyBullet alone, following the manifest (load, `after_load`, `callsPerControlStep`), moves the arm
-    exactly as the backend does: the same joint angles, bit for bit, after 20 control steps of a
-    constant torque. Without `after_load` Bullet's velocity motors hold the arm (reach_colors' first
-    joint at 0.025 rad against the backend's -0.074); with the motors off but Bullet's other defaults
-    it is 2.5e-4 rad off (session 21)."""
+    """PyBullet alone, following the manifest (load, `after_load`, `callsPerControlStep`, and
+    `implicitDamping` before every call), moves the arm as the backend does: the same joint
+    angles, to rounding (the damping's solve is numpy's here), after 20 control steps of a
+    constant torque. Without `after_load` Bullet's velocity motors hold the arm (reach_colors'
+    first joint at 0.025 rad against the backend's -0.074); with the motors off but Bullet's
+    other defaults it is 2.5e-4 rad off (session 21)."""
     out = cli("export", spec_file, "--backend", "pybullet", "--world", world, "-o", str(tmp_path))
     assert out.returncode == 0, out.stderr
     r = subprocess.run([sys.executable, "-c", REBUILD, str(tmp_path / f"{world.replace('/', '_')}__scene.json"), arm],
@@ -248,19 +264,28 @@ def test_the_exported_manifest_rebuilds_the_same_motion(spec_file: str, world: s
     sim.reset(scene.default_state())
     for _ in range(20):
         sim.step(np.full(sim.n_ctrl, 0.5))
-    assert r.stdout.strip().splitlines()[-1] == repr(sim.qpos().tolist())
+    import json
+
+    rebuilt = np.array(json.loads(r.stdout.strip().splitlines()[-1]))
+    assert np.abs(rebuilt).max() > 0.05  # the arm moved
+    np.testing.assert_allclose(rebuilt, sim.qpos(), rtol=0, atol=1e-12)
 
 
-def test_exported_manifest_says_a_damped_arm_steps_in_short_calls(tmp_path: Path) -> None:
-    """reach_colors' damped 4-link arm: 3 calls per physics step of 0.01 s, 5 physics steps per
-    control step (`PybulletSim.ticks`); one call per control step made it oscillate."""
+def test_exported_manifest_gives_a_damped_arm_its_damping(tmp_path: Path) -> None:
+    """reach_colors' damped 4-link arm: one call per physics step of 0.01 s, 5 per control step,
+    Bullet's own joint damping off and the joints' damping listed for the backend's implicit
+    scheme (`PybulletSim._implicit_damping`)."""
     out = cli("export", REACH_COLORS, "--backend", "pybullet", "--world", "arm4/black", "-o", str(tmp_path))
     assert out.returncode == 0, out.stderr
     import json
 
     manifest = json.loads((tmp_path / "arm4_black__scene.json").read_text())
-    assert manifest["callsPerControlStep"] == 15 and manifest["numSubSteps"] == 0
-    assert manifest["fixedTimeStep"] == pytest.approx(0.01 / 3)
+    assert manifest["callsPerControlStep"] == 5 and manifest["numSubSteps"] == 0
+    assert manifest["fixedTimeStep"] == pytest.approx(0.01)
+    arm = next(b for b in manifest["bodies"] if b["element"] == "arm4")
+    assert arm["implicitDamping"] == {"joints": [0, 1, 2, 3], "damping": [1.0] * 4}
+    assert arm["after_load"]["jointDampingOff"] == [0, 1, 2, 3]
+    assert all("implicitDamping" not in b for b in manifest["bodies"] if b["element"] != "arm4")
 
 
 @pytest.mark.parametrize("shape", ["capsule", "cylinder"])
@@ -558,3 +583,17 @@ def test_check_env_with_its_render_check(backend: str) -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         check_env(env_for(REACH_COLORS, "arm3s/black", backend), skip_render_check=False)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 4, 6])
+def test_the_damping_solve_equals_numpy_on_mass_matrices_plus_a_diagonal(n: int) -> None:
+    """`_implicit_damping` solves (M + h D) a = f on Python floats (numpy's call overhead is
+    several times the arithmetic for a handful of joints): it must agree with numpy."""
+    from compodsl_pybullet import _solve
+
+    rng = np.random.default_rng(n)
+    for _ in range(20):
+        x = rng.normal(size=(n, n))
+        a = x @ x.T + 0.05 * np.diag(rng.uniform(0, 1, n)) + 1e-3 * np.eye(n)
+        b = rng.normal(size=n)
+        np.testing.assert_allclose(_solve(b.tolist(), a.tolist()), np.linalg.solve(a, b), rtol=1e-9, atol=1e-9)

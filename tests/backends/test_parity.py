@@ -100,16 +100,17 @@ def test_joint_limits_and_actuator_ranges_agree(spec_file: str, world: str) -> N
     assert mj.action_space == pb.action_space
 
 
-# the arms of ROBOT_WORLDS[:3] without joint damping (which the engines integrate differently:
-# `test_damped_arms_move_alike`)
+# the arms of ROBOT_WORLDS[:3] without joint damping, and with it (the lib's arms, damping 1)
 UNDAMPED_ARM_WORLDS = [("specs/modular/visual_manipulation.compo", w) for w in ("arm3/reach", "arm3s/reach", "arm4/reach")]
 
 
-@pytest.mark.parametrize("spec_file,world", UNDAMPED_ARM_WORLDS)
+@pytest.mark.parametrize("spec_file,world", UNDAMPED_ARM_WORLDS + ROBOT_WORLDS[:3])
 def test_free_arm_dynamics_agree(spec_file: str, world: str) -> None:
     """Away from contacts and joint limits (where the engines' constraint models
-    differ) both integrate semi-implicit Euler on the same explicit inertia:
-    torque-driven trajectories of undamped arms agree closely."""
+    differ) both integrate semi-implicit Euler on the same explicit inertia, and
+    PyBullet applies joint damping as MuJoCo's Euler does, implicitly
+    (`PybulletSim._implicit_damping`): torque-driven trajectories of damped and
+    undamped arms agree closely."""
     mj, pb = pair(spec_file, world)
     mj.reset(seed=0)
     pb.reset(seed=0)
@@ -177,7 +178,7 @@ def test_a_block_that_does_not_rotate_slides_level_and_stops(backend: str) -> No
         assert env.sim.element_position("white_block")[2] == pytest.approx(0.05, abs=1e-9)
     moved = env.sim.element_position("white_block")
     assert np.linalg.norm(moved[:2] - p0[:2]) > 0.1
-    for _ in range(30):  # the arm brakes; the block slides on alone and stops
+    for _ in range(45):  # the arm brakes; the block slides on alone and stops
         env.step(np.clip(-1.0 * env.sim.qvel(), -2.0, 2.0).astype(np.float32))
     a = env.sim.element_position("white_block")
     env.step(np.array([0.0, 0.0, 0.0], dtype=np.float32))
@@ -376,14 +377,13 @@ universe u = robot * task { scene = s observe = state horizon = 50 control_dt = 
 """
 
 
-@pytest.mark.parametrize("world,calls", [("arm3/goal", 1), ("arm4/goal", 3)])
-def test_damped_arms_move_alike(tmp_path, world: str, calls: int) -> None:  # type: ignore[no-untyped-def]
-    """Joint damping (the GPS fork's arms): MuJoCo integrates it implicitly, Bullet
-    applies it once per stepSimulation, explicitly; in short enough calls
-    (`PybulletSim.ticks`) a torque pulse and the coast after it give nearly the
-    same joint velocities. Not to undamped arms' 1e-4: the two schemes differ by
-    their own step error (shorter Bullet calls converge on the continuous
-    motion, not on MuJoCo's Euler step; docs/backends.md)."""
+@pytest.mark.parametrize("world", ["arm3/goal", "arm4/goal"])
+def test_damped_arms_move_alike(tmp_path, world: str) -> None:  # type: ignore[no-untyped-def]
+    """Joint damping (the GPS fork's arms) through a torque pulse and the coast after it:
+    MuJoCo's Euler integrates it implicitly, and PyBullet, whose own joint damping is
+    explicit, gets MuJoCo's implicit damping torque before every physics step
+    (`PybulletSim._implicit_damping`), so the two agree to rounding. Bullet's own
+    damping, even in calls of a third of a physics step, was 0.05 rad/s off (session 21)."""
     import compodsl
     from compodsl.envs import make_env
 
@@ -391,14 +391,14 @@ def test_damped_arms_move_alike(tmp_path, world: str, calls: int) -> None:  # ty
     f.write_text(DAMPED_SPEC)
     spec = compodsl.load(f)
     mj, pb = (make_env(spec, world, b) for b in ("mujoco", "pybullet"))
-    assert pb.sim.ticks == calls  # type: ignore[attr-defined]
-    velocities = []
+    assert pb.sim.calls == 5  # type: ignore[attr-defined]  # one stepSimulation per physics step
+    motion = []
     for env in (mj, pb):
         env.reset(seed=3)
         rows = []
         for t in range(40):
             obs, *_ = env.step(np.full(env.action_space.shape, 1.0 if t < 10 else 0.0, dtype=np.float32))
-            rows.append(obs["qvel"].copy())
-        velocities.append(np.array(rows))
-    assert np.abs(velocities[0]).max() > 0.5  # the pulse moved the arm
-    np.testing.assert_allclose(velocities[1], velocities[0], atol=0.05)
+            rows.append(np.concatenate([obs["qpos"], obs["qvel"]]))
+        motion.append(np.array(rows))
+    assert np.abs(motion[0]).max() > 0.5  # the pulse moved the arm
+    np.testing.assert_allclose(motion[1], motion[0], atol=1e-9)
