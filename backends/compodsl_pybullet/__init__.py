@@ -548,10 +548,19 @@ class PybulletSim:
         proj[9] += 1.0 / camera.height
         return view, proj
 
-    def _light(self) -> dict[str, object]:
+    def _light(self, camera: Camera) -> dict[str, object]:
+        """TinyRenderer's light: the scene's first light if it declares one; else MuJoCo's
+        headlight, which shines along the camera's axis, with TinyRenderer's specular term
+        off. Its default light is a little off the axis: reach_colors' floor drew at 215
+        grey levels against MuJoCo's 221, and the white arm one level above the floor
+        (MuJoCo: four). Along the axis with its specular (5% of the albedo on every face
+        that faces the camera, where MuJoCo's is a small highlight independent of the
+        albedo) the floor drew at 229; without it at 217, every element within 5 levels
+        of MuJoCo's (session 22, docs/backends.md)."""
         lights = self.scene.lights
         if not lights:
-            return {}
+            axis = np.subtract(camera.pos, camera.look_at)
+            return {"lightDirection": (axis / np.linalg.norm(axis)).tolist(), "lightSpecularCoeff": 0.0}
         d = np.asarray(lights[0].direction, dtype=float)
         return {"lightDirection": (-d / np.linalg.norm(d)).tolist(), "lightDiffuseCoeff": lights[0].diffuse}
 
@@ -559,7 +568,7 @@ class PybulletSim:
         view, proj = self._matrices(camera)
         _, _, rgba, _, _ = p.getCameraImage(camera.width, camera.height, view, proj, renderer=p.ER_TINY_RENDERER,
                                             flags=p.ER_NO_SEGMENTATION_MASK, shadow=0, physicsClientId=self.client,
-                                            **self._light())
+                                            **self._light(camera))
         return np.asarray(rgba, dtype=np.uint8).reshape(camera.height, camera.width, 4)[:, :, :3].copy()
 
     def segmentation(self, camera: Camera) -> np.ndarray:

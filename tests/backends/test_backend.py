@@ -390,11 +390,12 @@ PARITY_WORLDS = [(REACH_COLORS, "arm4/black"), ("specs/modular/visual_manipulati
 
 @pytest.mark.parametrize(("spec_file", "world"), PARITY_WORLDS, ids=[w for _, w in PARITY_WORLDS])
 def test_both_renderers_draw_each_element_alike(spec_file: str, world: str) -> None:
-    """One spec, one seed: every element's mean colour in MuJoCo's image is within 40
+    """One spec, one seed: every element's mean colour in MuJoCo's image is within 8
     grey levels (per channel) of pybullet's. Under MuJoCo's default headlight the
     reach_colors floor drew at 140 against 215, the white arm at 108 against 197 and
-    the black block at 30 against 0, and up to 95 levels apart
-    (docs/backends.md, session 17)."""
+    the black block at 30 against 0, and up to 95 levels apart (session 17); under
+    TinyRenderer's default light, a little off the camera's axis, visual_manipulation's
+    white block drew at 247 against 210 (session 22; docs/backends.md)."""
     means = {}
     for backend in BACKENDS:
         env = env_for(spec_file, world, backend)
@@ -406,7 +407,7 @@ def test_both_renderers_draw_each_element_alike(spec_file: str, world: str) -> N
     mj, pb = (means[b] for b in BACKENDS)
     assert set(mj) == set(pb) and len(mj) >= 3
     apart = {n: float(np.abs(mj[n] - pb[n]).max()) for n in mj}
-    assert max(apart.values()) <= 40, f"{world}: grey levels apart per element: {apart}"
+    assert max(apart.values()) <= 8, f"{world}: grey levels apart per element: {apart}"
 
 
 def test_both_renderers_put_each_block_on_the_same_pixels() -> None:

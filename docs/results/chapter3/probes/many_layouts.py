@@ -6,7 +6,11 @@ prints per world the mean and median final distance (the spec's metric: the mean
 steps), the share of episodes over 0.15 m, and for those: the nearest block at the end (within 0.15 m;
 else "none") and the target distance at steps 50, 80 and 100 (reached, then lost; or never reached).
 
-    MUJOCO_GL=egl python docs/results/chapter3/probes/many_layouts.py SPEC RUN_DIR N WORLD [WORLD ...]
+    MUJOCO_GL=egl python docs/results/chapter3/probes/many_layouts.py SPEC RUN_DIR N WORLD [WORLD ...] [--backend B]
+
+`--backend B` rolls the run's policies out on another backend than the one it was trained on
+(session 22: since then both engines step the damped arms alike to rounding, so this changes the
+images and nothing else); the figures go to `many_layouts-on-B.json`.
 """
 
 from __future__ import annotations
@@ -33,13 +37,14 @@ def reader(env: Any, tip: str, blocks: list[str]) -> Callable[[], np.ndarray]:
     return lambda: np.array([env.sim.site_position(tip)[:2]] + [env.sim.element_position(b)[:2] for b in blocks])
 
 
-def main(spec: str, run: Path, n: int, worlds: list[str]) -> None:
+def main(spec: str, run: Path, n: int, worlds: list[str], backend: str | None = None) -> None:
     r = finished_run(spec, run)
+    backend = backend or r.identity["backend"]
     out = {}
     for world in worlds:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            envs = [r.program.make_env(world, r.identity["backend"]) for _ in range(n)]
+            envs = [r.program.make_env(world, backend) for _ in range(n)]
         scene = envs[0].scene
         blocks = [e.name for e in scene.elements if e.kind == "block"]
         k, tip = blocks.index(scene.task.target), scene.robot.fingertip
@@ -60,8 +65,13 @@ def main(spec: str, run: Path, n: int, worlds: list[str]) -> None:
                       "failures_end_near": dict(Counter(b for b, f in zip(near, bad, strict=True) if f)),
                       "failures_at_50_80_100": [t for t, f in zip(trend, bad, strict=True) if f]}
         print(world, {key: v for key, v in out[world].items() if key != "failures_at_50_80_100"}, flush=True)
-    (run / "many_layouts.json").write_text(json.dumps(out, indent=1))
+    name = "many_layouts.json" if backend == r.identity["backend"] else f"many_layouts-on-{backend}.json"
+    (run / name).write_text(json.dumps(out, indent=1))
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], Path(sys.argv[2]), int(sys.argv[3]), sys.argv[4:])
+    args = sys.argv[1:]
+    other = args[args.index("--backend") + 1] if "--backend" in args else None
+    if other is not None:
+        del args[args.index("--backend"):args.index("--backend") + 2]
+    main(args[0], Path(args[1]), int(args[2]), args[3:], other)
