@@ -21,6 +21,9 @@ from __future__ import annotations
 import atexit
 import concurrent.futures as cf
 import multiprocessing as mp
+import os
+import threading
+import time
 import zlib
 from collections import OrderedDict
 from collections.abc import Callable, Iterator, Sequence
@@ -77,6 +80,16 @@ def _init_worker() -> None:
     import torch
 
     torch.set_num_threads(1)
+    threading.Thread(target=_exit_with_parent, args=(os.getppid(),), daemon=True, name="exit-with-parent").start()
+
+
+def _exit_with_parent(parent: int) -> None:
+    """A worker outlives a run killed without a chance to shut its pool down (SIGTERM, SIGKILL):
+    re-parented, it waited on its queue for ever, holding its memory (session 22). It exits
+    when its parent is gone."""
+    while os.getppid() == parent:
+        time.sleep(0.5)
+    os._exit(1)
 
 
 def episode_seed(seed: int, *parts: object) -> int:
