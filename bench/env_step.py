@@ -24,8 +24,9 @@ torque squared). ratio = candidate rate / raw rate (> 1: candidate faster), the 
 alternating short rounds of candidate and baseline.
 Goals: (a) >= 0.6, (b) >= 0.8. For PyBullet the bench also measures the
 API floor: the fewest binding calls any env needs per world and step (set
-torques, step, read the joints) against the raw step, once for one world and
-once for the 16; no env over PyBullet's Python API can beat it. Every
+torques, step, read the joints; for a damped world, per physics step, the reads
+and the solve of its implicit damping torque too) against the raw step, once for
+one world and once for the 16; no env over PyBullet's Python API can beat it. Every
 PyBullet call here, raw or not, passes its arguments positionally, the
 fastest form (PyBullet parses keywords in about twice the time; the env's
 calls are positional too).
