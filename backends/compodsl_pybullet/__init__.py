@@ -8,23 +8,24 @@ Every place where Bullet's defaults differ from the core's conventions
 - quaternions: the core's wxyz <-> PyBullet's xyzw (`wxyz_to_xyzw`);
 - angles: radians throughout (URDF and PyBullet both use radians);
 - inertia: loaded from the file (`URDF_USE_INERTIA_FROM_FILE`);
-- damping: Bullet's default linear/angular damping set to 0, joint damping
-  set to the scene's value (`changeDynamics`);
+- damping: Bullet's default linear/angular damping set to 0, and its joint
+  damping too (Bullet's is explicit, from the velocity at a call's start);
+  the scene's joint damping is applied by the backend before every physics
+  step as MuJoCo's Euler integrates it, implicitly (`PybulletSim._implicit_damping`),
+  so damped arms move as in MuJoCo to rounding;
 - joint motors: Bullet's default velocity motors disabled (force 0), so a
   torque actuator is pure torque, as in MuJoCo;
 - time: `fixedTimeStep = timestep * substeps` with `numSubSteps = substeps`,
   so one `stepSimulation` is one control step of `substeps` physics steps of
   the scene's timestep, with the torque held over all of them. A scene with
-  a damped joint steps in short `stepSimulation` calls instead, the torque
-  set before each (`PybulletSim.ticks`): Bullet turns joint damping into a
-  torque once per call, from the velocity at its start (explicit), where
-  MuJoCo's Euler integrates damping implicitly; over a whole control step
-  a damped arm oscillates, and even one call per physics step is unstable
-  for a damped 4-link arm's fastest mode;
+  a damped joint or a position servo steps one call per physics step instead,
+  its torques (damping, servo force) recomputed before each;
 - position servos: PyBullet's POSITION_CONTROL is a constraint, not MuJoCo's
   PD force; the servo force `kp (target - q) - kv qd`, clipped to the force
   range, is computed here and applied as a torque every physics step;
-- rendering: `ER_TINY_RENDERER` (software, headless) with segmentation.
+- rendering: `ER_TINY_RENDERER` (software, headless) with segmentation; a
+  scene without lights is lit as MuJoCo's headlight lights it, along the
+  camera's axis, without TinyRenderer's specular term (`PybulletSim._light`).
 """
 
 from __future__ import annotations
@@ -606,8 +607,8 @@ class PybulletBatch:
     caller's batch arrays (`outputs`: robot-state kind -> C-contiguous
     (worlds, ...) array; joint arrays as wide as the widest robot, padding left
     zero). Each world costs the fewest binding calls PyBullet allows (set
-    torques, step, one joint-state read; a damped scene sets and steps once per
-    Bullet step, `PybulletSim.calls`); the values of all worlds become the
+    torques, step, one joint-state read; a damped or servo scene steps through
+    its own `PybulletSim.step`, once per physics step); the values of all worlds become the
     batch arrays in one conversion per array, and planar arms get their
     fingertips from the core's planar kinematics for all worlds at once."""
 
