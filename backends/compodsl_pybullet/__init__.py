@@ -380,7 +380,8 @@ class PybulletSim:
         q, v = list(map(_ANGLE, states)), list(map(_VELOCITY, states))
         mass = p.calculateMassMatrix(body.uid, q, physicsClientId=c)
         bias = p.calculateInverseDynamics(body.uid, q, v, body.unused, physicsClientId=c)
-        # in Python floats: for a handful of joints numpy's call overhead is several times the arithmetic
+        # in Python floats, which the binding takes and gives: for a handful of joints numpy's solve alone
+        # costs about what this whole elimination does (8-9 against 5-8 us, session 22)
         system = [[m + h * di if i == j else m for j, m in enumerate(row)] for i, (row, di) in enumerate(zip(mass, d))]
         acc = _solve([f - b - di * vi for f, b, di, vi in zip(applied, bias, d, v)], system)
         return [-di * (vi + h * ai) for di, vi, ai in zip(d, v, acc)]

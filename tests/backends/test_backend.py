@@ -588,8 +588,9 @@ def test_check_env_with_its_render_check(backend: str) -> None:
 
 @pytest.mark.parametrize("n", [1, 2, 3, 4, 6])
 def test_the_damping_solve_equals_numpy_on_mass_matrices_plus_a_diagonal(n: int) -> None:
-    """`_implicit_damping` solves (M + h D) a = f on Python floats (numpy's call overhead is
-    several times the arithmetic for a handful of joints): it must agree with numpy."""
+    """`_implicit_damping` solves (M + h D) a = f on Python floats, the binding's own
+    values (numpy's solve alone costs about as much for a handful of joints): it must
+    agree with numpy."""
     from compodsl_pybullet import _solve
 
     rng = np.random.default_rng(n)
