@@ -65,17 +65,11 @@ def raw_stepper(env: CompoEnv, backend: str):  # type: ignore[no-untyped-def]
     import pybullet as p
 
     sim = env.sim
-    c, calls = sim.client, sim.calls  # type: ignore[attr-defined]
-    if calls == 1:
+    if sim.calls == 1:  # type: ignore[attr-defined]
+        c = sim.client  # type: ignore[attr-defined]
         return lambda: p.stepSimulation(c)  # positional: PyBullet's fastest form of the call
-    # a damped scene: a call per physics step with the damping torque set before it
-    # (`PybulletSim._physics_step`, `_implicit_damping`): the same physics
-    steps, physics_step, zero = range(calls), sim._physics_step, [0.0] * sim.n_ctrl  # type: ignore[attr-defined]
-
-    def stepper() -> None:
-        for _ in steps:
-            physics_step(zero)
-    return stepper
+    # a damped scene: a call per physics step with the damping torque set before it: the same physics
+    return physics_steps(sim, [0.0] * sim.n_ctrl)  # type: ignore[attr-defined]
 
 
 def physics_steps(sim, forces: list[float]):  # type: ignore[no-untyped-def]

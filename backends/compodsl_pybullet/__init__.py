@@ -186,7 +186,7 @@ class PybulletSim:
         self.joints: dict[str, tuple[int, int]] = {}
         self.fixed: dict[str, bool] = {}
         self.after_load: dict[str, dict[str, Any]] = {}  # element -> what `_normalise` set on its body
-        self._joint_damping: dict[int, list[float]] = {}  # body -> its movable joints' damping, where any is damped
+        joint_damping: dict[int, list[float]] = {}  # body -> its movable joints' damping, where any is damped
         seg: dict[tuple[int, int], int] = {}
         index = {e.name: i for i, e in enumerate(scene.elements)}
         for name, u in urdfs.items():
@@ -214,7 +214,9 @@ class PybulletSim:
                 self.joints[jname] = (uid, ji)
             for li, owner in u.owner.items():
                 seg[(uid, li)] = index[owner] + 1
-            self.after_load[name] = self._normalise(uid, el)
+            self.after_load[name], damping = self._normalise(uid, el)
+            if any(damping):
+                joint_damping[uid] = damping
         self.seg_lut = seg
         robot = scene.robot
         self.robot_uid = self.uids[robot.name] if robot is not None and robot.name in self.uids else -1
@@ -241,13 +243,14 @@ class PybulletSim:
         # as MuJoCo's Euler integrates it, implicitly (`_implicit_damping`)
         self.damped = [DampedBody(uid, joints, d, [joints.index(j) for j in self.act_joints] if uid == self.robot_uid
                                   else None, [0.0] * len(joints))
-                       for uid, d in self._joint_damping.items() for joints in [self._movable(uid)[0]]]
-        stepwise = self.servo or bool(self.damped)
+                       for uid, d in joint_damping.items() for joints in [self._movable(uid)[0]]]
+        self._robot_damped = any(b.actuated is not None for b in self.damped)
+        self.stepwise = self.servo or bool(self.damped)  # torques recomputed before every physics step
         # stepSimulation calls per control step: one per physics step where torques are recomputed before each
-        self.calls = self.substeps if stepwise else 1
+        self.calls = self.substeps if self.stepwise else 1
         # Bullet's step, also what an export's manifest gives
         self.stepping: dict[str, float | int] = (
-            {"fixedTimeStep": s.timestep, "numSubSteps": 0} if stepwise
+            {"fixedTimeStep": s.timestep, "numSubSteps": 0} if self.stepwise
             else {"fixedTimeStep": s.timestep * self.substeps, "numSubSteps": self.substeps})
         p.setPhysicsEngineParameter(**self.stepping, physicsClientId=c)
         self.root_link = {el.name: el.body.name for el in scene.elements if el.body is not None}
@@ -267,9 +270,10 @@ class PybulletSim:
         self._chain = planar_chain(robot)
         self._norms = (0.0, 0.0)  # |q|, |qd| of the last read, for the fault check
 
-    def _normalise(self, uid: int, el: SceneElement) -> dict[str, Any]:
+    def _normalise(self, uid: int, el: SceneElement) -> tuple[dict[str, Any], list[float]]:
         """Bullet's defaults off: damping, velocity motors; friction and collision classes from the scene.
-        Returns the calls' values, which an export's manifest lists (`after_load`)."""
+        Returns the calls' values, which an export's manifest lists (`after_load`), and the URDF's
+        damping of the body's movable joints, which `_implicit_damping` applies."""
         c = self.client
         links: dict[str, dict[str, float | int]] = {}
         motors_off: list[int] = []
@@ -304,10 +308,8 @@ class PybulletSim:
                 p.changeDynamics(uid, j, jointDamping=0.0, physicsClientId=c)
                 motors_off.append(j)
                 damping.append(float(info[6]))
-        if any(damping):
-            self._joint_damping[uid] = damping
-        return {**NO_BASE_DAMPING, "velocityMotorsOff": motors_off, "jointDampingOff": motors_off if any(damping) else [],
-                "links": links}
+        return ({**NO_BASE_DAMPING, "velocityMotorsOff": motors_off,
+                 "jointDampingOff": motors_off if any(damping) else [], "links": links}, damping)
 
     # -- control
     def reset(self, state: InitialState) -> None:
@@ -332,8 +334,14 @@ class PybulletSim:
         self._refresh()
 
     def step(self, ctrl: Sequence[float] | np.ndarray) -> None:
+        self._advance(ctrl if type(ctrl) is list else list(map(float, ctrl)))
+        self._stale()
+        self._refresh()
+
+    def _advance(self, tau: list[float]) -> None:
+        """One control step of the engine, nothing read back (`step`, and `PybulletBatch`
+        for a damped or servo world, which reads every world's joints itself)."""
         c, uid, z = self.client, self.robot_uid, self._unused  # z: the ignored targets and gains
-        tau: list[float] = ctrl if type(ctrl) is list else list(map(float, ctrl))
         if self.servo:  # the servo's force and the damping recomputed before every physics step
             target = np.clip(tau, self.act_low, self.act_high)
             for _ in range(self.calls):
@@ -346,24 +354,20 @@ class PybulletSim:
             if self.n_ctrl:
                 p.setJointMotorControlArray(uid, self.act_joints, p.TORQUE_CONTROL, z, z, tau, z, z, c)
             p.stepSimulation(c)
-        self._stale()
-        self._refresh()
 
     def _physics_step(self, tau: list[float]) -> None:
         """One stepSimulation of one physics step: the actuators' torques `tau`, and each
         damped body's damping torque as MuJoCo's Euler integrates it (`_implicit_damping`)."""
         c, uid, z = self.client, self.robot_uid, self._unused
-        robot_set = False
         for b in self.damped:
             applied = [0.0] * len(b.joints)
-            if b.actuated is not None:
+            if b.actuated is not None:  # the robot: its actuators' torques and its damping in one call
                 for i, t in zip(b.actuated, tau):
                     applied[i] = t
-                robot_set = True
             total = [a + t for a, t in zip(applied, self._implicit_damping(b, applied))]
             p.setJointMotorControlArray(b.uid, b.joints, p.TORQUE_CONTROL, b.unused, b.unused, total, b.unused,
                                         b.unused, c)
-        if self.n_ctrl and not robot_set:
+        if self.n_ctrl and not self._robot_damped:
             p.setJointMotorControlArray(uid, self.act_joints, p.TORQUE_CONTROL, z, z, tau, z, z, c)
         p.stepSimulation(c)
 
@@ -608,8 +612,8 @@ class PybulletBatch:
     caller's batch arrays (`outputs`: robot-state kind -> C-contiguous
     (worlds, ...) array; joint arrays as wide as the widest robot, padding left
     zero). Each world costs the fewest binding calls PyBullet allows (set
-    torques, step, one joint-state read; a damped or servo scene steps through
-    its own `PybulletSim.step`, once per physics step); the values of all worlds become the
+    torques, step, one joint-state read; a damped or servo world steps through
+    its own `PybulletSim._advance`, once per physics step); the values of all worlds become the
     batch arrays in one conversion per array, and planar arms get their
     fingertips from the core's planar kinematics for all worlds at once."""
 
@@ -653,7 +657,7 @@ class PybulletBatch:
             if nu is not None:
                 forces = forces[:nu]
             if stepwise:  # servos or damping: torques recomputed every physics step
-                s.step(forces)
+                s._advance(forces)
             else:
                 setm(uid, acts, torque, z, z, forces, z, z, c)
                 stepsim(c)
@@ -680,7 +684,7 @@ class PybulletBatch:
         self._ctrl = ctrl
         width = ctrl.shape[1]
         self._loop = [(s, s.client, s.robot_uid, s.act_joints, s._unused, s.robot_joints, None if nu == width else nu,
-                       s.servo or bool(s.damped))
+                       s.stepwise)
                       for s, nu in zip(self.sims, self.n_ctrl, strict=True)]
 
     def faults(self) -> dict[int, str]:
