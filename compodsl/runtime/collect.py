@@ -80,13 +80,17 @@ def _init_worker() -> None:
     import torch
 
     torch.set_num_threads(1)
-    threading.Thread(target=_exit_with_parent, args=(os.getppid(),), daemon=True, name="exit-with-parent").start()
+    parent = mp.parent_process()
+    assert parent is not None and parent.pid is not None  # a pool worker
+    threading.Thread(target=_exit_with_parent, args=(parent.pid,), daemon=True, name="exit-with-parent").start()
 
 
 def _exit_with_parent(parent: int) -> None:
     """A worker outlives a run killed without a chance to shut its pool down (SIGTERM, SIGKILL):
     re-parented, it waited on its queue for ever, holding its memory (session 22). It exits
-    when its parent is gone."""
+    when its parent is gone. The parent's pid is the one the worker was spawned by, not
+    `os.getppid()` at the end of its start-up: a run killed while a worker still imported
+    torch had re-parented it by then, and it waited for ever on the new parent."""
     while os.getppid() == parent:
         time.sleep(0.5)
     os._exit(1)

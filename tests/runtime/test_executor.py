@@ -11,16 +11,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 
 SCRIPT = """
-import os, signal
+import multiprocessing, os, signal
 from compodsl.runtime.collect import LocalExecutor
 
-def pid(_job: int) -> int:
-    import time
-    time.sleep(0.3)  # long enough that both workers take a job
-    return os.getpid()
-
 if __name__ == "__main__":
-    print(" ".join(map(str, sorted(set(LocalExecutor(2).map(pid, [0, 1, 2, 3]))))), flush=True)
+    LocalExecutor(2).map(abs, [0, 1, 2, 3])  # four jobs at once: the pool starts both its workers
+    print(" ".join(str(w.pid) for w in multiprocessing.active_children()), flush=True)
     os.kill(os.getpid(), signal.SIGKILL)  # no atexit, no pool shutdown: as `kill -9` or the OOM killer
 """
 
@@ -28,10 +24,10 @@ if __name__ == "__main__":
 def alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
-    except ProcessLookupError:
+        with open(f"/proc/{pid}/stat") as f:  # a zombie is gone for our purpose
+            return f.read().split(") ")[-1][0] != "Z"
+    except (ProcessLookupError, FileNotFoundError):  # gone, before or between the two looks
         return False
-    with open(f"/proc/{pid}/stat") as f:  # a zombie is gone for our purpose
-        return f.read().split(") ")[-1][0] != "Z"
 
 
 def test_pool_workers_exit_when_the_run_is_killed(tmp_path: Path) -> None:
