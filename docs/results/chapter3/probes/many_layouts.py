@@ -15,8 +15,8 @@ images and nothing else); the figures go to `many_layouts-on-B.json`.
 
 from __future__ import annotations
 
+import argparse
 import json
-import sys
 import warnings
 from collections import Counter
 from collections.abc import Callable
@@ -70,8 +70,11 @@ def main(spec: str, run: Path, n: int, worlds: list[str], backend: str | None = 
 
 
 if __name__ == "__main__":
-    args = sys.argv[1:]
-    other = args[args.index("--backend") + 1] if "--backend" in args else None
-    if other is not None:
-        del args[args.index("--backend"):args.index("--backend") + 2]
-    main(args[0], Path(args[1]), int(args[2]), args[3:], other)
+    ap = argparse.ArgumentParser(description="A finished reaching run's held-out figure on N other layouts.")
+    ap.add_argument("spec")
+    ap.add_argument("run", type=Path)
+    ap.add_argument("n", type=int)
+    ap.add_argument("worlds", nargs="+")
+    ap.add_argument("--backend", help="roll the policies out on this backend instead of the run's own")
+    a = ap.parse_args()
+    main(a.spec, a.run, a.n, a.worlds, a.backend)
