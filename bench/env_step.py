@@ -10,7 +10,9 @@ substeps (control_dt / timestep physics steps per control step):
     damping torque set before each, `PybulletSim._physics_step`, as the env
     does);
 (b) 16 worlds: `MultiWorldEnv.step` (batched observations and costs) against
-    a bare loop stepping the same 16 models once each.
+    a bare loop stepping the same 16 models once each (PyBullet's damped worlds
+    one physics step of them all at a time, their damping torques solved
+    together, `DampingBatch`, as `PybulletBatch` steps them).
 
 Both sides run the same physics: in MuJoCo a constant torque of 0.5 N m on
 every joint (the raw loop sets `d.ctrl` once; MuJoCo keeps it), in PyBullet
@@ -92,6 +94,38 @@ def physics_steps(sim, forces: list[float]):  # type: ignore[no-untyped-def]
     return per_physics_step
 
 
+def damped_physics_steps(sims, torque: float):  # type: ignore[no-untyped-def]
+    """`physics_steps` for many damped worlds at once: one physics step of them all at a
+    time, their damping torques solved together with `DampingBatch`, as `PybulletBatch`
+    steps them (for one world, `physics_steps`' Python-float solve is the faster)."""
+    import pybullet as p
+    from compodsl_pybullet.damping import DampingBatch
+
+    assert all(s.calls > 1 and s._robot_damped and not s.servo for s in sims) and len({s.calls for s in sims}) == 1
+    batch = DampingBatch([(s.client, s.damped) for s in sims], sims[0].scene.settings.timestep)
+    batch.control(np.full((len(sims), max(s.n_ctrl for s in sims)), torque))
+    clients, calls, stepsim, apply = [s.client for s in sims], range(sims[0].calls), p.stepSimulation, batch.apply
+
+    def together() -> None:
+        for _ in calls:
+            apply()
+            for c in clients:
+                stepsim(c)
+    return together
+
+
+def stepping_16(envs: list[CompoEnv], backend: str, floor: bool) -> list:  # type: ignore[type-arg]
+    """The raw calls (or, with `floor`, the fewest an env needs) that step these worlds once
+    each: per world, but PyBullet's damped worlds together (`damped_physics_steps`)."""
+    if backend == "mujoco":
+        return [raw_stepper(e, backend) for e in envs]
+    sims = [e.sim for e in envs]
+    one_call = [physics_steps(s, [TORQUE[backend]] * s.n_ctrl) if floor else raw_stepper(e, backend)  # type: ignore[attr-defined]
+                for e, s in zip(envs, sims) if s.calls == 1]  # type: ignore[attr-defined]
+    damped = [s for s in sims if s.calls > 1]  # type: ignore[attr-defined]
+    return one_call + ([damped_physics_steps(damped, TORQUE[backend])] if damped else [])
+
+
 def paired_rates(candidate, baseline, steps: int, rounds: int) -> tuple[float, float, float]:  # type: ignore[no-untyped-def]
     """Alternate short timed chunks of candidate and baseline so that load from
     other processes hits both alike; return (candidate rate, baseline rate,
@@ -151,7 +185,7 @@ def bench_backend(spec: compodsl.ir.Spec, backend: str, steps: int, repeats: int
     multi.reset(seed=0)
     groups = len(multi.groups)
     actions = [np.full(e.action_space.shape, TORQUE[backend], dtype=np.float32) for e in envs]
-    raws = [raw_stepper(e, backend) for e in envs]
+    raws = stepping_16(envs, backend, floor=False)
 
     def multi_loop(n: int) -> None:
         step = multi.step
@@ -170,13 +204,14 @@ def bench_backend(spec: compodsl.ir.Spec, backend: str, steps: int, repeats: int
         # The same fewest calls for each of the 16 worlds: what bounds any batch over PyBullet's Python API.
         import pybullet as p
 
-        plan = [(e.sim.client, e.sim.robot_uid, e.sim.robot_joints,  # type: ignore[attr-defined]
-                 physics_steps(e.sim, [TORQUE[backend]] * len(e.sim.act_joints))) for e in envs]  # type: ignore[attr-defined]
+        reads = [(e.sim.client, e.sim.robot_uid, e.sim.robot_joints) for e in envs]  # type: ignore[attr-defined]
+        physics16 = stepping_16(envs, backend, floor=True)
 
         def floor16_loop(n: int) -> None:
             for _ in range(n):
-                for c, uid, joints, physics in plan:
+                for physics in physics16:
                     physics()
+                for c, uid, joints in reads:
                     p.getJointStates(uid, joints, c)
 
         _, _, vec_floor_ratio = paired_rates(floor16_loop, raw16_loop, max(1, steps // 16), repeats)

@@ -11,7 +11,7 @@ Every place where Bullet's defaults differ from the core's conventions
 - damping: Bullet's default linear/angular damping set to 0, and its joint
   damping too (Bullet's is explicit, from the velocity at a call's start);
   the scene's joint damping is applied by the backend before every physics
-  step as MuJoCo's Euler integrates it, implicitly (`PybulletSim._implicit_damping`),
+  step as MuJoCo's Euler integrates it, implicitly (`compodsl_pybullet.damping`),
   so damped arms move as in MuJoCo to rounding;
 - joint motors: Bullet's default velocity motors disabled (force 0), so a
   torque actuator is pure torque, as in MuJoCo;
@@ -34,9 +34,8 @@ import json
 import math
 import tempfile
 from collections.abc import Sequence
-from operator import itemgetter
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 
@@ -53,6 +52,7 @@ from compodsl.scene import (
     wxyz_to_xyzw,
     xyzw_to_wxyz,
 )
+from compodsl_pybullet.damping import _ANGLE, _VELOCITY, DampedBody, DampingBatch, _solve
 from compodsl_pybullet.quiet import import_pybullet
 from compodsl_pybullet.urdf import UrdfLinks, element_urdf
 
@@ -132,41 +132,6 @@ class PybulletBackend:
         path = out / f"{stem}__scene.json"
         path.write_text(json.dumps(manifest, indent=2) + "\n")
         return [*files, path]
-
-
-_ANGLE, _VELOCITY = itemgetter(0), itemgetter(1)  # of a getJointStates entry
-
-
-def _solve(b: list[float], a: list[list[float]]) -> list[float]:
-    """x with a x = b, by Gaussian elimination without pivoting (a is symmetric positive
-    definite: a mass matrix plus a non-negative diagonal), on Python floats."""
-    n = len(b)
-    a, b = [list(row) for row in a], list(b)
-    for k in range(n):
-        ak, bk = a[k], b[k]
-        for i in range(k + 1, n):
-            ai = a[i]
-            f = ai[k] / ak[k]
-            for j in range(k + 1, n):
-                ai[j] -= f * ak[j]
-            b[i] -= f * bk
-    x = [0.0] * n
-    for i in range(n - 1, -1, -1):
-        ai, s = a[i], b[i]
-        for j in range(i + 1, n):
-            s -= ai[j] * x[j]
-        x[i] = s / ai[i]
-    return x
-
-
-class DampedBody(NamedTuple):
-    """A body with damped joints, whose damping `PybulletSim._implicit_damping` applies."""
-
-    uid: int
-    joints: list[int]  # its movable joints, the order of PyBullet's dynamics calls
-    damping: list[float]  # per joint, from its URDF
-    actuated: list[int] | None  # the robot's actuators' places among `joints` (None: not the robot)
-    unused: list[float]  # zeros, one per joint: the targets and gains TORQUE_CONTROL ignores, inverse dynamics' qdd
 
 
 class PybulletSim:
@@ -374,16 +339,13 @@ class PybulletSim:
     def _implicit_damping(self, body: DampedBody, applied: list[float]) -> list[float]:
         """The damping torque -D v' at the step's end velocity v' = v + h a, where
         (M + h D) a = applied - bias - D v: MuJoCo's Euler step with implicit damping,
-        which Bullet's explicit step then reproduces to rounding (`test_damped_arms_move_alike`).
-        Bullet's own joint damping, -D v from the start velocity, is unstable at MuJoCo's
-        timestep for a damped 4-link arm's fastest mode and a few per cent off MuJoCo in
-        shorter steps (docs/backends.md, *time*). Contact forces, which MuJoCo's solve
-        includes, are not known before the step and are left out of a."""
+        which Bullet's explicit step then reproduces to rounding (`test_damped_arms_move_alike`;
+        why, in `compodsl_pybullet.damping`, whose `DampingBatch` solves many worlds' at once)."""
         c, h, d = self.client, self.scene.settings.timestep, body.damping
         states = p.getJointStates(body.uid, body.joints, c)
         q, v = list(map(_ANGLE, states)), list(map(_VELOCITY, states))
-        mass = p.calculateMassMatrix(body.uid, q, physicsClientId=c)
-        bias = p.calculateInverseDynamics(body.uid, q, v, body.unused, physicsClientId=c)
+        mass = p.calculateMassMatrix(body.uid, q, 0, c)  # positional: (body, q, flags, client)
+        bias = p.calculateInverseDynamics(body.uid, q, v, body.unused, 0, c)
         # in Python floats, which the binding takes and gives: for a handful of joints numpy's solve alone
         # costs about what this whole elimination does (8-9 against 5-8 us, session 22)
         system = [[m + h * di if i == j else m for j, m in enumerate(row)] for i, (row, di) in enumerate(zip(mass, d))]
@@ -612,8 +574,10 @@ class PybulletBatch:
     caller's batch arrays (`outputs`: robot-state kind -> C-contiguous
     (worlds, ...) array; joint arrays as wide as the widest robot, padding left
     zero). Each world costs the fewest binding calls PyBullet allows (set
-    torques, step, one joint-state read; a damped or servo world steps through
-    its own `PybulletSim._advance`, once per physics step); the values of all worlds become the
+    torques, step, one joint-state read); damped worlds step one physics step
+    of them all at a time, their damping torques solved together
+    (`DampingBatch`), and a servo world steps through its own
+    `PybulletSim._advance`, once per physics step; the values of all worlds become the
     batch arrays in one conversion per array, and planar arms get their
     fingertips from the core's planar kinematics for all worlds at once."""
 
@@ -639,7 +603,10 @@ class PybulletBatch:
         self.link_tips = want_tips and not planar  # other robots: one link read per world
         self.n_ctrl = [s.n_ctrl for s in sims]
         self._ctrl: np.ndarray | None = None
-        self._loop: list[tuple[Any, ...]] = []
+        self._once: list[tuple[Any, ...]] = []
+        self._servo: list[tuple[Any, ...]] = []
+        self._damped: list[tuple[Any, ...]] = []
+        self._joint_reads: list[tuple[Any, ...]] = []
         self._quiet = True  # every joint value finite and |(q, qd)| < 1e4 after the last step
 
     def step(self, ctrl: np.ndarray) -> None:
@@ -650,17 +617,26 @@ class PybulletBatch:
             self._bind(ctrl)
         setm, stepsim, states = p.setJointMotorControlArray, p.stepSimulation, p.getJointStates
         torque = p.TORQUE_CONTROL
+        rows = ctrl.tolist()  # one conversion
+        # positional arguments throughout (`PybulletSim._unused`)
+        for j, c, uid, acts, z, nu in self._once:  # torques held over Bullet's own substeps
+            setm(uid, acts, torque, z, z, rows[j] if nu is None else rows[j][:nu], z, z, c)
+            stepsim(c)
+        for j, s, nu in self._servo:  # servos: the force recomputed every physics step, by the world itself
+            s._advance(rows[j] if nu is None else rows[j][:nu])
+        for calls, damping, clients, undamped_robots in self._damped:  # one physics step of them all at a time
+            damping.control(ctrl)
+            robots = [(uid, acts, z, rows[j] if nu is None else rows[j][:nu], c) for j, c, uid, acts, z, nu in
+                      undamped_robots]
+            for _ in range(calls):
+                damping.apply()
+                for uid, acts, z, forces, c in robots:  # Bullet clears torques after every call
+                    setm(uid, acts, torque, z, z, forces, z, z, c)
+                for c in clients:
+                    stepsim(c)
         per_joint: list[Any] = []  # (angle, velocity, reaction, torque) per joint, world after world
         gather = per_joint.extend
-        # positional arguments throughout (`PybulletSim._unused`)
-        for (s, c, uid, acts, z, joints, nu, stepwise), forces in zip(self._loop, ctrl.tolist()):  # one conversion
-            if nu is not None:
-                forces = forces[:nu]
-            if stepwise:  # servos or damping: torques recomputed every physics step
-                s._advance(forces)
-            else:
-                setm(uid, acts, torque, z, z, forces, z, z, c)
-                stepsim(c)
+        for s, c, uid, joints in self._joint_reads:
             if s._reads:  # forget this step's reads, if any were made (a test is cheaper than the call)
                 s._stale()  # and its live arrays stay stale until its own next step
             gather(states(uid, joints, c))
@@ -679,13 +655,32 @@ class PybulletBatch:
                 self.tv[j] = s.site_velocity(s.fingertip)
 
     def _bind(self, ctrl: np.ndarray) -> None:
-        """Each world's client, ids and control width (None: the row's full width,
-        taken without a slice), fixed for the loop."""
+        """The plan of a step, fixed for the loop: per world its client, ids and
+        control width (None: the row's full width, taken without a slice), by how
+        it steps: once (torques held over Bullet's substeps), by its own servo
+        loop, or, for damped worlds, one physics step of them all at a time with
+        their damping torques from one `DampingBatch` (per number of calls)."""
         self._ctrl = ctrl
         width = ctrl.shape[1]
-        self._loop = [(s, s.client, s.robot_uid, s.act_joints, s._unused, s.robot_joints, None if nu == width else nu,
-                       s.stepwise)
-                      for s, nu in zip(self.sims, self.n_ctrl, strict=True)]
+        once: list[tuple[Any, ...]] = []
+        servo: list[tuple[Any, ...]] = []
+        damped: dict[tuple[int, float], list[tuple[PybulletSim, tuple[Any, ...]]]] = {}
+        for j, (s, nu) in enumerate(zip(self.sims, self.n_ctrl, strict=True)):
+            entry = (j, s.client, s.robot_uid, s.act_joints, s._unused, None if nu == width else nu)
+            if s.servo:
+                servo.append((j, s, entry[-1]))
+            elif s.damped:
+                damped.setdefault((s.calls, s.scene.settings.timestep), []).append((s, entry))
+            else:
+                once.append(entry)
+        self._once, self._servo = once, servo
+        self._damped = []
+        for (calls, h), members in damped.items():
+            ids = {id(s) for s, _ in members}
+            batch = DampingBatch([(s.client, s.damped if id(s) in ids else []) for s in self.sims], h)
+            undamped_robots = [entry for s, entry in members if not s._robot_damped and s.n_ctrl]
+            self._damped.append((calls, batch, [s.client for s, _ in members], undamped_robots))
+        self._joint_reads = [(s, s.client, s.robot_uid, s.robot_joints) for s in self.sims]
 
     def faults(self) -> dict[int, str]:
         """The check `step` made over every joint value; the worlds are looked at one by one only when it fails."""

@@ -586,6 +586,37 @@ def test_check_env_with_its_render_check(backend: str) -> None:
         check_env(env_for(REACH_COLORS, "arm3s/black", backend), skip_render_check=False)
 
 
+def test_the_batched_damping_equals_the_single_bodys() -> None:
+    """`DampingBatch` (many worlds' damped bodies, one numpy solve per width, for
+    `PybulletBatch`) gives each body the torque `PybulletSim._implicit_damping` gives it
+    alone: damped robots of 3 and 4 joints, and a damped drawer beside an undamped arm,
+    each at random joint states and torques."""
+    from compodsl_pybullet.damping import DampingBatch, p
+
+    manip = "specs/modular/manipulation.compo"
+    sims = [env_for(spec, w, "pybullet").sim for spec, w in [
+        ("specs/modular/reach_positions.compo", "arm3/red"), ("specs/modular/reach_positions.compo", "arm4/green"),
+        (manip, "arm3/horizontal"), ("specs/modular/reach_positions.compo", "arm3/black")]]
+    assert all(s.damped for s in sims) and not sims[2]._robot_damped  # the drawer's damping, not the arm's
+    rng = np.random.default_rng(0)
+    ctrl = rng.uniform(-2, 2, (len(sims), 4))
+    for s in sims:
+        for b in s.damped:
+            for j in b.joints:
+                p.resetJointState(b.uid, j, rng.uniform(-1, 1), rng.uniform(-2, 2), physicsClientId=s.client)
+    batch = DampingBatch([(s.client, s.damped) for s in sims], sims[0].scene.settings.timestep)
+    batch.control(ctrl)
+    got = {(c, b.uid): t for c, b, t in batch.torques()}
+    assert len(got) == sum(len(s.damped) for s in sims)
+    for row, s in zip(ctrl, sims):
+        for b in s.damped:
+            applied = [0.0] * len(b.joints)
+            for i, t in zip(b.actuated or (), row):
+                applied[i] = float(t)
+            want = [a + t for a, t in zip(applied, s._implicit_damping(b, applied))]
+            np.testing.assert_allclose(got[(s.client, b.uid)], want, rtol=1e-10, atol=1e-12)
+
+
 @pytest.mark.parametrize("n", [1, 2, 3, 4, 6])
 def test_the_damping_solve_equals_numpy_on_mass_matrices_plus_a_diagonal(n: int) -> None:
     """`_implicit_damping` solves (M + h D) a = f on Python floats, the binding's own
