@@ -4,8 +4,8 @@ Fig 3.7's second claim (scratch without shaping makes no progress) holds on two 
 at the spec's `std = 0.3` (the Gaussian head's initial standard deviation, as a fraction of half
 the torque range; session 12 fixed it before any run, and the thesis does not give its own).
 This probe asks how the claims depend on it; it does not change the spec. It derives the spec
-with `std = STD` in each `ppo(...)`, optionally keeping only the two scratch blocks (they do not
-depend on the supervised stage), runs it at the full budget into OUT/run and prints, per PPO
+with `std = STD` in each `ppo(...)`, optionally keeping only the two scratch blocks and a token supervised stage (the
+depend on the supervised stage, which then shrinks to a token one), runs it at the full budget into OUT/run and prints, per PPO
 block, the steps until an episode's final drawer error first falls to half its start (0.15 m)
 and the mean final error of the last three updates.
 
@@ -23,12 +23,13 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[4]
-SCRATCH_ONLY = [  # the supervised stage, the blocks that start from it and what reads them
-    (re.compile(r"\ntrain modules \{.*?\n\}\n", re.S), "\n"),
+SCRATCH_ONLY = [  # the blocks that start from the supervised stage, which shrinks to a token one (`compodsl
+    # run` needs one; the scratch blocks' seeds do not depend on it, session 19)
     (re.compile(r"\ntrain composed_init \{.*?\n\}\n", re.S), "\n"),
     (re.compile(r"\ntrain wrong_task_init \{.*?\n\}\n", re.S), "\n"),
-    (re.compile(r"\nevaluate zero_shot \{.*?\n\}\n", re.S), "\n"),
     (re.compile(r'runs = \["composed_init", "wrong_task_init", '), 'runs = ['),
+    (re.compile(r"budget full \{ demos = 120 epochs = 400 \}"),
+     "budget full { demos = 2 epochs = 5 method = supervised(dagger = 0, noise = 0.1) }"),
 ]
 
 
