@@ -4,10 +4,11 @@ Fig 3.7's second claim (scratch without shaping makes no progress) holds on two 
 at the spec's `std = 0.3` (the Gaussian head's initial standard deviation, as a fraction of half
 the torque range; session 12 fixed it before any run, and the thesis does not give its own).
 This probe asks how the claims depend on it; it does not change the spec. It derives the spec
-with `std = STD` in each `ppo(...)`, optionally keeping only the two scratch blocks and a token supervised stage (the
-depend on the supervised stage, which then shrinks to a token one), runs it at the full budget into OUT/run and prints, per PPO
-block, the steps until an episode's final drawer error first falls to half its start (0.15 m)
-and the mean final error of the last three updates.
+with `std = STD` in each `ppo(...)`, optionally keeping only the two scratch blocks and a token
+supervised stage (`compodsl run` needs one; the scratch blocks do not depend on it), runs it at
+the full budget into OUT/run and prints, per PPO block, the steps until an episode's final
+drawer error first falls to half its start (0.15 m) and the mean final error of the
+last three updates.
 
     MUJOCO_GL=egl python docs/results/chapter3/probes/ppo_std.py OUT --std 0.1 --seed 1 [--scratch-only]
 """
