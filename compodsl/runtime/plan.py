@@ -170,7 +170,15 @@ def _call(value: Any, role: str) -> tuple[str, Any]:
 
 def make_plan(program: Program, budget: str) -> RunPlan:
     spec = program.spec
-    supervised = [b for b in spec.of_kind(ir.Train) if not is_finetune(b)]
+    trains = spec.of_kind(ir.Train)
+    supervised = [b for b in trains if not is_finetune(b)]
+    if trains and not supervised:
+        names = ", ".join(f"`{b.name}`" for b in trains)
+        raise CompoError(Diagnostic(
+            "E629", f"every train block of the spec is PPO fine-tuning ({names}); `compodsl run` first trains the "
+            "modules from an expert's demonstrations", trains[0].span,
+            "add a train block with `expert = ...` and `method = supervised(...)`; the PPO blocks run after it "
+            "(see specs/modular/manipulation.compo)"))
     train_block = supervised[0] if supervised else _one(spec, ir.Train, "train")
     evaluations = [b for b in spec.of_kind(ir.Evaluate) if _curve_metric(b, spec) is None]
     eval_block = evaluations[0] if evaluations else _one(spec, ir.Evaluate, "evaluate")

@@ -122,3 +122,18 @@ def test_run_reports_learning_curves_and_resumes_inside_ppo(tmp_path: Path) -> N
     assert b["learning_curves"] == curves and b["results"] == a["results"]
     on_disk = json.loads((tmp_path / "b" / "report.json").read_text())
     assert on_disk["learning_curves"] == curves
+
+
+def test_a_spec_with_only_ppo_blocks_says_compodsl_run_needs_a_supervised_one(tmp_path: Path) -> None:
+    text = TINY.read_text()
+    start = text.index("train modules {")
+    text = text[:start] + text[text.index("train composed {"):]
+    text = text.replace('  after = ["modules"]\n', "").replace('  runs = ["modules"]\n', '  runs = ["scratch"]\n')
+    path = tmp_path / "ppo_only.compo"
+    path.write_text(text)
+    with pytest.raises(CompoError) as err:
+        make_plan(compodsl.compile(path), "quick")
+    (d,) = err.value.diagnostics
+    assert d.code == "E629"
+    assert d.message.startswith("every train block of the spec is PPO fine-tuning (`composed`, `scratch`)")
+    assert d.span is not None and text.splitlines()[d.span.line - 1].startswith("train composed {")
