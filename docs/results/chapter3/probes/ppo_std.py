@@ -36,7 +36,7 @@ SCRATCH_ONLY = [  # the blocks that start from the supervised stage, which shrin
 
 def derive(std: float, scratch_only: bool) -> str:
     text = (ROOT / "specs" / "modular" / "manipulation.compo").read_text()
-    text, n = re.subn(r"method = ppo\(([^)]*)\)", lambda m: f"method = ppo({m.group(1)}, std = {std})", text)
+    text, n = re.subn(r"method = ppo\((.*)\)$", lambda m: f"method = ppo({m.group(1)}, std = {std})", text, flags=re.M)
     if n != 4:
         raise SystemExit(f"expected 4 ppo blocks in manipulation.compo, found {n}: update this probe")
     for pattern, new in SCRATCH_ONLY if scratch_only else []:
