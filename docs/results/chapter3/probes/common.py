@@ -1,8 +1,10 @@
-"""Shared by the Chapter 3 probes that read a finished `compodsl run` (eval_worlds, fit_worlds)."""
+"""Shared by the Chapter 3 probes: reading a finished `compodsl run` (eval_worlds, fit_worlds), and the
+scratch project a probe writes a derived spec into (push_state, ppo_std)."""
 
 from __future__ import annotations
 
 import json
+import shutil
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -11,6 +13,21 @@ from typing import Any
 import compodsl
 from compodsl.runtime.collect import Setup
 from compodsl.runtime.plan import RunPlan, make_plan
+
+ROOT = Path(__file__).resolve().parents[4]
+
+
+def scratch_spec(out: Path, name: str, text: str, probe: str) -> Path:
+    """`text` as OUT/project/modular/NAME.compo, in a project with a copy of `specs/lib` (so that its
+    `../lib` imports resolve as the shipped spec's do); returns the spec's path."""
+    project = out / "project"
+    shutil.rmtree(project, ignore_errors=True)
+    shutil.copytree(ROOT / "specs" / "lib", project / "lib")
+    (project / "compodsl.toml").write_text(f"# scratch project of probes/{probe}\n")
+    (project / "modular").mkdir()
+    spec = project / "modular" / f"{name}.compo"
+    spec.write_text(text)
+    return spec
 
 
 @dataclass(frozen=True)

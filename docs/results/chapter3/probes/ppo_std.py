@@ -18,12 +18,12 @@ from __future__ import annotations
 import argparse
 import json
 import re
-import shutil
 import subprocess
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[4]
+from common import ROOT, scratch_spec
+
 SCRATCH_ONLY = [  # the blocks that start from the supervised stage, which shrinks to a token one (`compodsl
     # run` needs one; the scratch blocks' seeds do not depend on it, session 19)
     (re.compile(r"\ntrain composed_init \{.*?\n\}\n", re.S), "\n"),
@@ -53,13 +53,7 @@ def main() -> None:
     ap.add_argument("--seed", default="0")
     ap.add_argument("--scratch-only", action="store_true", help="only the two scratch blocks")
     args = ap.parse_args()
-    project = args.out / "project"
-    shutil.rmtree(project, ignore_errors=True)
-    shutil.copytree(ROOT / "specs" / "lib", project / "lib")
-    (project / "compodsl.toml").write_text("# scratch project of probes/ppo_std.py\n")
-    (project / "modular").mkdir()
-    spec = project / "modular" / "manipulation.compo"
-    spec.write_text(derive(args.std, args.scratch_only))
+    spec = scratch_spec(args.out, "manipulation", derive(args.std, args.scratch_only), "ppo_std.py")
     run = args.out / "run"
     subprocess.run([sys.executable, "-m", "compodsl", "run", str(spec), "--budget", "full", "--workers", "1",
                     "--threads", "1", "--seed", args.seed, "--out", str(run)], check=True,

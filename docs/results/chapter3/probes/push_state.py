@@ -14,12 +14,12 @@ with a copy of `specs/lib`, runs it at the full budget and prints `fit_worlds.py
 from __future__ import annotations
 
 import argparse
-import shutil
 import subprocess
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[4]
+from common import ROOT, scratch_spec
+
 EDITS = [
     ("observation pixels {\n  extrinsic image = image(top)\n}",
      "observation coordinates {\n  extrinsic target = target_position()\n  extrinsic object = object_position()\n}"),
@@ -48,19 +48,13 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], help="OLD=>NEW text edit of the derived spec")
     ap.add_argument("--seed", default="0")
     args = ap.parse_args()
-    project = args.out / "project"
-    shutil.rmtree(project, ignore_errors=True)
-    shutil.copytree(ROOT / "specs" / "lib", project / "lib")
-    (project / "compodsl.toml").write_text("# scratch project of probes/push_state.py\n")
-    (project / "modular").mkdir()
-    spec = project / "modular" / "push_state.compo"
     edits = []
     for edit in args.set:
         old, sep, new = edit.partition("=>")
         if not sep:
             raise SystemExit(f"--set {edit!r}: write OLD=>NEW")
         edits.append((old, new))
-    spec.write_text(derive(edits))
+    spec = scratch_spec(args.out, "push_state", derive(edits), "push_state.py")
     run = args.out / "run"
     subprocess.run([sys.executable, "-m", "compodsl", "run", str(spec), "--budget", "full", "--workers", "2",
                     "--threads", "2", "--seed", args.seed, "--out", str(run)], check=True)
