@@ -32,9 +32,9 @@ DEFAULT_VALIDATION = 0.1
 MEASURED_METRICS = ("final_distance", "object_distance")
 
 #: make_plan's diagnostics about what `compodsl run` does not run yet (a method,
-#: optimiser, metric or baseline kind) rather than about the spec: `compodsl
+#: optimiser, metric or baseline kind, a spec of PPO blocks alone) rather than about the spec: `compodsl
 #: check` leaves them to `run`, so a valid spec for another runner checks clean.
-NOT_RUN_YET = frozenset({"E615", "E616", "E617", "E619"})
+NOT_RUN_YET = frozenset({"E615", "E616", "E617", "E619", "E629"})
 
 
 @dataclass(frozen=True)

@@ -15,8 +15,10 @@ from pathlib import Path
 
 import pytest
 import torch
+from typer.testing import CliRunner
 
 import compodsl
+from compodsl.cli import app
 from compodsl.errors import CompoError
 from compodsl.runtime.plan import finetune_plans, make_plan
 from compodsl.runtime.ppo import FinetuneJob, finetune, gae, sizes
@@ -137,3 +139,5 @@ def test_a_spec_with_only_ppo_blocks_says_compodsl_run_needs_a_supervised_one(tm
     assert d.code == "E629"
     assert d.message.startswith("every train block of the spec is PPO fine-tuning (`composed`, `scratch`)")
     assert d.span is not None and text.splitlines()[d.span.line - 1].startswith("train composed {")
+    # a valid spec that `compodsl run` does not run: `check` leaves it to `run`
+    assert CliRunner().invoke(app, ["check", str(path)]).exit_code == 0
