@@ -99,7 +99,9 @@ class PybulletBackend:
         joint damping and velocity motors off, each link's friction and collision
         filter) and, for a damped body, its joints' damping, which the backend
         applies before every call as MuJoCo integrates it (`implicitDamping`,
-        `PybulletSim._implicit_damping`), so the world can be rebuilt with PyBullet alone."""
+        `PybulletSim._implicit_damping`), and for a robot with position servos their
+        force law, clip(kp (clip(target) - q) - kv qd), set as a torque before every call
+        (`positionServo`), so the world can be rebuilt with PyBullet alone."""
         out.mkdir(parents=True, exist_ok=True)
         stem = scene.world.replace("/", "_")
         files, bodies = [], []
@@ -124,6 +126,11 @@ class PybulletBackend:
             damped = next((b for b in sim.damped if b.uid == sim.uids[name]), None)
             if damped is not None:
                 body["implicitDamping"] = {"joints": damped.joints, "damping": damped.damping}
+            if sim.servo and sim.uids[name] == sim.robot_uid:  # the PD force law the backend applies per call
+                body["positionServo"] = {
+                    "joints": sim.act_joints, "kp": sim.kp.tolist(), "kv": sim.kv.tolist(),
+                    "targetRange": np.stack([sim.act_low, sim.act_high], 1).tolist(),
+                    "forceRange": np.stack([sim.force_low, sim.force_high], 1).tolist()}
             bodies.append(body)
         manifest = {"world": scene.world, "gravity": [0.0, 0.0, scene.settings.gravity], **sim.stepping,
                     # stepSimulation calls per control step; a torque is set again before each one

@@ -223,8 +223,17 @@ for b in m["bodies"]:
     for j in a["jointDampingOff"]:
         p.changeDynamics(uid, j, jointDamping=0)
 arm = ids[sys.argv[2]]
-joints = next(b for b in m["bodies"] if b["element"] == sys.argv[2])["after_load"]["velocityMotorsOff"]
+arm_body = next(b for b in m["bodies"] if b["element"] == sys.argv[2])
+joints = arm_body["after_load"]["velocityMotorsOff"]
 damped = [(ids[b["element"]], b["implicitDamping"]) for b in m["bodies"] if "implicitDamping" in b]
+servo = arm_body.get("positionServo")
+
+def actuation(ctrl):  # the control as torques: itself, or the servos' PD force towards it as a target
+    if servo is None:
+        return ctrl
+    st = p.getJointStates(arm, servo["joints"]); q, qd = np.array([s[0] for s in st]), np.array([s[1] for s in st])
+    target = np.clip(ctrl, *np.array(servo["targetRange"]).T)
+    return np.clip(np.array(servo["kp"]) * (target - q) - np.array(servo["kv"]) * qd, *np.array(servo["forceRange"]).T)
 
 def torques(uid, js, applied, dmp):  # the damping torque at the step's end velocity, as MuJoCo's Euler has it
     st = p.getJointStates(uid, js); q, v = [s[0] for s in st], np.array([s[1] for s in st])
@@ -234,7 +243,7 @@ def torques(uid, js, applied, dmp):  # the damping torque at the step's end velo
 
 for _ in range(20):
     for _ in range(m["callsPerControlStep"]):  # Bullet clears torques after every call
-        forces = {arm: np.full(len(joints), 0.5)}
+        forces = {arm: actuation(np.full(len(joints), 0.5))}
         for uid, dmp in damped:
             forces[uid] = torques(uid, dmp["joints"], forces.get(uid, np.zeros(len(dmp["joints"]))), np.array(dmp["damping"]))
         for uid, f in forces.items():
@@ -268,6 +277,32 @@ def test_the_exported_manifest_rebuilds_the_same_motion(spec_file: str, world: s
 
     rebuilt = np.array(json.loads(r.stdout.strip().splitlines()[-1]))
     assert np.abs(rebuilt).max() > 0.05  # the arm moved
+    np.testing.assert_allclose(rebuilt, sim.qpos(), rtol=0, atol=1e-12)
+
+
+def test_the_exported_manifest_rebuilds_a_position_servo(tmp_path: Path) -> None:
+    """A robot with position servos (`control = "position"`): the manifest gives their PD force law
+    (`positionServo`), and PyBullet alone, following it, moves the arm as the backend does."""
+    from test_parity import SERVO_SPEC
+
+    spec_file = tmp_path / "servo.compo"
+    spec_file.write_text(SERVO_SPEC)
+    out = cli("export", str(spec_file), "--backend", "pybullet", "--world", "servo_arm/goal", "-o", str(tmp_path))
+    assert out.returncode == 0, out.stderr
+    import json
+
+    manifest_file = tmp_path / "servo_arm_goal__scene.json"
+    arm = next(b for b in json.loads(manifest_file.read_text())["bodies"] if b["element"] == "servo_arm")
+    assert arm["positionServo"]["kp"] == [50.0, 50.0] and arm["positionServo"]["forceRange"] == [[-5.0, 5.0]] * 2
+    r = subprocess.run([sys.executable, "-c", REBUILD, str(manifest_file), "servo_arm"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    scene = lower(load(str(spec_file)), "servo_arm/goal")
+    sim = backends.get_backend("pybullet").build(scene)
+    sim.reset(scene.default_state())
+    for _ in range(20):
+        sim.step(np.full(sim.n_ctrl, 0.5))
+    rebuilt = np.array(json.loads(r.stdout.strip().splitlines()[-1]))
+    assert np.abs(rebuilt - 0.5).max() < 0.1  # the servos drove the arm to near its target angles
     np.testing.assert_allclose(rebuilt, sim.qpos(), rtol=0, atol=1e-12)
 
 
