@@ -217,12 +217,12 @@ class PybulletSim:
                                   else None, [0.0] * len(joints))
                        for uid, d in joint_damping.items() for joints in [self._movable(uid)[0]]]
         self._robot_damped = any(b.actuated is not None for b in self.damped)
-        self.stepwise = self.servo or bool(self.damped)  # torques recomputed before every physics step
+        stepwise = self.servo or bool(self.damped)  # torques recomputed before every physics step
         # stepSimulation calls per control step: one per physics step where torques are recomputed before each
-        self.calls = self.substeps if self.stepwise else 1
+        self.calls = self.substeps if stepwise else 1
         # Bullet's step, also what an export's manifest gives
         self.stepping: dict[str, float | int] = (
-            {"fixedTimeStep": s.timestep, "numSubSteps": 0} if self.stepwise
+            {"fixedTimeStep": s.timestep, "numSubSteps": 0} if stepwise
             else {"fixedTimeStep": s.timestep * self.substeps, "numSubSteps": self.substeps})
         p.setPhysicsEngineParameter(**self.stepping, physicsClientId=c)
         self.root_link = {el.name: el.body.name for el in scene.elements if el.body is not None}
@@ -683,8 +683,8 @@ class PybulletBatch:
         self._once, self._servo = once, servo
         self._damped = []
         for (calls, h), members in damped.items():
-            ids = {id(s) for s, _ in members}
-            batch = DampingBatch([(s.client, s.damped if id(s) in ids else []) for s in self.sims], h)
+            group = [s for s, _ in members]  # `in` by identity: a sim defines no equality
+            batch = DampingBatch([(s.client, s.damped if s in group else []) for s in self.sims], h)
             undamped_robots = [entry for s, entry in members if not s._robot_damped and s.n_ctrl]
             self._damped.append((calls, batch, [s.client for s, _ in members], undamped_robots))
         self._joint_reads = [(s, s.client, s.robot_uid, s.robot_joints) for s in self.sims]

@@ -65,7 +65,7 @@ class DampedBody(NamedTuple):
 
 
 class _SameWidth(NamedTuple):
-    """The damped bodies of one joint count, solved with one numpy call."""
+    """The damped bodies of one joint count and actuator count, solved with one numpy call."""
 
     bodies: list[tuple[int, DampedBody]]  # (client, body)
     damping: np.ndarray  # (k, n)
