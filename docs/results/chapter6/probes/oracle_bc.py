@@ -3,7 +3,7 @@ encoder's features, no plan vectors (docs/results/chapter6.md, "Why CPV underfit
 stays near 1.2, the observation encoder, not the CPV machinery, is what learns slowly.
 
     python docs/results/chapter6/probes/oracle_bc.py VARIANT STEPS LR [TRAIN_PAIRS]
-    VARIANT: rgb255 | rgb1 | onehot | onehot_fullres | rgb1_fullres | ego
+    VARIANT: rgb255 | rgb1 | onehot | onehot_fullres | rgb1_fullres | ego | rgb255_coord | rgb255_gn | rgb255_coord_gn
 """
 
 from __future__ import annotations
@@ -28,7 +28,33 @@ def encoder(variant: str) -> tuple[str, nn.Module]:
     if variant == "onehot_fullres":
         return "onehot", nn.Sequential(*conv(9, 32, 3, 1, 1), *conv(32, 64, 3, 1, 1), *conv(64, 64, 3, 1, 1),
                                        nn.Flatten(), nn.LazyLinear(512))
+    if variant in ("rgb255_coord", "rgb255_gn", "rgb255_coord_gn"):
+        return "rgb255", encoder_plus(variant)
     return variant, tower(variant, CHANNELS[variant])
+
+
+class Coords(nn.Module):
+    """Two channels of each pixel's row and column in [-1, 1] beside the image (CoordConv)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, _, h, w = x.shape
+        ys = torch.linspace(-1, 1, h).view(1, 1, h, 1).expand(b, 1, h, w)
+        xs = torch.linspace(-1, 1, w).view(1, 1, 1, w).expand(b, 1, h, w)
+        return torch.cat([x, ys, xs], 1)
+
+
+def encoder_plus(variant: str) -> nn.Module:
+    """The specs' tower with coordinate channels before each convolution and/or a GroupNorm after it."""
+    coord, gn = "coord" in variant, "gn" in variant
+    layers: list[nn.Module] = []
+    for i, o, k, s, p in ((3, 16, 3, 3, 0), (16, 32, 5, 2, 2), (32, 64, 3, 2, 1)):
+        if coord:
+            layers.append(Coords())
+        layers.append(nn.Conv2d(i + 2 * coord, o, k, s, p))
+        if gn:
+            layers.append(nn.GroupNorm(8, o))
+        layers.append(nn.ReLU())
+    return nn.Sequential(*layers, nn.Flatten(), nn.LazyLinear(512))
 
 
 def main(variant: str, steps: int, lr: float, train_pairs: int) -> None:
