@@ -411,7 +411,8 @@ def run_(
     seed: Annotated[int, typer.Option("--seed", help="Run seed (data, initial weights, shuffling).")] = 0,
     out: Annotated[Path | None, typer.Option("-o", "--out", help="Run folder (default runs/SPEC/BACKEND-BUDGET-seedN).")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --out from its last checkpoint.")] = False,
-    workers: Annotated[int, typer.Option("--workers", help="Processes for collection and evaluation "
+    workers: Annotated[int, typer.Option("--workers", help="Processes for collection and evaluation; "
+                                         "task-sequence specs: seeds side by side "
                                          "(0: one per CPU at the full budget, inline at quick).")] = 0,
     threads: Annotated[int, typer.Option("--threads", min=1, help="Torch threads for training and evaluation "
                                          "(more pays only on an otherwise idle machine).")] = 1,

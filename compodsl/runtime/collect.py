@@ -80,8 +80,13 @@ def _init_worker() -> None:
     import torch
 
     torch.set_num_threads(1)
+    exit_with_parent_thread()
+
+
+def exit_with_parent_thread() -> None:
+    """In a spawned worker: a thread that ends the process when its parent is gone."""
     parent = mp.parent_process()
-    assert parent is not None and parent.pid is not None  # a pool worker
+    assert parent is not None and parent.pid is not None  # a spawned worker
     threading.Thread(target=_exit_with_parent, args=(parent.pid,), daemon=True, name="exit-with-parent").start()
 
 

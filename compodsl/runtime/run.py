@@ -103,13 +103,17 @@ class Progress:
         if self.bar is not None:
             self.bar.__exit__(None, None, None)
 
-    def task(self, description: str, total: int, log: bool = True) -> Callable[[int, str], None]:
+    def task(self, description: str, total: int, log: bool = True, alone: bool = True) -> Callable[[int, str], None]:
         """A bar; call what it returns to advance it (with a note beside it). In a log,
-        the stage's lines (none where `log` is false: per-world bars that `collapse` sums up)."""
+        the stage's lines (none where `log` is false: per-world bars that `collapse` sums up);
+        a stage `alone` ends the one before it, one that is not runs beside the others
+        (seeds trained side by side)."""
         if self.bar is not None:
             return _Bar(self.bar, self.bar.add_task(description, total=total, note=""))
         if not self.log or not log:
             return _nothing
+        if not alone:
+            return _Line(description, total, self.LOG_EVERY)
         self._end_line()
         self._line = _Line(description, total, self.LOG_EVERY)
         return self._line

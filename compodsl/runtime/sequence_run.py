@@ -7,6 +7,9 @@ Takes the run options and a compiled crafting spec (a `train` block with a
 
     data  train:0  evaluate:0  train:1  evaluate:1  ...  report
 
+(with several workers, each seed's `train:k` and `evaluate:k` run in a
+worker process of their own, side by side: `SeedWork`, `run_side_by_side`)
+
 - `data`: the paired demonstrations (`compodsl.datasets`, cached under `OUT/data`,
   or under `$COMPODSL_DATASETS`, shared by runs of the same world);
 - `train:k`: one model per evaluation seed (its own initial weights and batch
@@ -27,17 +30,22 @@ Seeds: training seed `1000 * run seed + s`, evaluation episodes from seed
 from __future__ import annotations
 
 import json
+import multiprocessing as mp
 import os
+import pickle
 import shutil
 import time
+import traceback
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
+from queue import Empty
 from typing import Any
 
 import numpy as np
 import torch
-from compodsl_grid import compile_world
+from compodsl_grid import GridModel, compile_world
 from safetensors.torch import load_file, save_file
 
 from compodsl import checkpoint as ckpt
@@ -157,100 +165,76 @@ class SequencePipeline(Stages):
         self.histories: list[dict[str, Any]] = self.state.setdefault("histories", [])
         self.seeds = list(self.plan.evaluate.seeds)
         self.baselines = baselines(self.plan.evaluate)
+        self.workers = opts.workers or ((os.cpu_count() or 1) if opts.budget == "full" else 1)
         self._data: PairedDataset | None = None
 
     def run(self) -> dict[str, Any]:
         self.stage("data", "data", self.build_data)
-        for k, s in enumerate(self.seeds):
-            self.stage(f"train:{k}", "training", partial(self.train, k, s))
-            self.stage(f"evaluate:{k}", "evaluation", partial(self.evaluate, s))
+        self.train_and_evaluate()
         return self.write_report()
 
     # ---- data -------------------------------------------------------------------------
+    def data_root(self) -> Path:
+        return Path(os.environ.get(DATASETS_ENV) or self.out / "data")
+
     def data(self) -> PairedDataset:
         if self._data is None:
-            expert = self.plan.tasks.expert
-            assert expert is not None
-            root = Path(os.environ.get(DATASETS_ENV) or self.out / "data")
-            self._data = load_or_build(self.program.spec, self.world, expert.family, self.plan.train.demos,
-                                       self.opts.seed, root, expert.noise, expert.steps_per_skill,
-                                       progress=self.opts.progress)
+            self._data = dataset(self.program, self.plan, self.world, self.data_root(), self.opts.seed,
+                                 self.opts.progress)
         return self._data
 
     def build_data(self) -> None:
         self.data()
 
-    # ---- training ---------------------------------------------------------------------
-    def seed_dir(self, s: int) -> Path:
-        return self.out / "train" / f"seed{s}"
+    # ---- training and evaluation, seed by seed or side by side -------------------------
+    def seed_work(self, bars: Any) -> SeedWork:
+        return SeedWork(self.program, self.plan, self.world, self.data(), self.out, self.opts.seed, self.baselines,
+                        self.opts.stop_after, bars)
 
-    def policy(self, s: int, trained: bool = True) -> cpv.PlanPolicy:
-        """The spec's policy with seed s's initial weights (and its trained ones when asked)."""
-        bank = self.program.new_bank(1000 * self.opts.seed + s)
-        if trained:
-            ckpt.load(bank, self.seed_dir(s) / "final")
-        return cpv.PlanPolicy(self.program, bank=bank)
-
-    def train(self, k: int, s: int) -> None:
-        """Train seed s's model, resuming from its last checkpoint."""
-        bank = self.program.new_bank(1000 * self.opts.seed + s)
-        policy = cpv.PlanPolicy(self.program, bank=bank)
-        trainer = cpv.Trainer(policy, self.world, self.data(), self.plan.train, 1000 * self.opts.seed + s,
-                              self.plan.train.steps, self.plan.peak)
-        folder = self.seed_dir(s)
-        history: list[dict[str, float]] = []
-        if (folder / "latest" / "trainer.json").is_file():
-            ckpt.load(bank, folder / "latest")
-            meta = json.loads((folder / "latest" / "trainer.json").read_text())
-            trainer.load_state(load_file(str(folder / "latest" / "trainer.safetensors")), meta["trainer"])
-            history = meta["history"]
-        chunk = max(1, -(-trainer.total // CHECKPOINTS_PER_RUN))
-        tick = self.bars.task(f"train seed {s} ({len(trainer.train_idx)} pairs)", trainer.total)
-        tick(trainer.step, "")
-        stop = None
-        if self.opts.stop_after and self.opts.stop_after.startswith(f"train:{k}@"):
-            stop = int(self.opts.stop_after.partition("@")[2])
+    def train_and_evaluate(self) -> None:
+        """Each seed's `train:k` and `evaluate:k`. Seeds are independent (their own weights, batch
+        order and episodes), so with several workers they run side by side, one process and one
+        thread each: a CPV-Full batch is small convolutions that one thread runs best, and the
+        other core was idle (docs/results/chapter6.md). Inline otherwise, and always where a test
+        asks the run to stop (`stop_after`), which names stages in order."""
+        pending = [(k, s) for k, s in enumerate(self.seeds)
+                   if f"train:{k}" not in self.state["done"] or f"evaluate:{k}" not in self.state["done"]]
+        workers = min(self.workers, len(pending))
+        if workers <= 1 or self.opts.stop_after:
+            work = self.seed_work(self.bars)
+            for k, s in enumerate(self.seeds):
+                self.stage(f"train:{k}", "training", partial(self.record_training, work, k, s))
+                self.stage(f"evaluate:{k}", "evaluation", partial(work.evaluate, s))
+            return
+        self.data()  # built (or found) once here, loaded from the cache by each worker
         t0 = time.perf_counter()
-        while trainer.step < trainer.total:
-            rows = trainer.run(trainer.step + chunk, lambda i, parts: tick(1, f"loss {parts['total']:.3f}"))
-            val = trainer.validate()
-            history.append({"step": trainer.step, **{f"train_{n}": float(np.mean([r[n] for r in rows])) for n in rows[0]},
-                            **{f"val_{n}": v for n, v in val.items()}})
-            tensors, meta = trainer.state()
+        seconds = {"training": 0.0, "evaluation": 0.0}
 
-            def fill(tmp: Path, tensors: dict[str, torch.Tensor] = tensors, meta: dict[str, Any] = meta) -> None:
-                ckpt.save(bank, self.program, tmp)
-                save_file(tensors, str(tmp / "trainer.safetensors"))
-                files.write_json(tmp / "trainer.json", {"trainer": meta, "history": history})
+        def finished(k: int, done: SeedDone) -> None:
+            if done.history:  # empty where the seed was trained before a resume and only evaluated now
+                self.record(done.history)
+            seconds["training"] += done.train_s
+            seconds["evaluation"] += done.evaluate_s
+            self.state["done"] += [name for name in (f"train:{k}", f"evaluate:{k}") if name not in self.state["done"]]
+            files.write_json(self.out / STATE, self.state)
 
-            files.write_folder(folder / "latest", fill)
-            if stop is not None and len(history) >= stop:
-                raise Interrupted(f"stopped in train:{k} after {len(history)} checkpoints")
-        files.write_folder(folder / "final", lambda tmp: ckpt.save(bank, self.program, tmp))
-        self.histories.append({"seed": s, "steps": trainer.total, "pairs": len(trainer.train_idx),
-                               "batch": trainer.batch, "seconds_this_session": round(time.perf_counter() - t0, 2),
-                               "history": history})
+        jobs = [SeedJob(str(self.opts.spec), self.opts.seed, self.opts.budget, str(self.out), str(self.data_root()),
+                        k, s, f"train:{k}" in self.state["done"]) for k, s in pending]
+        run_side_by_side(jobs, workers, self.bars, finished)
+        # the seeds overlapped: the phase's wall time, split between the two kinds as their own times were
+        elapsed, busy = time.perf_counter() - t0, sum(seconds.values()) or 1.0
+        for kind, t in seconds.items():
+            self.wall[kind] = self.wall.get(kind, 0.0) + elapsed * t / busy
+        self.state["parallel_seeds"] = workers
+        files.write_json(self.out / STATE, self.state)
 
-    # ---- evaluation -------------------------------------------------------------------
-    def evaluate(self, s: int) -> None:
-        """Every case for seed s: the trained policy, the untrained one, the expert, on the same episodes."""
-        trained, untrained = self.policy(s), self.policy(s, trained=False)  # `random`: the same seed's initial weights
-        trained.eval()
-        untrained.eval()
-        results: dict[str, dict[str, list[bool]]] = {}
-        tick = self.bars.task(f"evaluate seed {s}", len(self.plan.settings))
-        for i, setting in enumerate(self.plan.settings):
-            n = self.plan.episodes[setting.name]
-            eps = cpv.episodes(self.world, setting, n, seed=10_000 + s + 100 * i)
-            combine = setting.combine if isinstance(setting, CompositionSetting) else "sum"
-            actors: dict[str, cpv.Actor] = {"composed": cpv.policy_actor(trained, combine, seed=s)}
-            if "random" in self.baselines:
-                actors["random"] = cpv.policy_actor(untrained, combine, seed=s)
-            actors["expert"] = cpv.ExpertActor(self.world, eps)
-            results[setting.name] = {m: cpv.rollout(self.world, eps, a, setting.horizon, self.plan.peak).tolist()
-                                     for m, a in actors.items()}
-            tick(1, setting.name)
-        files.write_json(self.out / "eval" / f"seed{s}.json", {"seed": s, "cases": results})
+    def record_training(self, work: SeedWork, k: int, s: int) -> None:
+        self.record(work.train(k, s))
+
+    def record(self, history: dict[str, Any]) -> None:
+        """One seed's training record, kept in seed order whatever order the seeds finish in."""
+        self.histories[:] = sorted([h for h in self.histories if h["seed"] != history["seed"]] + [history],
+                                   key=lambda h: self.seeds.index(h["seed"]))
 
     # ---- report -----------------------------------------------------------------------
     def write_report(self) -> dict[str, Any]:
@@ -274,7 +258,8 @@ class SequencePipeline(Stages):
                              "steps": self.histories[0]["steps"] if self.histories else None,
                              "validation": self.plan.train.validation, "image_peak": self.plan.peak,
                              "constraints": [c.target for c in self.plan.train.constraints],
-                             "episodes": self.plan.episodes, "actions": "sampled from the policy's categorical"},
+                             "episodes": self.plan.episodes, "actions": "sampled from the policy's categorical",
+                             "seeds_side_by_side": self.state.get("parallel_seeds", 1)},
                     "data": data.manifest, "command": report.command_line(), "stages": self.state["done"]}
         rep: dict[str, Any] = {**self.identity, "results": rows, "reference": reference,
                                "training": [{k: v for k, v in h.items() if k != "history"}
@@ -286,13 +271,215 @@ class SequencePipeline(Stages):
         files.write_json(self.out / "manifest.json", manifest)
         files.write_text(self.out / "metrics.csv", metrics_csv(self.plan, evals))
         for s in self.seeds:
-            files.write_folder(self.out / "checkpoints" / f"seed{s}", partial(_copy_files, self.seed_dir(s) / "final"))
+            files.write_folder(self.out / "checkpoints" / f"seed{s}", partial(_copy_files, self.out / "train" / f"seed{s}" / "final"))
         files.write_json(self.out / "report.json", rep)
         files.write_text(self.out / "report.md", markdown(rep, Path(self.opts.spec).stem, self.histories))
         if "report" not in self.state["done"]:
             self.state["done"].append("report")
         files.write_json(self.out / STATE, self.state)
         return rep
+
+
+def dataset(program: Any, plan: SequencePlan, world: GridModel, root: Path, seed: int, progress: bool) -> PairedDataset:
+    """The run's paired demonstrations, from the cache under `root` (built there on a miss)."""
+    expert = plan.tasks.expert
+    assert expert is not None
+    return load_or_build(program.spec, world, expert.family, plan.train.demos, seed, root, expert.noise,
+                         expert.steps_per_skill, progress=progress)
+
+
+class SeedWork:
+    """One seed's model: its training, resumable from its last checkpoint, and its
+    evaluation. It reads and writes only that seed's files (`OUT/train/seedS/`,
+    `OUT/eval/seedS.json`), so seeds can run in the pipeline's process one after
+    another or in worker processes side by side, to the same files."""
+
+    def __init__(self, program: Any, plan: SequencePlan, world: GridModel, data: PairedDataset, out: Path,
+                 run_seed: int, methods: list[str], stop_after: str | None, bars: Any) -> None:
+        self.program, self.plan, self.world, self.data, self.out = program, plan, world, data, out
+        self.run_seed, self.baselines, self.stop_after, self.bars = run_seed, methods, stop_after, bars
+
+    def seed_dir(self, s: int) -> Path:
+        return self.out / "train" / f"seed{s}"
+
+    def policy(self, s: int, trained: bool = True) -> cpv.PlanPolicy:
+        """The spec's policy with seed s's initial weights (and its trained ones when asked)."""
+        bank = self.program.new_bank(1000 * self.run_seed + s)
+        if trained:
+            ckpt.load(bank, self.seed_dir(s) / "final")
+        return cpv.PlanPolicy(self.program, bank=bank)
+
+    def train(self, k: int, s: int) -> dict[str, Any]:
+        """Train seed s's model, resuming from its last checkpoint; its training record."""
+        bank = self.program.new_bank(1000 * self.run_seed + s)
+        policy = cpv.PlanPolicy(self.program, bank=bank)
+        trainer = cpv.Trainer(policy, self.world, self.data, self.plan.train, 1000 * self.run_seed + s,
+                              self.plan.train.steps, self.plan.peak)
+        folder = self.seed_dir(s)
+        history: list[dict[str, float]] = []
+        if (folder / "latest" / "trainer.json").is_file():
+            ckpt.load(bank, folder / "latest")
+            meta = json.loads((folder / "latest" / "trainer.json").read_text())
+            trainer.load_state(load_file(str(folder / "latest" / "trainer.safetensors")), meta["trainer"])
+            history = meta["history"]
+        chunk = max(1, -(-trainer.total // CHECKPOINTS_PER_RUN))
+        tick = self.bars.task(f"train seed {s} ({len(trainer.train_idx)} pairs)", trainer.total)
+        tick(trainer.step, "")
+        stop = None
+        if self.stop_after and self.stop_after.startswith(f"train:{k}@"):
+            stop = int(self.stop_after.partition("@")[2])
+        t0 = time.perf_counter()
+        while trainer.step < trainer.total:
+            rows = trainer.run(trainer.step + chunk, lambda i, parts: tick(1, f"loss {parts['total']:.3f}"))
+            val = trainer.validate()
+            history.append({"step": trainer.step, **{f"train_{n}": float(np.mean([r[n] for r in rows])) for n in rows[0]},
+                            **{f"val_{n}": v for n, v in val.items()}})
+            tensors, meta = trainer.state()
+
+            def fill(tmp: Path, tensors: dict[str, torch.Tensor] = tensors, meta: dict[str, Any] = meta) -> None:
+                ckpt.save(bank, self.program, tmp)
+                save_file(tensors, str(tmp / "trainer.safetensors"))
+                files.write_json(tmp / "trainer.json", {"trainer": meta, "history": history})
+
+            files.write_folder(folder / "latest", fill)
+            if stop is not None and len(history) >= stop:
+                raise Interrupted(f"stopped in train:{k} after {len(history)} checkpoints")
+        files.write_folder(folder / "final", lambda tmp: ckpt.save(bank, self.program, tmp))
+        return {"seed": s, "steps": trainer.total, "pairs": len(trainer.train_idx), "batch": trainer.batch,
+                "seconds_this_session": round(time.perf_counter() - t0, 2), "history": history}
+
+    def evaluate(self, s: int) -> None:
+        """Every case for seed s: the trained policy, the untrained one, the expert, on the same episodes."""
+        trained, untrained = self.policy(s), self.policy(s, trained=False)  # `random`: the same seed's initial weights
+        trained.eval()
+        untrained.eval()
+        results: dict[str, dict[str, list[bool]]] = {}
+        tick = self.bars.task(f"evaluate seed {s}", len(self.plan.settings))
+        for i, setting in enumerate(self.plan.settings):
+            n = self.plan.episodes[setting.name]
+            eps = cpv.episodes(self.world, setting, n, seed=10_000 + s + 100 * i)
+            combine = setting.combine if isinstance(setting, CompositionSetting) else "sum"
+            actors: dict[str, cpv.Actor] = {"composed": cpv.policy_actor(trained, combine, seed=s)}
+            if "random" in self.baselines:
+                actors["random"] = cpv.policy_actor(untrained, combine, seed=s)
+            actors["expert"] = cpv.ExpertActor(self.world, eps)
+            results[setting.name] = {m: cpv.rollout(self.world, eps, a, setting.horizon, self.plan.peak).tolist()
+                                     for m, a in actors.items()}
+            tick(1, setting.name)
+        files.write_json(self.out / "eval" / f"seed{s}.json", {"seed": s, "cases": results})
+
+
+# ---- seeds side by side: one spawned process per seed ------------------------------------
+@dataclass(frozen=True)
+class SeedJob:
+    """What a worker needs to train and evaluate one seed (everything else it compiles or loads)."""
+
+    spec: str
+    run_seed: int
+    budget: str
+    out: str
+    data_root: str
+    k: int
+    s: int
+    trained: bool  # `train:k` already done (a resumed run): evaluate only
+
+
+@dataclass(frozen=True)
+class SeedDone:
+    history: dict[str, Any]
+    train_s: float
+    evaluate_s: float
+
+
+class _QueueBars:
+    """A worker's progress bars: each call goes to the parent's bars through the queue."""
+
+    def __init__(self, queue: Any, s: int) -> None:
+        self.queue, self.s, self.n = queue, s, 0
+
+    def task(self, description: str, total: int) -> Any:
+        self.n += 1
+        key = (self.s, self.n)
+        self.queue.put(("task", key, description, total))
+        return lambda n, note="": self.queue.put(("tick", key, n, note))
+
+
+def _seed_worker(job: SeedJob, queue: Any) -> None:
+    """A spawned process's body: train and evaluate one seed, report to the parent through `queue`."""
+    try:
+        from compodsl.runtime.collect import exit_with_parent_thread
+
+        exit_with_parent_thread()
+        torch.set_num_threads(1)
+        from compodsl.program import compile as compile_spec
+
+        program = compile_spec(job.spec, seed=job.run_seed)
+        plan = make_plan(program, job.budget)
+        world = compile_world(program.spec)
+        data = dataset(program, plan, world, Path(job.data_root), job.run_seed, progress=False)
+        work = SeedWork(program, plan, world, data, Path(job.out), job.run_seed, baselines(plan.evaluate), None,
+                        _QueueBars(queue, job.s))
+        t0 = time.perf_counter()
+        history = None if job.trained else work.train(job.k, job.s)
+        t1 = time.perf_counter()
+        work.evaluate(job.s)
+        queue.put(("done", job.k, SeedDone(history or {}, t1 - t0, time.perf_counter() - t1)))
+    except BaseException as e:  # noqa: BLE001 - every failure goes to the parent, which raises it
+        try:
+            payload: Any = pickle.dumps(e)
+        except Exception:  # noqa: BLE001 - an exception that does not pickle goes as its text
+            payload = pickle.dumps(RuntimeError(f"seed {job.s}: {e!r}"))
+        queue.put(("error", job.k, payload, traceback.format_exc()))
+
+
+def run_side_by_side(jobs: list[SeedJob], workers: int, bars: Any, finished: Callable[[int, SeedDone], None]) -> None:
+    """Run the jobs in up to `workers` spawned processes at a time, their progress on `bars`;
+    `finished(k, done)` as each seed completes. A failure in any worker stops the others
+    (their checkpoints stay, for --resume) and is raised here, as is an interrupt."""
+    ctx = mp.get_context("spawn")  # a forked torch/OpenMP runtime can deadlock
+    queue = ctx.Queue()
+    waiting = list(jobs)
+    running: dict[int, Any] = {}  # job k -> its process
+    ticks: dict[Any, Any] = {}
+    try:
+        while waiting or running:
+            while waiting and len(running) < workers:
+                job = waiting.pop(0)
+                running[job.k] = proc = ctx.Process(target=_seed_worker, args=(job, queue), daemon=True,
+                                                    name=f"compodsl-seed{job.s}")
+                proc.start()
+            try:
+                msg = queue.get(timeout=1.0)
+            except Empty:
+                msg = None
+            if msg is None:
+                dead = [k for k, proc in running.items() if proc.exitcode is not None]
+                if dead and queue.empty():  # gone without a word: killed (out of memory, a signal)
+                    job = next(j for j in jobs if j.k == dead[0])
+                    raise CompoError(Diagnostic(
+                        "E648", f"the worker training seed {job.s} exited with code {running[job.k].exitcode} "
+                        "before it finished", None,
+                        "its last checkpoint is kept: run the same command again with --resume (with --workers 1 "
+                        "to train the seeds one after another in this process)"))
+                continue
+            if msg[0] == "task":
+                ticks[msg[1]] = bars.task(msg[2], msg[3], alone=False)
+            elif msg[0] == "tick":
+                ticks[msg[1]](msg[2], msg[3])
+            elif msg[0] == "done":
+                running.pop(msg[1]).join()
+                finished(msg[1], msg[2])
+            else:
+                running.pop(msg[1]).join()
+                error = pickle.loads(msg[2])
+                if not isinstance(error, CompoError | Interrupted):  # a bug: say where it happened
+                    error.add_note(f"in the worker of seed {next(j.s for j in jobs if j.k == msg[1])}:\n{msg[3]}")
+                raise error
+    finally:
+        for proc in running.values():
+            proc.terminate()
+        for proc in running.values():
+            proc.join()
 
 
 def _copy_files(src: Path, dst: Path) -> None:

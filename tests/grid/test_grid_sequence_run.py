@@ -5,6 +5,12 @@ interrupted mid-training that resumes to the same report."""
 from __future__ import annotations
 
 import json
+import multiprocessing as mp
+import os
+import shutil
+import signal
+import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -13,12 +19,15 @@ import pytest
 import torch
 from compodsl_grid import compile_world
 from grid_helpers import ROOT
+from safetensors.torch import load_file
 
 from compodsl import cpv
 from compodsl.datasets import build_paired
+from compodsl.errors import CompoError
 from compodsl.program import compile
 from compodsl.runtime.plan import is_task_sequence
-from compodsl.runtime.run import RunOptions, run
+from compodsl.runtime.run import Progress, RunOptions, run
+from compodsl.runtime.sequence_run import SeedJob, run_side_by_side
 from compodsl.runtime.train import Interrupted
 from compodsl.sequences import TaskProgram
 
@@ -103,3 +112,78 @@ def test_the_naive_variant_runs_from_its_spec_the_same_way(tmp_path: Path) -> No
                          progress=False))
     assert [r["world"] for r in rep["results"]] == CASES
     assert "| **Naive (ours)** |" in (tmp_path / "report.md").read_text()
+
+
+@pytest.fixture(scope="module")
+def two_seeds(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The quick budget with seeds 0 and 1 (a copy of specs/cpv/crafting.compo beside a copy of specs/lib)."""
+    root = tmp_path_factory.mktemp("specs")
+    shutil.copytree(ROOT / "specs" / "lib", root / "lib")
+    shutil.copy(ROOT / "specs" / "compodsl.toml", root)
+    (root / "cpv").mkdir()
+    text = SPEC.read_text()
+    assert "budget quick { seeds = [0]" in text
+    (root / "cpv" / "crafting.compo").write_text(text.replace("budget quick { seeds = [0]", "budget quick { seeds = [0, 1]"))
+    return root / "cpv" / "crafting.compo"
+
+
+@pytest.fixture(scope="module")
+def in_turn(two_seeds: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, Any], Path]:
+    out = tmp_path_factory.mktemp("in_turn")
+    return run(RunOptions(two_seeds, budget="quick", out=out, progress=False, workers=1)), out
+
+
+def _same_report(a: dict[str, Any], b: dict[str, Any]) -> None:
+    assert a["results"] == b["results"] and a["reference"] == b["reference"]
+    assert [t["final"] for t in a["training"]] == [t["final"] for t in b["training"]]
+    assert [t["seed"] for t in a["training"]] == [0, 1]
+
+
+def test_seeds_side_by_side_equal_seeds_in_turn(two_seeds: Path, in_turn: tuple[dict[str, Any], Path],
+                                                tmp_path: Path) -> None:
+    """Two worker processes, one per seed, write the report and checkpoints of one process training
+    the seeds one after another."""
+    inline, inline_out = in_turn
+    assert "parallel_seeds" not in json.loads((inline_out / "state.json").read_text())
+    side = run(RunOptions(two_seeds, budget="quick", out=tmp_path, progress=False, workers=2))
+    _same_report(inline, side)
+    assert json.loads((tmp_path / "state.json").read_text())["parallel_seeds"] == 2
+    for s in (0, 1):
+        for f in (inline_out / "checkpoints" / f"seed{s}").glob("*.safetensors"):
+            a, b = load_file(f), load_file(tmp_path / "checkpoints" / f"seed{s}" / f.name)
+            assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_run_interrupted_in_training_resumes_side_by_side(two_seeds: Path, in_turn: tuple[dict[str, Any], Path],
+                                                           tmp_path: Path) -> None:
+    """Stopped after seed 0's first checkpoint; the resumed run's workers continue seed 0 from that
+    checkpoint and train seed 1 beside it, to the report of a run never interrupted."""
+    with pytest.raises(Interrupted):
+        run(RunOptions(two_seeds, budget="quick", out=tmp_path, progress=False, stop_after="train:0@1"))
+    assert json.loads((tmp_path / "state.json").read_text())["done"] == ["data"]
+    again = run(RunOptions(two_seeds, budget="quick", out=tmp_path, progress=False, resume=True, workers=2))
+    assert json.loads((tmp_path / "state.json").read_text())["parallel_seeds"] == 2
+    _same_report(in_turn[0], again)
+
+
+def test_a_worker_killed_mid_training_stops_the_run_with_a_diagnostic(two_seeds: Path, tmp_path: Path) -> None:
+    """A worker gone without a word (the out-of-memory killer, a signal) is E648, not a hang."""
+    job = SeedJob(str(two_seeds), 0, "quick", str(tmp_path), str(tmp_path / "data"), 0, 0, False)
+    caught: list[BaseException] = []
+
+    def side() -> None:
+        try:
+            run_side_by_side([job], 1, Progress(False), lambda k, done: None)
+        except BaseException as e:  # noqa: BLE001 - handed to the test's thread
+            caught.append(e)
+
+    thread = threading.Thread(target=side)
+    thread.start()
+    deadline = time.monotonic() + 60
+    while not (workers := [p for p in mp.active_children() if p.name == "compodsl-seed0"]):
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    os.kill(workers[0].pid, signal.SIGKILL)
+    thread.join(60)
+    assert not thread.is_alive() and len(caught) == 1 and isinstance(caught[0], CompoError)
+    assert "E648" in str(caught[0]) and "seed 0" in str(caught[0])
