@@ -225,7 +225,7 @@ class SequencePipeline(Stages):
         elapsed, busy = time.perf_counter() - t0, sum(seconds.values()) or 1.0
         for kind, t in seconds.items():
             self.wall[kind] = self.wall.get(kind, 0.0) + elapsed * t / busy
-        self.state["parallel_seeds"] = workers
+        self.state["seeds_side_by_side"] = workers
         files.write_json(self.out / STATE, self.state)
 
     def record_training(self, work: SeedWork, k: int, s: int) -> None:
@@ -259,7 +259,7 @@ class SequencePipeline(Stages):
                              "validation": self.plan.train.validation, "image_peak": self.plan.peak,
                              "constraints": [c.target for c in self.plan.train.constraints],
                              "episodes": self.plan.episodes, "actions": "sampled from the policy's categorical",
-                             "seeds_side_by_side": self.state.get("parallel_seeds", 1)},
+                             "seeds_side_by_side": self.state.get("seeds_side_by_side", 1)},
                     "data": data.manifest, "command": report.command_line(), "stages": self.state["done"]}
         rep: dict[str, Any] = {**self.identity, "results": rows, "reference": reference,
                                "training": [{k: v for k, v in h.items() if k != "history"}
@@ -441,6 +441,23 @@ def run_side_by_side(jobs: list[SeedJob], workers: int, bars: Any, finished: Cal
     waiting = list(jobs)
     running: dict[int, Any] = {}  # job k -> its process
     ticks: dict[Any, Any] = {}
+    seed_of = {j.k: j.s for j in jobs}
+
+    def handle(msg: tuple[Any, ...]) -> None:
+        if msg[0] == "task":
+            ticks[msg[1]] = bars.task(msg[2], msg[3], alone=False)
+        elif msg[0] == "tick":
+            ticks[msg[1]](msg[2], msg[3])
+        elif msg[0] == "done":
+            running.pop(msg[1]).join()
+            finished(msg[1], msg[2])
+        else:
+            running.pop(msg[1]).join()
+            error = pickle.loads(msg[2])
+            if not isinstance(error, CompoError | Interrupted):  # a bug: say where it happened
+                error.add_note(f"in the worker of seed {seed_of[msg[1]]}:\n{msg[3]}")
+            raise error
+
     try:
         while waiting or running:
             while waiting and len(running) < workers:
@@ -449,32 +466,24 @@ def run_side_by_side(jobs: list[SeedJob], workers: int, bars: Any, finished: Cal
                                                     name=f"compodsl-seed{job.s}")
                 proc.start()
             try:
-                msg = queue.get(timeout=1.0)
+                handle(queue.get(timeout=1.0))
             except Empty:
-                msg = None
-            if msg is None:
-                dead = [k for k, proc in running.items() if proc.exitcode is not None]
-                if dead and queue.empty():  # gone without a word: killed (out of memory, a signal)
-                    job = next(j for j in jobs if j.k == dead[0])
+                pass
+            for k, proc in list(running.items()):
+                if proc.exitcode is None or k not in running:
+                    continue
+                # an exited worker's messages are all in the queue by now (it flushes them as it exits)
+                while k in running:
+                    try:
+                        handle(queue.get_nowait())
+                    except Empty:
+                        break
+                if k in running:  # gone without a word: killed (out of memory, a signal)
                     raise CompoError(Diagnostic(
-                        "E648", f"the worker training seed {job.s} exited with code {running[job.k].exitcode} "
+                        "E648", f"the worker training seed {seed_of[k]} exited with code {proc.exitcode} "
                         "before it finished", None,
                         "its last checkpoint is kept: run the same command again with --resume (with --workers 1 "
                         "to train the seeds one after another in this process)"))
-                continue
-            if msg[0] == "task":
-                ticks[msg[1]] = bars.task(msg[2], msg[3], alone=False)
-            elif msg[0] == "tick":
-                ticks[msg[1]](msg[2], msg[3])
-            elif msg[0] == "done":
-                running.pop(msg[1]).join()
-                finished(msg[1], msg[2])
-            else:
-                running.pop(msg[1]).join()
-                error = pickle.loads(msg[2])
-                if not isinstance(error, CompoError | Interrupted):  # a bug: say where it happened
-                    error.add_note(f"in the worker of seed {next(j.s for j in jobs if j.k == msg[1])}:\n{msg[3]}")
-                raise error
     finally:
         for proc in running.values():
             proc.terminate()

@@ -144,10 +144,10 @@ def test_seeds_side_by_side_equal_seeds_in_turn(two_seeds: Path, in_turn: tuple[
     """Two worker processes, one per seed, write the report and checkpoints of one process training
     the seeds one after another."""
     inline, inline_out = in_turn
-    assert "parallel_seeds" not in json.loads((inline_out / "state.json").read_text())
+    assert "seeds_side_by_side" not in json.loads((inline_out / "state.json").read_text())
     side = run(RunOptions(two_seeds, budget="quick", out=tmp_path, progress=False, workers=2))
     _same_report(inline, side)
-    assert json.loads((tmp_path / "state.json").read_text())["parallel_seeds"] == 2
+    assert json.loads((tmp_path / "state.json").read_text())["seeds_side_by_side"] == 2
     for s in (0, 1):
         for f in (inline_out / "checkpoints" / f"seed{s}").glob("*.safetensors"):
             a, b = load_file(f), load_file(tmp_path / "checkpoints" / f"seed{s}" / f.name)
@@ -162,28 +162,31 @@ def test_a_run_interrupted_in_training_resumes_side_by_side(two_seeds: Path, in_
         run(RunOptions(two_seeds, budget="quick", out=tmp_path, progress=False, stop_after="train:0@1"))
     assert json.loads((tmp_path / "state.json").read_text())["done"] == ["data"]
     again = run(RunOptions(two_seeds, budget="quick", out=tmp_path, progress=False, resume=True, workers=2))
-    assert json.loads((tmp_path / "state.json").read_text())["parallel_seeds"] == 2
+    assert json.loads((tmp_path / "state.json").read_text())["seeds_side_by_side"] == 2
     _same_report(in_turn[0], again)
 
 
 def test_a_worker_killed_mid_training_stops_the_run_with_a_diagnostic(two_seeds: Path, tmp_path: Path) -> None:
-    """A worker gone without a word (the out-of-memory killer, a signal) is E648, not a hang."""
-    job = SeedJob(str(two_seeds), 0, "quick", str(tmp_path), str(tmp_path / "data"), 0, 0, False)
+    """A worker gone without a word (the out-of-memory killer, a signal) is E648 naming its seed, not a
+    hang, while the other worker keeps sending its progress."""
+    jobs = [SeedJob(str(two_seeds), 0, "quick", str(tmp_path), str(tmp_path / "data"), k, k, False) for k in (0, 1)]
     caught: list[BaseException] = []
 
     def side() -> None:
         try:
-            run_side_by_side([job], 1, Progress(False), lambda k, done: None)
+            run_side_by_side(jobs, 2, Progress(False), lambda k, done: None)
         except BaseException as e:  # noqa: BLE001 - handed to the test's thread
             caught.append(e)
 
     thread = threading.Thread(target=side)
     thread.start()
     deadline = time.monotonic() + 60
-    while not (workers := [p for p in mp.active_children() if p.name == "compodsl-seed0"]):
+    while not (workers := [p for p in mp.active_children() if p.name == "compodsl-seed1"]):
         assert time.monotonic() < deadline
         time.sleep(0.05)
+    assert workers[0].pid is not None
     os.kill(workers[0].pid, signal.SIGKILL)
     thread.join(60)
     assert not thread.is_alive() and len(caught) == 1 and isinstance(caught[0], CompoError)
-    assert "E648" in str(caught[0]) and "seed 0" in str(caught[0])
+    assert "E648" in str(caught[0]) and "seed 1" in str(caught[0])
+    assert not [p for p in mp.active_children() if p.name.startswith("compodsl-seed")]  # the other one stopped too
