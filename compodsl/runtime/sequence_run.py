@@ -53,7 +53,9 @@ from compodsl import cpv, ir
 from compodsl.datasets import PairedDataset, load_or_build
 from compodsl.errors import CompoError, Diagnostic
 from compodsl.evaluate import settings_model
+from compodsl.program import compile as compile_spec
 from compodsl.runtime import files, report
+from compodsl.runtime.collect import exit_with_parent_thread
 from compodsl.runtime.run import STATE, Progress, RunOptions, Stages, default_out, open_state
 from compodsl.runtime.train import Interrupted
 from compodsl.sequences import CompositionSetting, EvalSetting, TaskProgram
@@ -407,12 +409,8 @@ class _QueueBars:
 def _seed_worker(job: SeedJob, queue: Any) -> None:
     """A spawned process's body: train and evaluate one seed, report to the parent through `queue`."""
     try:
-        from compodsl.runtime.collect import exit_with_parent_thread
-
         exit_with_parent_thread()
         torch.set_num_threads(1)
-        from compodsl.program import compile as compile_spec
-
         program = compile_spec(job.spec, seed=job.run_seed)
         plan = make_plan(program, job.budget)
         world = compile_world(program.spec)
