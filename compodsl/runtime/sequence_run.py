@@ -325,8 +325,9 @@ class SeedWork:
             trainer.load_state(load_file(str(folder / "latest" / "trainer.safetensors")), meta["trainer"])
             history = meta["history"]
         chunk = max(1, -(-trainer.total // CHECKPOINTS_PER_RUN))
+        start = trainer.step  # > 0 where a resumed run continues from a checkpoint
         tick = self.bars.task(f"train seed {s} ({len(trainer.train_idx)} pairs)", trainer.total)
-        tick(trainer.step, "")
+        tick(start, "")
         stop = None
         if self.stop_after and self.stop_after.startswith(f"train:{k}@"):
             stop = int(self.stop_after.partition("@")[2])
@@ -348,7 +349,8 @@ class SeedWork:
                 raise Interrupted(f"stopped in train:{k} after {len(history)} checkpoints")
         files.write_folder(folder / "final", lambda tmp: ckpt.save(bank, self.program, tmp))
         return {"seed": s, "steps": trainer.total, "pairs": len(trainer.train_idx), "batch": trainer.batch,
-                "seconds_this_session": round(time.perf_counter() - t0, 2), "history": history}
+                "resumed_at_step": start, "seconds_this_session": round(time.perf_counter() - t0, 2),
+                "history": history}
 
     def evaluate(self, s: int) -> None:
         """Every case for seed s: the trained policy, the untrained one, the expert, on the same episodes."""

@@ -77,6 +77,7 @@ def test_an_interrupted_run_resumes_to_the_same_report(quick: tuple[dict[str, An
     again = run(RunOptions(SPEC, budget="quick", out=tmp_path, progress=False, resume=True))
     assert again["results"] == rep["results"] and again["reference"] == rep["reference"]
     assert again["training"][0]["final"] == rep["training"][0]["final"]
+    assert rep["training"][0]["resumed_at_step"] == 0 and again["training"][0]["resumed_at_step"] == 1
 
 
 def test_trainer_state_round_trips_mid_training() -> None:
@@ -164,6 +165,7 @@ def test_a_run_interrupted_in_training_resumes_side_by_side(two_seeds: Path, in_
     again = run(RunOptions(two_seeds, budget="quick", out=tmp_path, progress=False, resume=True, workers=2))
     assert json.loads((tmp_path / "state.json").read_text())["seeds_side_by_side"] == 2
     _same_report(in_turn[0], again)
+    assert [t["resumed_at_step"] for t in again["training"]] == [1, 0]  # seed 0 went on from its checkpoint
 
 
 def test_a_worker_killed_mid_training_stops_the_run_with_a_diagnostic(two_seeds: Path, tmp_path: Path) -> None:
