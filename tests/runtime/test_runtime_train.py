@@ -74,7 +74,10 @@ def test_resuming_mid_round_equals_the_uninterrupted_round(tmp_path: Path) -> No
         train_round(program, program.new_bank(0), _noise_data(program), _cfg(), tmp_path / "part",
                     stop_after_epoch=2)
     resumed_bank = program.new_bank(0)
-    resumed = train_round(program, resumed_bank, _noise_data(program), _cfg(), tmp_path / "part")
+    ran: list[int] = []  # the epochs the resumed call trains: from its checkpoint on, not from the start
+    resumed = train_round(program, resumed_bank, _noise_data(program), _cfg(), tmp_path / "part",
+                          on_epoch=lambda row: ran.append(int(row["epoch"])))
+    assert ran == list(range(2, len(whole.rows)))
     assert [r["val_loss"] for r in resumed.rows] == [r["val_loss"] for r in whole.rows]
     for a, b in zip(_weights(whole_bank).values(), _weights(resumed_bank).values(), strict=True):
         assert torch.equal(a, b)
