@@ -70,6 +70,11 @@ def _size(n: float) -> str:
     raise AssertionError
 
 
+def default_workers(opts: RunOptions) -> int:
+    """`--workers`, where 0 means one process per CPU at the full budget and inline at quick."""
+    return opts.workers or ((os.cpu_count() or 1) if opts.budget == "full" else 1)
+
+
 def default_out(opts: RunOptions) -> Path:
     return Path("runs") / Path(opts.spec).stem / f"{opts.backend}-{opts.budget}-seed{opts.seed}"
 
@@ -223,7 +228,7 @@ def _run(opts: RunOptions, executor: Executor | None) -> dict[str, Any]:
     if plan.train.worlds != "train":
         raise CompoError(Diagnostic("E620", f"`worlds = {plan.train.worlds}` in a train block is not run by "
                                     "`compodsl run` yet", None, "train the universe's training split"))
-    workers = opts.workers or ((os.cpu_count() or 1) if opts.budget == "full" else 1)
+    workers = default_workers(opts)
     pool = executor or LocalExecutor(workers)
     try:
         with Progress(opts.progress, opts.log) as bars:

@@ -56,7 +56,7 @@ from compodsl.evaluate import settings_model
 from compodsl.program import compile as compile_spec
 from compodsl.runtime import files, report
 from compodsl.runtime.collect import exit_with_parent_thread
-from compodsl.runtime.run import STATE, Progress, RunOptions, Stages, default_out, open_state
+from compodsl.runtime.run import STATE, Progress, RunOptions, Stages, default_out, default_workers, open_state
 from compodsl.runtime.train import Interrupted
 from compodsl.sequences import CompositionSetting, EvalSetting, TaskProgram
 from compodsl.vocabulary.blocks import EvaluateSettings, TrainSettings
@@ -167,7 +167,7 @@ class SequencePipeline(Stages):
         self.histories: list[dict[str, Any]] = self.state.setdefault("histories", [])
         self.seeds = list(self.plan.evaluate.seeds)
         self.baselines = baselines(self.plan.evaluate)
-        self.workers = opts.workers or ((os.cpu_count() or 1) if opts.budget == "full" else 1)
+        self.workers = default_workers(opts)
         self._data: PairedDataset | None = None
 
     def run(self) -> dict[str, Any]:
@@ -189,10 +189,6 @@ class SequencePipeline(Stages):
         self.data()
 
     # ---- training and evaluation, seed by seed or side by side -------------------------
-    def seed_work(self, bars: Any) -> SeedWork:
-        return SeedWork(self.program, self.plan, self.world, self.data(), self.out, self.opts.seed, self.baselines,
-                        self.opts.stop_after, bars)
-
     def train_and_evaluate(self) -> None:
         """Each seed's `train:k` and `evaluate:k`. Seeds are independent (their own weights, batch
         order and episodes), so with several workers they run side by side, one process and one
@@ -203,7 +199,8 @@ class SequencePipeline(Stages):
                    if f"train:{k}" not in self.state["done"] or f"evaluate:{k}" not in self.state["done"]]
         workers = min(self.workers, len(pending))
         if workers <= 1 or self.opts.stop_after:
-            work = self.seed_work(self.bars)
+            work = SeedWork(self.program, self.plan, self.world, self.data(), self.out, self.opts.seed,
+                            self.baselines, self.opts.stop_after, self.bars)
             for k, s in enumerate(self.seeds):
                 self.stage(f"train:{k}", "training", partial(self.record_training, work, k, s))
                 self.stage(f"evaluate:{k}", "evaluation", partial(work.evaluate, s))
@@ -213,7 +210,7 @@ class SequencePipeline(Stages):
         seconds = {"training": 0.0, "evaluation": 0.0}
 
         def finished(k: int, done: SeedDone) -> None:
-            if done.history:  # empty where the seed was trained before a resume and only evaluated now
+            if done.history is not None:  # None where the seed was trained before a resume and only evaluated now
                 self.record(done.history)
             seconds["training"] += done.train_s
             seconds["evaluation"] += done.evaluate_s
@@ -390,7 +387,7 @@ class SeedJob:
 
 @dataclass(frozen=True)
 class SeedDone:
-    history: dict[str, Any]
+    history: dict[str, Any] | None  # None: trained before, evaluated only
     train_s: float
     evaluate_s: float
 
@@ -423,7 +420,7 @@ def _seed_worker(job: SeedJob, queue: Any) -> None:
         history = None if job.trained else work.train(job.k, job.s)
         t1 = time.perf_counter()
         work.evaluate(job.s)
-        queue.put(("done", job.k, SeedDone(history or {}, t1 - t0, time.perf_counter() - t1)))
+        queue.put(("done", job.k, SeedDone(history, t1 - t0, time.perf_counter() - t1)))
     except BaseException as e:  # noqa: BLE001 - every failure goes to the parent, which raises it
         try:
             payload: Any = pickle.dumps(e)
