@@ -36,13 +36,15 @@ from torch import Tensor, nn
 from compodsl import ir
 from compodsl.datasets import PairedDataset
 from compodsl.errors import CompoError, Diagnostic, did_you_mean
-from compodsl.evaluate import params, settings_model
+from compodsl.evaluate import nested_params, params, settings_model
 from compodsl.lower.arith import evaluate
 from compodsl.lower.losses import ConstraintLoss, constraint_losses
 from compodsl.planner import Expert, demonstrate, min_counts
 from compodsl.sequences import CompositionSetting, EvalSetting, SequenceSetting, Task, progress
 from compodsl.vocabulary.blocks import TrainSettings
 from compodsl.vocabulary.grid import GridImage
+from compodsl.vocabulary.learning import Adam, Sgd
+from compodsl.vocabulary.types import CallValue
 
 Batch = dict[str, Tensor]
 REF = "ref"
@@ -233,16 +235,19 @@ class Trainer:
     """One model's training: Adam on the sum of the train block's constraints,
     each batch one random step of `batch` random training pairs. Its whole
     state (weights, optimiser moments, sampler) goes into `state()` and back
-    through `load_state()`, so a resumed run continues exactly where it stopped."""
+    through `load_state()`, so a resumed run continues exactly where it stopped.
+    With `precision = "bf16"` the forward runs under bfloat16 autocast (weights,
+    gradients, optimiser and losses in float32; validation in float32), as
+    the modular runtime trains (`compodsl.runtime.train`)."""
 
     def __init__(self, policy: PlanPolicy, model: GridModel, data: PairedDataset, settings: TrainSettings,
-                 seed: int = 0, steps: int | None = None, peak: float = 1.0) -> None:
+                 seed: int = 0, steps: int | None = None, peak: float = 1.0, precision: str = "fp32") -> None:
         torch.manual_seed(seed)
         self.policy, self.model, self.data, self.peak = policy, model, data, peak
+        self.precision = precision  # of the training forward: "bf16" runs it under bfloat16 autocast
         self.rng = np.random.Generator(np.random.PCG64(seed))
         self.losses = selected_losses(policy.program, settings)
-        lr = float(settings.optimizer.kwargs.get("lr", 1e-3)) if settings.optimizer else 1e-3
-        self.opt = torch.optim.Adam(policy.parameters(), lr=lr)
+        self.opt = optimizer(list(policy.parameters()), settings.optimizer)
         self.train_idx, self.val_idx = data.split(settings.validation)
         self.batch = min(settings.batch, len(self.train_idx))
         per_epoch = max(1, len(self.train_idx) // settings.batch)
@@ -257,7 +262,8 @@ class Trainer:
             pairs = self.rng.choice(self.train_idx, size=self.batch, replace=False)
             batch = training_batch(self.model, self.data, pairs, self.rng, peak=self.peak)
             self.opt.zero_grad()
-            loss, parts = objective(self.policy, self.losses, batch)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16"):
+                loss, parts = objective(self.policy, self.losses, batch)
             loss.backward()
             self.opt.step()
             out.append(parts)
@@ -283,10 +289,12 @@ class Trainer:
     def state(self) -> tuple[dict[str, Tensor], dict[str, Any]]:
         """The optimiser's tensors and everything else as JSON-able data."""
         opt = self.opt.state_dict()
-        tensors = {f"{i}.{k}": v.contiguous() for i, st in opt["state"].items() for k, v in st.items()}
+        # SGD without momentum keeps `momentum_buffer = None`: nothing to save
+        tensors = {f"{i}.{k}": v.contiguous() for i, st in opt["state"].items() for k, v in st.items()
+                   if v is not None}
         tensors["torch_rng"] = torch.get_rng_state()
         meta = {"step": self.step, "rng": self.rng.bit_generator.state, "param_groups": opt["param_groups"],
-                "slots": {str(i): sorted(st) for i, st in opt["state"].items()}}
+                "slots": {str(i): sorted(k for k, v in st.items() if v is not None) for i, st in opt["state"].items()}}
         return tensors, meta
 
     def load_state(self, tensors: dict[str, Tensor], meta: dict[str, Any]) -> None:
@@ -295,6 +303,16 @@ class Trainer:
         torch.set_rng_state(tensors["torch_rng"])
         self.rng.bit_generator.state = meta["rng"]
         self.step = int(meta["step"])
+
+
+def optimizer(parameters: list[nn.Parameter], call: CallValue | None) -> torch.optim.Optimizer:
+    """The train block's `optimizer` with every parameter it sets (default: `adam()`):
+    `adam(lr, weight_decay, betas)` or `sgd(lr, momentum, weight_decay)`."""
+    o = nested_params(call) if call is not None else Adam()
+    if isinstance(o, Sgd):
+        return torch.optim.SGD(parameters, lr=o.lr, momentum=o.momentum, weight_decay=o.weight_decay)
+    assert isinstance(o, Adam), o  # the optimizer role's two kinds
+    return torch.optim.Adam(parameters, lr=o.lr, betas=o.betas, weight_decay=o.weight_decay)
 
 
 def selected_losses(program: Any, settings: TrainSettings) -> list[ConstraintLoss]:
@@ -309,12 +327,12 @@ def selected_losses(program: Any, settings: TrainSettings) -> list[ConstraintLos
 
 def train(policy: PlanPolicy, model: GridModel, data: PairedDataset, settings: TrainSettings, seed: int = 0,
           steps: int | None = None, log: Callable[[int, dict[str, float]], None] | None = None,
-          peak: float = 1.0) -> TrainResult:
+          peak: float = 1.0, precision: str = "fp32") -> TrainResult:
     """Minimise the sum of the train block's constraints over the dataset's
     training split: `epochs` passes of one random step per pair (or `steps`
     batches), Adam with the block's learning rate."""
     torch.set_num_threads(1)  # small convolutions: threads cost more than they give on shared cores
-    trainer = Trainer(policy, model, data, settings, seed, steps, peak)
+    trainer = Trainer(policy, model, data, settings, seed, steps, peak, precision)
     t0 = time.perf_counter()
     losses = trainer.run(trainer.total, log)
     return TrainResult(trainer.total, time.perf_counter() - t0, losses)
@@ -332,8 +350,8 @@ class _SharedCalls:
     def __getitem__(self, name: str) -> Callable[[list[Tensor]], Tensor]:
         def call(args: list[Tensor]) -> Tensor:
             key = (name, tuple(id(a) for a in args))
-            if key not in self.memo:
-                self.memo[key] = self.embeddings[name](args)
+            if key not in self.memo:  # float32 for the losses, also under bf16 autocast (a no-op otherwise)
+                self.memo[key] = self.embeddings[name](args).float()
             return self.memo[key]
         return call
 
@@ -342,7 +360,7 @@ def objective(policy: PlanPolicy, losses: Sequence[ConstraintLoss], batch: Batch
     """The summed constraint losses on one batch (the policy's logits are `action`)."""
     batch = dict(batch)
     embeddings: Any = _SharedCalls(policy.policy.embeddings)
-    batch["action"] = policy(batch, embeddings=embeddings)
+    batch["action"] = policy(batch, embeddings=embeddings).float()
     terms = {c.name: c(lambda r: batch[r.text], embeddings) for c in losses}
     total = sum(terms.values(), start=torch.zeros(()))
     return total, {**{k: float(v.detach()) for k, v in terms.items()}, "total": float(total.detach())}

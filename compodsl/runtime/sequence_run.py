@@ -57,7 +57,7 @@ from compodsl.program import compile as compile_spec
 from compodsl.runtime import files, report
 from compodsl.runtime.collect import exit_with_parent_thread
 from compodsl.runtime.run import STATE, Progress, RunOptions, Stages, default_out, default_workers, open_state
-from compodsl.runtime.train import Interrupted
+from compodsl.runtime.train import Interrupted, resolve_precision
 from compodsl.sequences import CompositionSetting, EvalSetting, TaskProgram
 from compodsl.vocabulary.blocks import EvaluateSettings, TrainSettings
 
@@ -100,6 +100,7 @@ class SequencePlan:
     settings: tuple[EvalSetting, ...]
     episodes: dict[str, int]  # per case
     peak: float
+    precision: str  # of the training forward, `auto` resolved on this machine ("fp32" or "bf16")
 
 
 def make_plan(program: Any, budget: str) -> SequencePlan:
@@ -115,7 +116,9 @@ def make_plan(program: Any, budget: str) -> SequencePlan:
                                     "add `case four_skills = sequence(<family>, horizon = 160)` to an evaluate block"))
     ev, capped = evaluate_settings(spec, budget)
     episodes = {s.name: min(s.episodes, ev.episodes) if capped else s.episodes for s in tasks.settings}
-    return SequencePlan(cpv.train_settings(spec, budget), ev, tasks, tasks.settings, episodes, cpv.image_peak(spec))
+    train = cpv.train_settings(spec, budget)
+    return SequencePlan(train, ev, tasks, tasks.settings, episodes, cpv.image_peak(spec),
+                        resolve_precision(train.precision))
 
 
 def evaluate_settings(spec: ir.Spec, budget: str) -> tuple[EvaluateSettings, bool]:
@@ -256,6 +259,7 @@ class SequencePipeline(Stages):
                     "plan": {"pairs": self.plan.train.demos, "batch": self.plan.train.batch,
                              "steps": self.histories[0]["steps"] if self.histories else None,
                              "validation": self.plan.train.validation, "image_peak": self.plan.peak,
+                             "precision": self.plan.precision,
                              "constraints": [c.target for c in self.plan.train.constraints],
                              "episodes": self.plan.episodes, "actions": "sampled from the policy's categorical",
                              "seeds_side_by_side": self.state.get("seeds_side_by_side", 1)},
@@ -313,7 +317,7 @@ class SeedWork:
         bank = self.program.new_bank(1000 * self.run_seed + s)
         policy = cpv.PlanPolicy(self.program, bank=bank)
         trainer = cpv.Trainer(policy, self.world, self.data, self.plan.train, 1000 * self.run_seed + s,
-                              self.plan.train.steps, self.plan.peak)
+                              self.plan.train.steps, self.plan.peak, self.plan.precision)
         folder = self.seed_dir(s)
         history: list[dict[str, float]] = []
         if (folder / "latest" / "trainer.json").is_file():

@@ -188,3 +188,49 @@ def test_a_quick_budget_run_trains_and_evaluates_every_setting(full: Program, wo
                                       episodes_n=4, seed=1) for s in tasks.settings
              if s.name in ("four_skills", "one_plus_one")}
     assert len(rates) == 2 and all(0.0 <= r <= 100.0 for r in rates.values())
+
+
+def test_the_trainer_steps_the_optimizer_the_spec_writes(full: Program, world: GridModel, data: PairedDataset) -> None:
+    from compodsl.vocabulary.types import CallValue
+
+    base = cpv.train_settings(full.spec, "quick").model_copy(update={"batch": 8, "validation": 0.0})
+    adam = base.model_copy(update={"optimizer": CallValue("adam", "optimizer", kwargs={
+        "lr": 0.002, "weight_decay": 0.01, "betas": (0.8, 0.99)})})
+    opt = cpv.Trainer(cpv.PlanPolicy(full), world, data, adam, seed=0).opt
+    assert isinstance(opt, torch.optim.Adam)
+    group = opt.param_groups[0]
+    assert (group["lr"], group["weight_decay"], tuple(group["betas"])) == (0.002, 0.01, (0.8, 0.99))
+
+    # SGD without momentum keeps no state tensors: a resumed trainer still continues exactly
+    sgd = base.model_copy(update={"optimizer": CallValue("sgd", "optimizer", kwargs={"lr": 0.01})})
+
+    def trainer(bank_seed: int = 3) -> cpv.Trainer:
+        return cpv.Trainer(cpv.PlanPolicy(full, bank=full.new_bank(bank_seed)), world, data, sgd, seed=0, steps=6)
+
+    whole = trainer()
+    assert isinstance(whole.opt, torch.optim.SGD) and whole.opt.param_groups[0]["momentum"] == 0.0
+    whole.run(6)
+    first = trainer()
+    first.run(3)
+    tensors, meta = first.state()
+    weights = {k: v.clone() for k, v in first.policy.state_dict().items()}
+    resumed = trainer(bank_seed=4)
+    resumed.policy.load_state_dict(weights)
+    resumed.load_state(tensors, meta)
+    resumed.run(6)
+    for k, v in whole.policy.state_dict().items():
+        assert torch.equal(v, resumed.policy.state_dict()[k]), k
+
+
+def test_bf16_precision_runs_the_forward_under_autocast(full: Program, world: GridModel, data: PairedDataset) -> None:
+    settings = cpv.train_settings(full.spec, "quick").model_copy(update={"batch": 8, "validation": 0.0})
+    parts = {}
+    for precision in ("fp32", "bf16"):
+        t = cpv.Trainer(cpv.PlanPolicy(full, bank=full.new_bank(2)), world, data, settings, seed=0,
+                        precision=precision)
+        parts[precision] = t.run(1)[0]
+        assert all(p.dtype == torch.float32 for p in t.policy.parameters())  # weights stay float32
+    # the same weights and batch: bf16 changes the losses a little, not their size
+    for name in ("imitation", "homomorphism", "pair"):
+        a, b = parts["fp32"][name], parts["bf16"][name]
+        assert a != b and b == pytest.approx(a, rel=0.05, abs=1e-3), name
