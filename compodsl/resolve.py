@@ -700,7 +700,7 @@ class FileResolver:
             return
         for param, why in model.no_effect().items():
             if param in data:
-                self.sink.items.append(Diagnostic("W209", f"parameter `{param}` of {what} has no effect: {why}",
+                self.sink.items.append(Diagnostic("W209", f"{_noun(what)} `{param}` of {what} has no effect: {why}",
                                                   spans.get(param, whole), "delete it", severity="warning"))
 
     def settings(self, items: Sequence[ast.Setting], block: str, owner: ast.Node, partial: bool = False) -> tuple[ir.Setting, ...]:
@@ -798,16 +798,21 @@ def fold_number(v: Any) -> int | float | None:
 _STAND_IN = object()
 
 
+def _noun(what: str) -> str:
+    """What a block's entries are called (`train` has settings), and a call's (`cpv(...)` has parameters)."""
+    block = what.startswith("`") and ":" not in what and "(" not in what and what.strip("`") in (
+        "universe", "train", "evaluate", "scene", "attention", "rule", "skill", "tasks")
+    return "setting" if block else "parameter"
+
+
 def _param_diagnostic(schema: type[registry.Params], param: str, errs: list[Any], span: Span, what: str) -> Diagnostic:
     first = errs[0]
     fields = schema.model_fields
-    noun = "setting" if what.startswith("`") and ":" not in what and "(" not in what and what.strip("`") in (
-        "universe", "train", "evaluate", "scene", "attention", "rule", "skill", "tasks") else "parameter"
+    noun = _noun(what)
     if first["type"] == "extra_forbidden":
         hint = did_you_mean(param, fields)
-        known = ", ".join(f"`{n}`" for n in fields) or "none"
-        return Diagnostic("E202", f"unknown {noun} `{param}` for {what}", span,
-                          hint or f"{what} takes: {known}")
+        known = f"takes: {', '.join(f'`{n}`' for n in fields)}" if fields else f"takes no {noun}s"
+        return Diagnostic("E202", f"unknown {noun} `{param}` for {what}", span, hint or f"{what} {known}")
     if first["type"] == "missing":
         return Diagnostic("E203", f"{what} is missing required {noun} `{param}`", span,
                           f"add `{param} = ...`")

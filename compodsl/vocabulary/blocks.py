@@ -135,6 +135,20 @@ class TrainSettings(Params):
     after: list[str] = []
     seeds: list[int] = [0]
 
+    def no_effect(self) -> dict[str, str]:
+        if self.method is None or self.method.fn != "cpv":
+            return {}
+        # what a task-sequence run (compodsl.runtime.sequence_run) does instead of each
+        return {"updates": "a plan-vector model trains `epochs` passes (or `steps` batches), without rounds",
+                "patience": "a plan-vector model trains its whole budget, without early stopping",
+                "episodes": "a plan-vector model learns from `demos` paired demonstrations",
+                "worlds": "a plan-vector model trains on the `tasks` family, in random worlds",
+                "losses": "a plan-vector model trains its `constraints`; write behavioural cloning as "
+                          "`constraint imitation: action ~ demo.action loss behavioural_cloning()`",
+                "freeze": "a plan-vector model trains every module",
+                "after": "a plan-vector model trains from its initial weights",
+                "seeds": "a task-sequence run trains one model per seed of its `evaluate` block"}
+
 
 @register("settings", "evaluate:settings")
 class EvaluateSettings(Params):

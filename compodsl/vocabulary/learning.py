@@ -200,10 +200,8 @@ class GoalQLearning(Params):
 class Cpv(Params):
     """One-shot imitation with compositional plan vectors (§6.3): the policy,
     conditioned on `g(ref) - g(progress)`, is trained on the train block's
-    `losses` (behavioural cloning) and `constraints` (homomorphism, pair);
-    `pairs` reference/demonstration pairs per task."""
-
-    pairs: PositiveInt = 1
+    `constraints` (imitation, homomorphism, pair), each training sample one
+    task's reference and demonstration in two random worlds (`demos` of them)."""
 
 
 # ---- optimisers ------------------------------------------------------------------

@@ -28,7 +28,7 @@ from compodsl.program import compile
 from compodsl.runtime.plan import is_task_sequence
 from compodsl.runtime.run import Progress, RunOptions, run
 from compodsl.runtime.sequence_run import SeedJob, run_side_by_side
-from compodsl.runtime.train import Interrupted
+from compodsl.runtime.train import Interrupted, native_bf16
 from compodsl.sequences import TaskProgram
 
 SPEC = ROOT / "specs" / "cpv" / "crafting.compo"
@@ -64,6 +64,8 @@ def test_the_quick_run_reports_every_table_6_1_case(quick: tuple[dict[str, Any],
         "embedding.g.safetensors", "policy.safetensors"]
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["data"]["pairs"] == 200 and manifest["plan"]["image_peak"] == 255.0
+    # the spec's `precision = "auto"`, resolved on this machine
+    assert manifest["plan"]["precision"] == ("bf16" if native_bf16() else "fp32")
     assert json.loads((out / "state.json").read_text())["done"] == ["data", "train:0", "evaluate:0", "report"]
 
 

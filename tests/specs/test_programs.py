@@ -280,6 +280,6 @@ def test_pick_place_420_tasks_of_20_skill_instances() -> None:
     policy = module(spec, "policy")
     assert isinstance(policy.inputs[1], ir.BinOp) and policy.inputs[1].op == "-"
     constraints = {c.name: c.loss.fn for c in spec.of_kind(ir.Constraint)}  # type: ignore[union-attr]
-    assert constraints == {"homomorphism": "triplet", "paired": "pair"}
+    assert constraints == {"imitation": "behavioural_cloning", "homomorphism": "triplet", "paired": "pair"}
     cases = {c.name: c.value.fn for c in spec.of_kind(ir.Evaluate)[0].cases}  # type: ignore[union-attr]
     assert cases == {"one": "sequence", "two": "sequence", "one_plus_one": "compose"}
