@@ -276,7 +276,8 @@ class SequencePipeline(Stages):
         for s in self.seeds:
             files.write_folder(self.out / "checkpoints" / f"seed{s}", partial(_copy_files, self.out / "train" / f"seed{s}" / "final"))
         files.write_json(self.out / "report.json", rep)
-        files.write_text(self.out / "report.md", markdown(rep, Path(self.opts.spec).stem, self.histories))
+        files.write_text(self.out / "report.md", markdown(rep, Path(self.opts.spec).stem, self.histories,
+                                                          self.plan.precision))
         if "report" not in self.state["done"]:
             self.state["done"].append("report")
         files.write_json(self.out / STATE, self.state)
@@ -506,7 +507,7 @@ def metrics_csv(plan: SequencePlan, evals: list[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def markdown(rep: dict[str, Any], variant: str, histories: list[dict[str, Any]]) -> str:
+def markdown(rep: dict[str, Any], variant: str, histories: list[dict[str, Any]], precision: str = "fp32") -> str:
     """Our Table 6.1 row(s) beside the thesis' table."""
     by = {(r["world"], r["method"]): r for r in [*rep["results"], *rep["reference"]]}
     cases = list(dict.fromkeys(r["world"] for r in rep["results"]))
@@ -529,7 +530,9 @@ def markdown(rep: dict[str, Any], variant: str, histories: list[dict[str, Any]])
     for name, vals in THESIS_6_1.items():
         mark = "**" if name == row_name else ""
         lines.append(f"| {mark}{name}{mark} | " + " | ".join(f"{m:.0f}±{sd:.0f}" for m, sd in vals) + " |")
-    lines += ["", "## Training", "", "| seed | steps | pairs | batch | train imitation | held-out imitation |",
+    forward = "bfloat16 autocast" if precision == "bf16" else "float32"
+    lines += ["", "## Training", "", f"Forward pass in {forward} (the train block's `precision`).", "",
+              "| seed | steps | pairs | batch | train imitation | held-out imitation |",
               "|---|---|---|---|---|---|"]
     for h in histories:
         last = h["history"][-1] if h["history"] else {}

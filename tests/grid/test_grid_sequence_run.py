@@ -66,6 +66,7 @@ def test_the_quick_run_reports_every_table_6_1_case(quick: tuple[dict[str, Any],
     assert manifest["data"]["pairs"] == 200 and manifest["plan"]["image_peak"] == 255.0
     # the spec's `precision = "auto"`, resolved on this machine
     assert manifest["plan"]["precision"] == ("bf16" if native_bf16() else "fp32")
+    assert ("bfloat16 autocast" if native_bf16() else "Forward pass in float32") in md
     assert json.loads((out / "state.json").read_text())["done"] == ["data", "train:0", "evaluate:0", "report"]
 
 
