@@ -111,14 +111,15 @@ def tower(kind: str, in_ch: int) -> nn.Sequential:
                          nn.ReLU(), nn.Flatten(), nn.LazyLinear(512))
 
 
-def full_trainer(seed: int, steps: int) -> tuple[Any, cpv.PlanPolicy, cpv.Trainer, float]:
+def full_trainer(seed: int, steps: int, precision: str = "fp32") -> tuple[Any, cpv.PlanPolicy, cpv.Trainer, float]:
     """CPV-Full's module bank (seed `seed`), its policy, its trainer as `--budget full` sets it up (trainer seed
-    `seed`, up to `steps` batches) and the frames' pixel peak: what run seed 0's model `seed` trains with."""
+    `seed`, up to `steps` batches, the forward in `precision`) and the frames' pixel peak: what run seed 0's
+    model `seed` trains with. The probes before session 25 trained in float32."""
     spec = PROGRAM.spec
     settings, peak = cpv.train_settings(spec, "full"), cpv.image_peak(spec)
     bank = PROGRAM.new_bank(seed)
     policy = cpv.PlanPolicy(PROGRAM, bank=bank)
-    return bank, policy, cpv.Trainer(policy, M, DATA, settings, seed, steps, peak), peak
+    return bank, policy, cpv.Trainer(policy, M, DATA, settings, seed, steps, peak, precision), peak
 
 
 def success(policy: cpv.PlanPolicy, peak: float, seed: int, names: list[str] | None = None) -> dict[str, float]:
