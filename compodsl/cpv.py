@@ -232,7 +232,7 @@ def train_settings(spec: ir.Spec, budget: str | None = None) -> TrainSettings:
 
 
 class Trainer:
-    """One model's training: Adam on the sum of the train block's constraints,
+    """One model's training: the train block's optimizer on the sum of its constraints,
     each batch one random step of `batch` random training pairs. Its whole
     state (weights, optimiser moments, sampler) goes into `state()` and back
     through `load_state()`, so a resumed run continues exactly where it stopped.
@@ -330,7 +330,7 @@ def train(policy: PlanPolicy, model: GridModel, data: PairedDataset, settings: T
           peak: float = 1.0, precision: str = "fp32") -> TrainResult:
     """Minimise the sum of the train block's constraints over the dataset's
     training split: `epochs` passes of one random step per pair (or `steps`
-    batches), Adam with the block's learning rate."""
+    batches), with the block's optimizer and precision."""
     torch.set_num_threads(1)  # small convolutions: threads cost more than they give on shared cores
     trainer = Trainer(policy, model, data, settings, seed, steps, peak, precision)
     t0 = time.perf_counter()
