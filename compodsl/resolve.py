@@ -349,7 +349,8 @@ class FileResolver:
         for item in d.items:
             if isinstance(item, ast.Budget):
                 budgets.append(ir.Budget.make(kind="budget", name=item.name,
-                                              settings=self.settings(item.settings, d.block, item, partial=True),
+                                              settings=self.settings(item.settings, d.block, item, partial=True,
+                                                                     inherited=settings),
                                               span=item.span))
             elif isinstance(item, ast.Case):
                 v = self.expr(item.value)
@@ -698,12 +699,18 @@ class FileResolver:
         except ValidationError as err:
             self._report(err, schema, spans, whole, what)
             return
+        self._warn_no_effect(model, data, spans, whole, what)
+
+    def _warn_no_effect(self, model: registry.Params, given: dict[str, Any], spans: dict[str, Span], whole: Span,
+                        what: str) -> None:
+        """W209 for each parameter in `given` that the model's other values make meaningless."""
         for param, why in model.no_effect().items():
-            if param in data:
+            if param in given:
                 self.sink.items.append(Diagnostic("W209", f"{_noun(what)} `{param}` of {what} has no effect: {why}",
                                                   spans.get(param, whole), "delete it", severity="warning"))
 
-    def settings(self, items: Sequence[ast.Setting], block: str, owner: ast.Node, partial: bool = False) -> tuple[ir.Setting, ...]:
+    def settings(self, items: Sequence[ast.Setting], block: str, owner: ast.Node, partial: bool = False,
+                 inherited: Sequence[ir.Setting] = ()) -> tuple[ir.Setting, ...]:
         out = []
         seen: dict[str, ast.Setting] = {}
         for s in items:
@@ -726,14 +733,21 @@ class FileResolver:
         except _Deferred:
             return tuple(out)
         if partial:
-            # A budget overrides some settings of its block: required settings it
-            # leaves out get a stand-in, and only errors in what it sets are reported.
+            # A budget overrides some settings of its block (`inherited`): required settings
+            # neither gives get a stand-in, and only errors and warnings in what it sets are reported.
             schema = kind.schema
+            what = f"a `budget` in `{block}`"
             stand_ins = {n: _STAND_IN for n, f in schema.model_fields.items() if f.is_required()}
             try:
-                schema.model_validate({**stand_ins, **data})
+                base = {s.name: self.to_py(s.value) for s in inherited}
+            except _Deferred:
+                base = {}
+            try:
+                model = schema.model_validate({**stand_ins, **base, **data})
             except ValidationError as err:
-                self._report(err, schema, spans, owner.span, f"a `budget` in `{block}`", only=set(data))
+                self._report(err, schema, spans, owner.span, what, only=set(data))
+                return tuple(out)
+            self._warn_no_effect(model, data, spans, owner.span, what)
             return tuple(out)
         self._validate_schema(kind.schema, data, spans, owner.span, f"`{block}`")
         return tuple(out)
@@ -799,10 +813,11 @@ _STAND_IN = object()
 
 
 def _noun(what: str) -> str:
-    """What a block's entries are called (`train` has settings), and a call's (`cpv(...)` has parameters)."""
+    """What a block's entries are called (`train` and its budgets have settings), and a call's
+    (`cpv(...)` has parameters)."""
     block = what.startswith("`") and ":" not in what and "(" not in what and what.strip("`") in (
         "universe", "train", "evaluate", "scene", "attention", "rule", "skill", "tasks")
-    return "setting" if block else "parameter"
+    return "setting" if block or what.startswith("a `budget`") else "parameter"
 
 
 def _param_diagnostic(schema: type[registry.Params], param: str, errs: list[Any], span: Span, what: str) -> Diagnostic:
