@@ -8,6 +8,7 @@ figures of REFERENCE.md (batch sizes, λ, entropy weights, object counts).
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -15,6 +16,7 @@ import pytest
 
 import compodsl
 from compodsl import ir
+from compodsl.errors import CompoWarning
 from compodsl.evaluate import params, py_value, setting, settings_model
 from compodsl.worlds import WorldSpace, universes
 
@@ -71,10 +73,14 @@ def module(spec: ir.Spec, name: str) -> ir.Module:
 
 
 @pytest.mark.parametrize("rel", SHIPPED)
-def test_every_shipped_spec_loads(rel: str) -> None:
-    spec = load(rel)
+def test_every_shipped_spec_loads_without_warnings(rel: str) -> None:
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        spec = load(rel)
     assert spec.version == 1
     assert spec.decls
+    # a shipped spec says nothing the lowering ignores (W209): it is what users copy from
+    assert [str(w.message) for w in caught if issubclass(w.category, CompoWarning)] == []
 
 
 def test_every_thesis_program_is_shipped() -> None:
