@@ -278,14 +278,14 @@ class Pipeline(Stages):
         self.out = Path(opts.out or default_out(opts))
         self.identity = {"spec": str(opts.spec), "spec_sha256": program.spec_sha256, "backend": opts.backend,
                          "seed": opts.seed, "budget": opts.budget, "versions": report.versions()}
-        self.state = open_state(self.out, self.identity, opts.resume)
+        self.precision = resolve_precision(plan.train.precision)  # once: `auto` resolved on this machine
+        self.state = open_state(self.out, self.identity, opts.resume, self.precision)
         self.wall: dict[str, float] = self.state.setdefault("wall", {})
         self.histories: list[dict[str, Any]] = self.state.setdefault("histories", [])
         self.setup = Setup(str(Path(opts.spec)), program.universe.name, opts.backend)
         self.train_worlds = [w.name for w in program.train_worlds()]
         self.experts = {w.name: plan.expert_for(program, w).as_job() for w in program.worlds}
         self.methods = ["composed", *(b.label for b in plan.baselines)]
-        self.precision = resolve_precision(plan.train.precision)  # once: `auto` resolved on this machine
         self.bank = program.new_bank(opts.seed)
         supervised = next((b.name for b in program.spec.of_kind(ir.Train) if not is_finetune(b)), None)
         self.finetunes = finetune_plans(program, opts.budget, supervised)
@@ -462,17 +462,26 @@ def _eval_worlds(program: Any, ev: Any) -> list[str]:
     return [w.name for w in program.worlds.split(ev.worlds)]
 
 
-def open_state(out: Path, identity: dict[str, Any], resume: bool) -> dict[str, Any]:
-    """The run's state: resumed when asked and compatible, else a fresh folder."""
-    key = {k: v for k, v in identity.items() if k != "versions"}
+def open_state(out: Path, identity: dict[str, Any], resume: bool, precision: str = "fp32") -> dict[str, Any]:
+    """The run's state: resumed when asked and compatible, else a fresh folder. Compatible:
+    the same identity, and the same training precision (`auto` resolves per machine, and a run
+    resumed in another precision would not end with the uninterrupted run's report)."""
+    key = {k: v for k, v in identity.items() if k != "versions"} | {"precision": precision}
     path = out / STATE
     if resume and path.exists():
         state: dict[str, Any] = json.loads(path.read_text())
-        if state.get("identity") != key:
-            diff = [k for k in key if state.get("identity", {}).get(k) != key[k]]
+        saved = {"precision": precision} | state.get("identity", {})  # folders from before the key: compatible
+        diff = [k for k in key if saved.get(k) != key[k]]
+        if diff == ["precision"]:
+            raise CompoError(Diagnostic("E627", f"{out} holds a run trained in {saved['precision']}, and this machine "
+                                        f"trains the spec in {precision}; it cannot be resumed here", None,
+                                        "resume it on a machine with the same bf16 support (AMX or AVX-512 BF16), "
+                                        "or start it again with another --out"))
+        if diff:
             raise CompoError(Diagnostic("E627", f"{out} holds a run with another {', '.join(diff)}; it cannot be "
                                         "resumed with these options", None,
                                         "pass the same spec, backend, budget and seed, or another --out"))
+        state["identity"] = key
         state["done"] = [s for s in state["done"] if s != "report"]
         return state
     for name in OWNED:  # a fresh run replaces only what a run writes

@@ -165,7 +165,7 @@ class SequencePipeline(Stages):
         self.out = Path(opts.out or default_out(RunOptions(opts.spec, BACKEND, opts.budget, opts.seed)))
         self.identity = {"spec": str(opts.spec), "spec_sha256": program.spec_sha256, "backend": BACKEND,
                          "seed": opts.seed, "budget": opts.budget, "versions": report.versions()}
-        self.state = open_state(self.out, self.identity, opts.resume)
+        self.state = open_state(self.out, self.identity, opts.resume, self.plan.precision)
         self.wall: dict[str, float] = self.state.setdefault("wall", {})
         self.histories: list[dict[str, Any]] = self.state.setdefault("histories", [])
         self.seeds = list(self.plan.evaluate.seeds)

@@ -22,7 +22,7 @@ import pytest
 import compodsl
 from compodsl import checkpoint
 from compodsl.errors import CompoError, CompoWarning
-from compodsl.runtime.run import RunOptions, run
+from compodsl.runtime.run import RunOptions, open_state, run
 from compodsl.runtime.train import Interrupted
 
 REACH = Path("specs/modular/reach_positions.compo")
@@ -142,6 +142,23 @@ def test_resume_refuses_another_configuration(tmp_path: Path) -> None:
         _tiny(tmp_path / "r", stop_after="collect:0")
     with pytest.raises(CompoError, match="another seed"):
         _tiny(tmp_path / "r", seed=3, resume=True)
+
+
+def test_resume_refuses_a_run_trained_in_another_precision(tmp_path: Path) -> None:
+    # `precision = "auto"` resolves per machine: a run begun where bf16 is native and resumed where it
+    # is not (or the other way) would not end with the uninterrupted run's report
+    identity = {"spec": "s.compo", "spec_sha256": "ab", "backend": "mujoco", "seed": 0, "budget": "quick",
+                "versions": {}}
+    open_state(tmp_path, identity, resume=False, precision="bf16")
+    assert open_state(tmp_path, identity, resume=True, precision="bf16")["identity"]["precision"] == "bf16"
+    with pytest.raises(CompoError, match="trained in bf16, and this machine trains the spec in fp32") as e:
+        open_state(tmp_path, identity, resume=True, precision="fp32")
+    assert "same bf16 support" in str(e.value.diagnostics[0].hint)
+    # a folder written before the state recorded its precision resumes as before
+    state = json.loads((tmp_path / "state.json").read_text())
+    del state["identity"]["precision"]
+    (tmp_path / "state.json").write_text(json.dumps(state))
+    assert open_state(tmp_path, identity, resume=True, precision="fp32")["identity"]["precision"] == "fp32"
 
 
 def test_missing_budget_is_a_diagnostic(tmp_path: Path) -> None:
