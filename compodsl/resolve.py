@@ -690,23 +690,24 @@ class FileResolver:
                 spans[k.name] = kw_nodes[k.name].span if k.name in kw_nodes else node.span
         except _Deferred:
             return
-        self._validate_schema(kind.schema, data, spans, node.span, what)
+        self._validate_schema(kind.schema, data, spans, node.span, what, "parameter")
 
     def _validate_schema(self, schema: type[registry.Params], data: dict[str, Any], spans: dict[str, Span],
-                         whole: Span, what: str) -> None:
+                         whole: Span, what: str, noun: str) -> None:
+        """`noun`: what the diagnostics call an entry (a call's "parameter", a block's "setting")."""
         try:
             model = schema.model_validate(data)
         except ValidationError as err:
-            self._report(err, schema, spans, whole, what)
+            self._report(err, schema, spans, whole, what, noun)
             return
-        self._warn_no_effect(model, data, spans, whole, what)
+        self._warn_no_effect(model, data, spans, whole, what, noun)
 
     def _warn_no_effect(self, model: registry.Params, given: dict[str, Any], spans: dict[str, Span], whole: Span,
-                        what: str) -> None:
-        """W209 for each parameter in `given` that the model's other values make meaningless."""
+                        what: str, noun: str) -> None:
+        """W209 for each entry in `given` that the model's other values make meaningless."""
         for param, why in model.no_effect().items():
             if param in given:
-                self.sink.items.append(Diagnostic("W209", f"{_noun(what)} `{param}` of {what} has no effect: {why}",
+                self.sink.items.append(Diagnostic("W209", f"{noun} `{param}` of {what} has no effect: {why}",
                                                   spans.get(param, whole), "delete it", severity="warning"))
 
     def settings(self, items: Sequence[ast.Setting], block: str, owner: ast.Node, partial: bool = False,
@@ -745,15 +746,15 @@ class FileResolver:
             try:
                 model = schema.model_validate({**stand_ins, **base, **data})
             except ValidationError as err:
-                self._report(err, schema, spans, owner.span, what, only=set(data))
+                self._report(err, schema, spans, owner.span, what, "setting", only=set(data))
                 return tuple(out)
-            self._warn_no_effect(model, data, spans, owner.span, what)
+            self._warn_no_effect(model, data, spans, owner.span, what, "setting")
             return tuple(out)
-        self._validate_schema(kind.schema, data, spans, owner.span, f"`{block}`")
+        self._validate_schema(kind.schema, data, spans, owner.span, f"`{block}`", "setting")
         return tuple(out)
 
     def _report(self, err: ValidationError, schema: type[registry.Params], spans: dict[str, Span], whole: Span,
-                what: str, only: set[str] | None = None) -> None:
+                what: str, noun: str, only: set[str] | None = None) -> None:
         """One diagnostic per parameter with errors (of those in `only`, and unknown ones, when given)."""
         by_param: dict[str, list[Any]] = {}
         for e in err.errors():
@@ -763,7 +764,7 @@ class FileResolver:
         for param, errs in by_param.items():
             if param and all(_names_nothing(e.get("input")) for e in errs):
                 continue  # E101 has said so, with a suggestion; its type error would only repeat it
-            self.sink.items.append(_param_diagnostic(schema, param, errs, spans.get(param, whole), what))
+            self.sink.items.append(_param_diagnostic(schema, param, errs, spans.get(param, whole), what, noun))
 
 
 # The roles whose kinds a spec writes as bare names, not calls: `init = scratch`, `random`.
@@ -812,18 +813,10 @@ def fold_number(v: Any) -> int | float | None:
 _STAND_IN = object()
 
 
-def _noun(what: str) -> str:
-    """What a block's entries are called (`train` and its budgets have settings), and a call's
-    (`cpv(...)` has parameters)."""
-    block = what.startswith("`") and ":" not in what and "(" not in what and what.strip("`") in (
-        "universe", "train", "evaluate", "scene", "attention", "rule", "skill", "tasks")
-    return "setting" if block or what.startswith("a `budget`") else "parameter"
-
-
-def _param_diagnostic(schema: type[registry.Params], param: str, errs: list[Any], span: Span, what: str) -> Diagnostic:
+def _param_diagnostic(schema: type[registry.Params], param: str, errs: list[Any], span: Span, what: str,
+                      noun: str) -> Diagnostic:
     first = errs[0]
     fields = schema.model_fields
-    noun = _noun(what)
     if first["type"] == "extra_forbidden":
         hint = did_you_mean(param, fields)
         known = f"takes: {', '.join(f'`{n}`' for n in fields)}" if fields else f"takes no {noun}s"
