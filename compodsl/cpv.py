@@ -260,17 +260,21 @@ class Trainer:
         self.policy.train()
         while self.step < min(until, self.total):
             pairs = self.rng.choice(self.train_idx, size=self.batch, replace=False)
-            batch = training_batch(self.model, self.data, pairs, self.rng, peak=self.peak)
-            self.opt.zero_grad()
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16"):
-                loss, parts = objective(self.policy, self.losses, batch)
-            loss.backward()
-            self.opt.step()
+            parts = self.update(training_batch(self.model, self.data, pairs, self.rng, peak=self.peak))
             out.append(parts)
             if log is not None:
                 log(self.step, parts)
             self.step += 1
         return out
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        """One optimiser step on one batch, the forward in the trainer's precision; its losses."""
+        self.opt.zero_grad()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.precision == "bf16"):
+            loss, parts = objective(self.policy, self.losses, batch)
+        loss.backward()
+        self.opt.step()
+        return parts
 
     def validate(self, batches: int = 4) -> dict[str, float]:
         """Mean constraint losses on held-out pairs (the same samples every call)."""

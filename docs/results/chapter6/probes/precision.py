@@ -26,14 +26,12 @@ def time_batches(rounds: int = 12) -> None:
     _, policy, trainer, peak = full_trainer(0, 100)
     rng = np.random.Generator(np.random.PCG64(0))
     batch = cpv.training_batch(M, DATA, rng.choice(trainer.train_idx, size=256, replace=False), rng, peak=peak)
+    policy.train()
 
     def step(bf16: bool) -> float:
+        trainer.precision = "bf16" if bf16 else "fp32"
         t = time.perf_counter()
-        trainer.opt.zero_grad()
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            loss, _ = cpv.objective(policy, trainer.losses, batch)
-        loss.backward()
-        trainer.opt.step()
+        trainer.update(batch)
         return time.perf_counter() - t
 
     for bf16 in (False, True, False, True):  # warm-up
