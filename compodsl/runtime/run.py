@@ -462,7 +462,7 @@ def _eval_worlds(program: Any, ev: Any) -> list[str]:
     return [w.name for w in program.worlds.split(ev.worlds)]
 
 
-def open_state(out: Path, identity: dict[str, Any], resume: bool, precision: str = "fp32") -> dict[str, Any]:
+def open_state(out: Path, identity: dict[str, Any], resume: bool, precision: str) -> dict[str, Any]:
     """The run's state: resumed when asked and compatible, else a fresh folder. Compatible:
     the same identity, and the same training precision (`auto` resolves per machine, and a run
     resumed in another precision would not end with the uninterrupted run's report)."""

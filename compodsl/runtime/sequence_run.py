@@ -274,7 +274,7 @@ class SequencePipeline(Stages):
         files.write_json(self.out / "manifest.json", manifest)
         files.write_text(self.out / "metrics.csv", metrics_csv(self.plan, evals))
         for s in self.seeds:
-            files.write_folder(self.out / "checkpoints" / f"seed{s}", partial(_copy_files, self.out / "train" / f"seed{s}" / "final"))
+            files.write_folder(self.out / "checkpoints" / f"seed{s}", partial(_copy_files, seed_dir(self.out, s) / "final"))
         files.write_json(self.out / "report.json", rep)
         files.write_text(self.out / "report.md", markdown(rep, Path(self.opts.spec).stem, self.histories,
                                                           self.plan.precision))
@@ -282,6 +282,11 @@ class SequencePipeline(Stages):
             self.state["done"].append("report")
         files.write_json(self.out / STATE, self.state)
         return rep
+
+
+def seed_dir(out: Path, s: int) -> Path:
+    """Seed s's training folder: its `latest` checkpoint (with optimiser and sampler) and its `final` weights."""
+    return out / "train" / f"seed{s}"
 
 
 def dataset(program: Any, plan: SequencePlan, world: GridModel, root: Path, seed: int, progress: bool) -> PairedDataset:
@@ -303,14 +308,11 @@ class SeedWork:
         self.program, self.plan, self.world, self.data, self.out = program, plan, world, data, out
         self.run_seed, self.baselines, self.stop_after, self.bars = run_seed, methods, stop_after, bars
 
-    def seed_dir(self, s: int) -> Path:
-        return self.out / "train" / f"seed{s}"
-
     def policy(self, s: int, trained: bool = True) -> cpv.PlanPolicy:
         """The spec's policy with seed s's initial weights (and its trained ones when asked)."""
         bank = self.program.new_bank(1000 * self.run_seed + s)
         if trained:
-            ckpt.load(bank, self.seed_dir(s) / "final")
+            ckpt.load(bank, seed_dir(self.out, s) / "final")
         return cpv.PlanPolicy(self.program, bank=bank)
 
     def train(self, k: int, s: int) -> dict[str, Any]:
@@ -319,7 +321,7 @@ class SeedWork:
         policy = cpv.PlanPolicy(self.program, bank=bank)
         trainer = cpv.Trainer(policy, self.world, self.data, self.plan.train, 1000 * self.run_seed + s,
                               self.plan.train.steps, self.plan.peak, self.plan.precision)
-        folder = self.seed_dir(s)
+        folder = seed_dir(self.out, s)
         history: list[dict[str, float]] = []
         if (folder / "latest" / "trainer.json").is_file():
             ckpt.load(bank, folder / "latest")
@@ -507,7 +509,7 @@ def metrics_csv(plan: SequencePlan, evals: list[dict[str, Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def markdown(rep: dict[str, Any], variant: str, histories: list[dict[str, Any]], precision: str = "fp32") -> str:
+def markdown(rep: dict[str, Any], variant: str, histories: list[dict[str, Any]], precision: str) -> str:
     """Our Table 6.1 row(s) beside the thesis' table."""
     by = {(r["world"], r["method"]): r for r in [*rep["results"], *rep["reference"]]}
     cases = list(dict.fromkeys(r["world"] for r in rep["results"]))
