@@ -15,7 +15,7 @@ from typing import Any
 
 from compodsl import ir, registry
 from compodsl.errors import CompoError, Diagnostic, did_you_mean
-from compodsl.evaluate import call_data, py_value, settings_model
+from compodsl.evaluate import nested_params, py_value, settings_model
 from compodsl.program import Program
 from compodsl.vocabulary.blocks import EvaluateSettings, TrainSettings
 from compodsl.vocabulary.types import CallValue, DeclRef
@@ -163,9 +163,7 @@ def _with_budget(block: ir.Train | ir.Evaluate, budget: str, required: bool) -> 
 def _call(value: Any, role: str) -> tuple[str, Any]:
     if not isinstance(value, CallValue):
         raise CompoError(Diagnostic("E613", f"expected a {role} call, found `{value}`", getattr(value, "span", None)))
-    kind = registry.get(value.fn)
-    assert kind is not None
-    return value.fn, kind.schema.model_validate(call_data(value, kind))
+    return value.fn, nested_params(value)
 
 
 def make_plan(program: Program, budget: str) -> RunPlan:
