@@ -103,8 +103,10 @@ class SequencePlan:
     precision: str  # of the training forward, `auto` resolved on this machine ("fp32" or "bf16")
 
 
-def make_plan(program: Any, budget: str) -> SequencePlan:
-    """Read and check, before any data is built, what the run needs from the spec."""
+def make_plan(program: Any, budget: str, precision: str | None = None) -> SequencePlan:
+    """Read and check, before any data is built, what the run needs from the spec.
+    `precision`: the parent's resolved one, for a seed's worker (not resolved, nor
+    warned of, again)."""
     spec = program.spec
     tasks = TaskProgram.from_spec(spec)
     if tasks.expert is None:
@@ -118,7 +120,7 @@ def make_plan(program: Any, budget: str) -> SequencePlan:
     episodes = {s.name: min(s.episodes, ev.episodes) if capped else s.episodes for s in tasks.settings}
     train = cpv.train_settings(spec, budget)
     return SequencePlan(train, ev, tasks, tasks.settings, episodes, cpv.image_peak(spec),
-                        resolve_precision(train.precision))
+                        precision or resolve_precision(train.precision))
 
 
 def evaluate_settings(spec: ir.Spec, budget: str) -> tuple[EvaluateSettings, bool]:
@@ -221,7 +223,7 @@ class SequencePipeline(Stages):
             files.write_json(self.out / STATE, self.state)
 
         jobs = [SeedJob(str(self.opts.spec), self.opts.seed, self.opts.budget, str(self.out), str(self.data_root()),
-                        k, s, f"train:{k}" in self.state["done"]) for k, s in pending]
+                        k, s, f"train:{k}" in self.state["done"], self.plan.precision) for k, s in pending]
         run_side_by_side(jobs, workers, self.bars, finished)
         # the seeds overlapped: the phase's wall time, split between the two kinds as their own times were
         elapsed, busy = time.perf_counter() - t0, sum(seconds.values()) or 1.0
@@ -390,6 +392,7 @@ class SeedJob:
     k: int
     s: int
     trained: bool  # `train:k` already done (a resumed run): evaluate only
+    precision: str  # the parent's plan's, resolved once for the run
 
 
 @dataclass(frozen=True)
@@ -418,7 +421,7 @@ def _seed_worker(job: SeedJob, queue: Any) -> None:
         exit_with_parent_thread()
         torch.set_num_threads(1)
         program = compile_spec(job.spec, seed=job.run_seed)
-        plan = make_plan(program, job.budget)
+        plan = make_plan(program, job.budget, job.precision)
         world = compile_world(program.spec)
         data = dataset(program, plan, world, Path(job.data_root), job.run_seed, progress=False)
         work = SeedWork(program, plan, world, data, Path(job.out), job.run_seed, baselines(plan.evaluate), None,

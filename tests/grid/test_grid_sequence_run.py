@@ -174,7 +174,7 @@ def test_a_run_interrupted_in_training_resumes_side_by_side(two_seeds: Path, in_
 def test_a_worker_killed_mid_training_stops_the_run_with_a_diagnostic(two_seeds: Path, tmp_path: Path) -> None:
     """A worker gone without a word (the out-of-memory killer, a signal) is E648 naming its seed, not a
     hang, while the other worker keeps sending its progress."""
-    jobs = [SeedJob(str(two_seeds), 0, "quick", str(tmp_path), str(tmp_path / "data"), k, k, False) for k in (0, 1)]
+    jobs = [SeedJob(str(two_seeds), 0, "quick", str(tmp_path), str(tmp_path / "data"), k, k, False, "fp32") for k in (0, 1)]
     caught: list[BaseException] = []
 
     def side() -> None:
