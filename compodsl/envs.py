@@ -462,7 +462,16 @@ class CompoEnv(gym.Env[dict[str, Array], Array]):
     # -- gymnasium API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict[str, Array], dict[str, Any]]:
         super().reset(seed=seed)
-        state = self.scene.sample(self.np_random)
+        # `conditions = N`: one of N fixed layouts, the caller's (options["condition"],
+        # e.g. a test position) or a random one; else a fresh layout from the seed
+        n = self.scene.settings.conditions
+        condition = None
+        if n:
+            given = (options or {}).get("condition")
+            condition = int(given) % n if given is not None else int(self.np_random.integers(n))
+            state = self.scene.layout(condition)
+        else:
+            state = self.scene.sample(self.np_random)
         self.sim.reset(state)
         self.ctx.start = state.positions
         self.t = self.ctx.t = 0
@@ -473,7 +482,7 @@ class CompoEnv(gym.Env[dict[str, Array], Array]):
         self._observe()
         values = self._values
         self._parts = None if self._per_step & set(self._packed) else [values[k] for k in self._packed]
-        return self._obs(), {"positions": state.positions}
+        return self._obs(), {"positions": state.positions, "condition": condition}
 
     def step(self, action: Array) -> tuple[dict[str, Array], float, bool, bool, dict[str, Any]]:
         ctx = self.ctx

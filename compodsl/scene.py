@@ -43,6 +43,7 @@ IDENTITY: Quat = (1.0, 0.0, 0.0, 0.0)
 # Rotation taking a shape's local z axis onto x (capsules and cylinders lie along z).
 Z_TO_X: Quat = (math.sqrt(0.5), 0.0, math.sqrt(0.5), 0.0)
 DENSITY = 1000.0  # kg/m^3, for masses the spec does not give
+CONDITION_SEED = 0xC0D1  # seeds the fixed layouts of `conditions = N`, apart from episode seeds
 
 # Collision classes. Ground touches objects; robot links touch objects (not the
 # ground they hover over, not each other); objects touch everything solid;
@@ -229,6 +230,7 @@ class Settings:
     timestep: float
     control_dt: float
     horizon: int
+    conditions: int | None = None  # `conditions = N`: episodes start from N fixed layouts
 
     @property
     def substeps(self) -> int:
@@ -338,6 +340,16 @@ class Scene:
                 positions[e.name] = (base[0] + e.offset[0], base[1] + e.offset[1], base[2] + e.offset[2])
         return InitialState(positions)
 
+    def layout(self, condition: int) -> InitialState:
+        """Layout `condition` (modulo N) of a universe with `conditions = N`:
+        drawn once from the placements with a seed of its own, so every world
+        with this scene starts condition k from the same layout (the held-out
+        world included), as guided policy search's initial conditions."""
+        n = self.settings.conditions
+        if not n:
+            raise ValueError(f"world {self.world} has no `conditions`: its episodes draw fresh layouts")
+        return self.sample(np.random.default_rng((CONDITION_SEED, condition % n)))
+
     def default_state(self) -> InitialState:
         """Every placed element at the centre of its box (for export and golden files)."""
         out: dict[str, Vec3] = {}
@@ -439,7 +451,8 @@ def lower(spec: ir.Spec, world: World | str, universe: str | None = None) -> Sce
     if not stated_dt and isinstance(stated_sub, ir.Number):
         control_dt = float(ss.timestep) * int(stated_sub.value)  # type: ignore[attr-defined]
     settings = Settings(gravity=float(ss.gravity), timestep=float(ss.timestep),  # type: ignore[attr-defined]
-                        control_dt=control_dt, horizon=int(us.horizon))  # type: ignore[attr-defined]
+                        control_dt=control_dt, horizon=int(us.horizon),  # type: ignore[attr-defined]
+                        conditions=us.conditions)  # type: ignore[attr-defined]
     _check_substeps(settings, scene_decl, u)
     return Scene(
         world=w.name, universe=u.name, elements=tuple(elements), settings=settings, task=task,

@@ -223,7 +223,9 @@ def collect(job: CollectJob) -> dict[str, np.ndarray]:
     policy = policy_of(job.setup, job.world, job.policy) if job.policy else None
     half = (envs[0].action_space.high - envs[0].action_space.low) / 2.0
     rngs = [np.random.default_rng(episode_seed(job.seed, "noise", job.round, job.world, ep)) for ep in job.episodes]
-    obs = [e.reset(seed=episode_seed(job.seed, "reset", job.round, job.world, ep))[0]
+    # with `conditions = N`, episode ep starts from layout ep mod N: each layout gets
+    # its share of the demonstrations, as guided policy search samples per condition
+    obs = [e.reset(seed=episode_seed(job.seed, "reset", job.round, job.world, ep), options={"condition": ep})[0]
            for e, ep in zip(envs, job.episodes, strict=True)]
     for ex in experts:
         ex.reset()

@@ -16,6 +16,9 @@ for what the metric can reach).
 Test position i of evaluation seed s resets every world with the same seed,
 so all worlds and methods see the same block layouts (Table 3.1's "test
 position 1..4"); these seeds lie outside the range training episodes use.
+In a universe with `conditions = N`, test position i starts from the fixed
+layout i (mod N), the layout training episodes of condition i start from,
+as the authors' GPS fork tests on its training conditions' layouts.
 """
 
 from __future__ import annotations
@@ -76,7 +79,7 @@ def evaluate_world(job: EvalJob) -> dict[str, Any]:
         act = actor(job, program, world, envs, method)
         if act is None:
             continue
-        dists = rollout(envs, act, [test_seed(*key) for key in keys], measures)
+        dists = rollout(envs, act, [test_seed(*key) for key in keys], measures, [p for _, p, _ in keys])
         values[method[0]] = [float(np.mean(d[-job.last:])) for d in dists]
     return {"world": job.world, "values": values, "keys": [list(k) for k in keys]}
 
@@ -127,10 +130,13 @@ def actor(job: EvalJob, program: Any, world: Any, envs: list[Any],
                                   (dov, value) if kind == "wrong" and dov and value else None))
 
 
-def rollout(envs: list[Any], act: Actor, seeds: list[int],
-            measures: list[Callable[[], float]] | None = None) -> list[list[float]]:
-    """Episodes in lockstep from these reset seeds; each env's measure after every step."""
-    obs = [e.reset(seed=s)[0] for e, s in zip(envs, seeds, strict=True)]
+def rollout(envs: list[Any], act: Actor, seeds: list[int], measures: list[Callable[[], float]] | None = None,
+            conditions: list[int] | None = None) -> list[list[float]]:
+    """Episodes in lockstep from these reset seeds (and, in a universe with
+    `conditions`, these layouts: test position i is layout i); each env's
+    measure after every step."""
+    options = [None] * len(envs) if conditions is None else [{"condition": c} for c in conditions]
+    obs = [e.reset(seed=s, options=o)[0] for e, s, o in zip(envs, seeds, options, strict=True)]
     act.reset()
     values: list[list[float]] = [[] for _ in envs]
     live = list(range(len(envs)))

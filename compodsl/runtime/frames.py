@@ -40,7 +40,7 @@ def final_frames(job: FrameJob) -> dict[str, Any]:
         act = actor(ev, program, world, envs, method)
         if act is None:
             continue
-        rollout(envs, act, [test_seed(seed, p, 0) for p in job.positions])
+        rollout(envs, act, [test_seed(seed, p, 0) for p in job.positions], conditions=list(job.positions))
         frames[method[0]] = [np.asarray(e.render(), dtype=np.uint8) for e in envs]
     return {"world": ev.world, "frames": frames}
 

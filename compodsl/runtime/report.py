@@ -202,6 +202,11 @@ def markdown(report: dict[str, Any], evaluations: Sequence[dict[str, Any]], univ
         if report_split(report, ev["world"]) != "holdout":
             continue
         lines += [f"## Held-out world `{ev['world']}`, per test position", ""]
+        if report.get("conditions"):
+            lines += [f"The universe has `conditions = {report['conditions']}`: test position i starts from "
+                      f"fixed layout i (mod {report['conditions']}), the layout the training worlds' "
+                      "demonstrations of condition i started from (guided policy search's protocol); the "
+                      "held-out world is new in its robot-task pairing, not in its layouts.", ""]
         head = ["test position", *cols]
         if thesis:
             head += [f"thesis {thesis[0]}: random", "wrong", "composed"]

@@ -35,13 +35,20 @@ class UniverseSettings(Params):
     """A universe (§3.3): what every world shares. `scene` (a task may bring
     its own), `observe` the observation groups, `cost` the decomposed cost,
     `horizon` steps of `control_dt` seconds, an optional `split` rule.
-    `robot` / `task` give the world's robot or task when no DoV varies it."""
+    `robot` / `task` give the world's robot or task when no DoV varies it.
+    `conditions = N`: every episode starts from one of N fixed layouts of its
+    scene, drawn once from the placements and the same in every world that
+    shares the scene; test position i is layout i. This is how guided policy
+    search, which the thesis trains with (§3.4.1), sets its tasks: local
+    controllers "from individual initial states", trained and tested on the
+    same few layouts. Without it every episode draws a fresh layout."""
 
     scene: Decl("scene") | None = None
     observe: list[Decl("observation")] | Decl("observation")
     cost: Decl("cost") | None = None
     horizon: PositiveInt = 100
     control_dt: Positive = 0.05
+    conditions: PositiveInt | None = None
     split: Role("split") | None = None
     robot: Decl("robot") | None = None
     task: Role("task") | None = None

@@ -11,7 +11,8 @@ import pytest
 from backend_cases import BACKENDS, REACH_COLORS, chapter3_worlds, env_for, load
 from gymnasium.utils.env_checker import check_env
 
-from compodsl.envs import make_multi_env
+import compodsl
+from compodsl.envs import make_env, make_multi_env
 
 WORLDS = chapter3_worlds()
 
@@ -263,3 +264,56 @@ def test_planned_costs_equal_the_hand_computation(rows: int, width: int) -> None
         by_row = -(np.linalg.norm(arrays["tip"] - arrays["goal"], axis=1) + 0.1 * effort
                    + 0.5 * np.linalg.norm(arrays["box"] - arrays["goal"], axis=1) + 0.2 * effort)
         np.testing.assert_allclose(costs.rewards(), by_row[order], rtol=1e-12)
+
+
+CONDITIONS_SPEC = """compodsl 1
+robot arm2 = planar_arm(links = [0.6, 0.6])
+robot arm3 = planar_arm(links = [0.4, 0.4, 0.4])
+element ground = floor(size = [4, 4])
+element red_block = block(size = 0.1, place = uniform(x = [-1, 1], y = [0.2, 1]))
+element black_block = block(size = 0.1, place = uniform(x = [-1, 1], y = [0.2, 1]))
+scene blocks { ground red_block black_block gravity = 0 }
+observation state {
+  intrinsic qpos = joint_positions()
+  extrinsic ee = fingertip_position()
+}
+dov robot { arm2 arm3 }
+dov task { red = reach(red_block)  black = reach(black_block) }
+universe grid = robot * task {
+  scene = blocks
+  observe = state
+  horizon = 10
+  conditions = 3
+  holdout arm3/black
+}
+"""
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_conditions_are_fixed_layouts_shared_by_every_world(backend: str, tmp_path: Any) -> None:
+    """`conditions = N`: condition k is one layout whatever the seed or the world (the
+    held-out one included), k is taken mod N, and without one the seed picks it."""
+    path = tmp_path / "grid.compo"
+    path.write_text(CONDITIONS_SPEC)
+    spec = compodsl.load(path)
+    envs = {w: make_env(spec, w, backend) for w in ("arm2/red", "arm3/red", "arm3/black")}
+    layouts = [envs["arm2/red"].reset(seed=s, options={"condition": k})[1] for k, s in ((0, 1), (1, 1), (2, 1))]
+    assert [i["condition"] for i in layouts] == [0, 1, 2]
+    assert len({tuple(i["positions"]["red_block"]) for i in layouts}) == 3  # three different layouts
+    for k in range(3):
+        for world, env in envs.items():
+            for seed in (5, 99):
+                info = env.reset(seed=seed, options={"condition": k + 3})[1]  # k + N is k
+                assert info["condition"] == k
+                assert info["positions"] == layouts[k]["positions"], (world, seed, k)
+                assert np.allclose(env.sim.element_position("red_block")[:2], layouts[k]["positions"]["red_block"][:2])
+    drawn = [envs["arm3/black"].reset(seed=s)[1]["condition"] for s in range(40)]
+    assert set(drawn) == {0, 1, 2}  # no condition given: the episode seed draws one
+    assert drawn == [envs["arm3/black"].reset(seed=s)[1]["condition"] for s in range(40)]
+
+
+def test_without_conditions_the_condition_option_is_ignored() -> None:
+    env = env_for(REACH_COLORS, "arm3/red", "mujoco")
+    a = env.reset(seed=3, options={"condition": 0})[1]
+    b = env.reset(seed=4, options={"condition": 0})[1]
+    assert a["condition"] is None and a["positions"] != b["positions"]

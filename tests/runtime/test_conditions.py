@@ -1,0 +1,54 @@
+"""`conditions = N` in the runtime: demonstration ep of a world starts from layout
+ep mod N, and test position i from layout i, in every world (guided policy
+search's training and test conditions)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+
+import compodsl  # noqa: E402
+from compodsl.runtime.collect import Setup, collect, jobs_for  # noqa: E402
+from compodsl.runtime.evaluate import EvalJob, evaluate_world  # noqa: E402
+from compodsl.runtime.plan import make_plan  # noqa: E402
+
+HERE = Path(__file__).parent
+
+
+def _spec(tmp_path: Path) -> tuple[Setup, compodsl.Program]:
+    text = (HERE / "tiny_manip.compo").read_text().replace("  holdout arm3/horizontal",
+                                                           "  conditions = 2\n  holdout arm3/horizontal")
+    path = tmp_path / "tiny_manip.compo"
+    path.write_text(text)
+    return Setup(str(path), None, "mujoco"), compodsl.compile(path)
+
+
+def test_demonstration_ep_starts_from_layout_ep_mod_n(tmp_path: Path) -> None:
+    setup, program = _spec(tmp_path)
+    expert = make_plan(program, "quick").expert_for(program, program.world("arm2/horizontal")).as_job()
+    [job] = jobs_for(setup, ["arm2/horizontal"], 0, 4, seed=0, noise=0.1,
+                     experts={"arm2/horizontal": expert}, policy=None, chunk=4)
+    data = collect(job)
+    first = {int(ep): data["obs.object"][np.argmax(data["episode"] == ep)] for ep in range(4)}
+    assert np.array_equal(first[0], first[2]) and np.array_equal(first[1], first[3])
+    assert not np.array_equal(first[0], first[1])
+
+
+def test_test_position_i_is_layout_i_in_every_world(tmp_path: Path) -> None:
+    setup, program = _spec(tmp_path)
+    plan = make_plan(program, "quick")
+    starts = {}
+    for world in ("arm2/horizontal", "arm3/horizontal"):  # a training world and the held-out one
+        expert = plan.expert_for(program, program.world(world)).as_job()
+        job = EvalJob(setup, world, "", 1, (("expert", "expert", None, None),), (0,), 4, 1, 5, expert,
+                      "object_distance")
+        values = evaluate_world(job)["values"]["expert"]
+        assert values[0] == values[2] and values[1] == values[3]  # positions 3, 4 repeat layouts 1, 2
+        assert values[0] != values[1]
+        env = program.make_env(world)
+        starts[world] = [env.reset(seed=9, options={"condition": p})[1]["positions"] for p in range(2)]
+    assert starts["arm2/horizontal"] == starts["arm3/horizontal"]
