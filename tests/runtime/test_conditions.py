@@ -52,3 +52,15 @@ def test_test_position_i_is_layout_i_in_every_world(tmp_path: Path) -> None:
         env = program.make_env(world)
         starts[world] = [env.reset(seed=9, options={"condition": p})[1]["positions"] for p in range(2)]
     assert starts["arm2/horizontal"] == starts["arm3/horizontal"]
+
+
+def test_the_report_says_the_test_positions_are_the_conditions() -> None:
+    from compodsl.runtime.report import markdown
+
+    rep = {"spec": "grid.compo", "spec_sha256": "0" * 64, "backend": "mujoco", "budget": "quick", "seed": 0,
+           "results": [{"world": "arm3/black", "split": "holdout", "method": "composed", "metric": "final_distance",
+                        "value": 0.2, "episodes": 2}]}
+    evaluations = [{"world": "arm3/black", "values": {"composed": [0.1, 0.3]}, "keys": [[0, 0, 0], [0, 1, 0]]}]
+    assert "conditions" not in markdown(rep, evaluations, "grid", ["composed"])
+    md = markdown({**rep, "conditions": 2}, evaluations, "grid", ["composed"])
+    assert "`conditions = 2`: test position i starts from fixed layout i" in md
