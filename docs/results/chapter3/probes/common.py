@@ -30,6 +30,27 @@ def scratch_spec(out: Path, name: str, text: str, probe: str) -> Path:
     return spec
 
 
+def text_edits(args: list[str]) -> list[tuple[str, str]]:
+    """`--set OLD=>NEW` arguments as (old, new) pairs."""
+    edits = []
+    for edit in args:
+        old, sep, new = edit.partition("=>")
+        if not sep:
+            raise SystemExit(f"--set {edit!r}: write OLD=>NEW")
+        edits.append((old, new))
+    return edits
+
+
+def apply_edits(text: str, edits: list[tuple[str, str]]) -> str:
+    """Each (old, new) replaced in a derived spec's text; an `old` the text lacks stops the probe, since
+    the spec it derives from has changed."""
+    for old, new in edits:
+        if old not in text:
+            raise SystemExit(f"the spec no longer contains {old!r}: update this probe")
+        text = text.replace(old, new)
+    return text
+
+
 @dataclass(frozen=True)
 class FinishedRun:
     identity: dict[str, Any]  # spec, backend, seed, budget, as `state.json` records them

@@ -5,11 +5,12 @@ individual initial states of each system"; the authors' GPS fork (abhishekunique
 `python/gps/generalized_agents/reacher_by_color_and_type.py`) tests on conditions that index
 the training conditions' layouts modulo their count. The shipped spec draws a fresh layout
 every episode instead. This probe derives the spec with `conditions = N` in its universe
-(and, with `--updates U`, the full budget's optimiser steps set to U), runs it at the full
+(and, with `--updates U`, the full budget's optimiser steps set to U; `--set OLD=>NEW` edits
+its text further, as in `push_state.py`), runs it at the full
 budget into OUT/run, prints the held-out world's row, and then, per DAgger round, the
 composed policy of that round's checkpoint on every push world's N test positions.
 
-    MUJOCO_GL=egl python docs/results/chapter3/probes/conditions.py OUT --conditions 4 --seed 0 [--updates 40500]
+    MUJOCO_GL=egl python docs/results/chapter3/probes/conditions.py OUT --conditions 4 --seed 0 [--updates 40500] [--set OLD=>NEW ...]
 """
 
 from __future__ import annotations
@@ -21,14 +22,14 @@ import subprocess
 import sys
 from pathlib import Path
 
-from common import ROOT, scratch_spec
+from common import ROOT, apply_edits, scratch_spec, text_edits
 
 from compodsl.runtime.collect import Setup
 from compodsl.runtime.evaluate import EvalJob, evaluate_world
 from compodsl.runtime.plan import make_plan
 
 
-def derive(conditions: int, updates: int | None) -> str:
+def derive(conditions: int, updates: int | None, edits: list[tuple[str, str]] | None = None) -> str:
     text = (ROOT / "specs" / "modular" / "visual_manipulation.compo").read_text()
     text, n = re.subn(r"^  holdout arm4/push$", f"  conditions = {conditions}\n  holdout arm4/push", text, flags=re.M)
     if n != 1:
@@ -37,7 +38,7 @@ def derive(conditions: int, updates: int | None) -> str:
         text, n = re.subn(r"(budget full \{[^}]*updates = )\d+", rf"\g<1>{updates}", text)
         if n != 1:
             raise SystemExit("the full budget no longer sets `updates`: update this probe")
-    return text
+    return apply_edits(text, edits or [])
 
 
 def main() -> None:
@@ -45,12 +46,13 @@ def main() -> None:
     ap.add_argument("out", type=Path, help="folder for the scratch project and the run")
     ap.add_argument("--conditions", type=int, default=4)
     ap.add_argument("--updates", type=int, default=None, help="the full budget's optimiser steps (default: the spec's)")
+    ap.add_argument("--set", action="append", default=[], help="OLD=>NEW text edit of the derived spec")
     ap.add_argument("--seed", default="0")
     ap.add_argument("--threads", default="1")
     args = ap.parse_args()
     import compodsl
 
-    spec = scratch_spec(args.out, "visual_manipulation", derive(args.conditions, args.updates), "conditions.py")
+    spec = scratch_spec(args.out, "visual_manipulation", derive(args.conditions, args.updates, text_edits(args.set)), "conditions.py")
     run = args.out / "run"
     subprocess.run([sys.executable, "-m", "compodsl", "run", str(spec), "--budget", "full", "--workers", "1",
                     "--threads", args.threads, "--seed", args.seed, "--out", str(run)], check=True,

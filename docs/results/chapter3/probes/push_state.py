@@ -18,7 +18,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from common import ROOT, scratch_spec
+from common import ROOT, apply_edits, scratch_spec, text_edits
 
 EDITS = [
     ("observation pixels {\n  extrinsic image = image(top)\n}",
@@ -34,12 +34,7 @@ EDITS = [
 
 
 def derive(extra: list[tuple[str, str]]) -> str:
-    text = (ROOT / "specs" / "modular" / "visual_manipulation.compo").read_text()
-    for old, new in EDITS + extra:
-        if old not in text:
-            raise SystemExit(f"the spec no longer contains {old!r}: update this probe")
-        text = text.replace(old, new)
-    return text
+    return apply_edits((ROOT / "specs" / "modular" / "visual_manipulation.compo").read_text(), EDITS + extra)
 
 
 def main() -> None:
@@ -48,13 +43,7 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], help="OLD=>NEW text edit of the derived spec")
     ap.add_argument("--seed", default="0")
     args = ap.parse_args()
-    edits = []
-    for edit in args.set:
-        old, sep, new = edit.partition("=>")
-        if not sep:
-            raise SystemExit(f"--set {edit!r}: write OLD=>NEW")
-        edits.append((old, new))
-    spec = scratch_spec(args.out, "push_state", derive(edits), "push_state.py")
+    spec = scratch_spec(args.out, "push_state", derive(text_edits(args.set)), "push_state.py")
     run = args.out / "run"
     subprocess.run([sys.executable, "-m", "compodsl", "run", str(spec), "--budget", "full", "--workers", "2",
                     "--threads", "2", "--seed", args.seed, "--out", str(run)], check=True)
