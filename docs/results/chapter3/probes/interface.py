@@ -1,0 +1,117 @@
+"""Table 3.2's held-out pairing: does the push task module hand arm4's robot module inputs it never met?
+
+arm4's robot module trains on the outputs z of the reach and peg task modules only; the held-out
+`arm4/push` feeds it the push module's z. This probe takes a finished `probes/conditions.py` run,
+rolls the composed held-out policy out from the N conditions, and measures how far each step's
+z = task[push](image, ee) lies from the z's arm4's head was trained on (task[reach] and task[peg] on
+the arm4 worlds' data, every round): the distance to the nearest of them, over the same distance for
+z's of those training worlds themselves held out of the set (1 = as close as training inputs are to
+each other). The same for the composed policy of a training world, `arm3/push`, against the z's
+arm3's head was trained on (reach, peg and push), for comparison.
+
+    MUJOCO_GL=egl python docs/results/chapter3/probes/interface.py OUT   # OUT of probes/conditions.py
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from compodsl import checkpoint as ckpt
+from compodsl.runtime.collect import Setup, env_of, obs_tensors, program_of, stack_obs
+from compodsl.runtime.plan import make_plan
+
+ROWS = 3000  # rows drawn from each world's data per round
+
+
+def task_z(bank, task: str, image: np.ndarray, ee: np.ndarray) -> torch.Tensor:
+    """task[task]'s output on uint8 images and end-effector positions, in chunks (eval mode)."""
+    module = bank.member("task", task)
+    out = []
+    with torch.no_grad():
+        for i in range(0, len(image), 500):
+            t = obs_tensors({"image": image[i:i + 500], "ee": ee[i:i + 500]}, batch=False)
+            out.append(module([t["image"], t["ee"]]))
+    return torch.cat(out)
+
+
+def training_z(bank, data: Path, rounds: int, worlds: list[tuple[str, str]], rng: np.random.Generator) -> torch.Tensor:
+    """z's of (world file stem, task) pairs over every round's data, ROWS drawn per file."""
+    zs = []
+    for r in range(rounds):
+        for stem, task in worlds:
+            d = np.load(data / f"round{r}" / f"{stem}.npz")
+            rows = np.sort(rng.choice(len(d["obs.ee"]), size=min(ROWS, len(d["obs.ee"])), replace=False))
+            zs.append(task_z(bank, task, d["obs.image"][rows], d["obs.ee"][rows]))
+    return torch.cat(zs)
+
+
+def nearest(query: torch.Tensor, pool: torch.Tensor) -> torch.Tensor:
+    return torch.cat([torch.cdist(q, pool).min(dim=1).values for q in query.split(1000)])
+
+
+def ratio(query: torch.Tensor, pool: torch.Tensor, rng: np.random.Generator) -> dict[str, float]:
+    """query's nearest-neighbour distances to pool, over those of 1,000 pool rows held out of it."""
+    held = torch.from_numpy(rng.choice(len(pool), size=1000, replace=False))
+    keep = torch.ones(len(pool), dtype=torch.bool)
+    keep[held] = False
+    scale = float(nearest(pool[held], pool[keep]).median())
+    d = nearest(query, pool[keep]) / scale
+    return {"median": round(float(d.median()), 2), "p90": round(float(d.quantile(0.9)), 2),
+            "within_scale": round(scale, 4)}
+
+
+def composed_states(setup: Setup, world: str, bank) -> tuple[np.ndarray, np.ndarray]:
+    """Images and end-effector positions of the composed policy's episodes from each condition."""
+    policy = program_of(setup).policy(world, bank)
+    policy.eval()
+    env = env_of(setup, world)
+    images, ees = [], []
+    for c in range(env.scene.settings.conditions):
+        obs, _ = env.reset(seed=c, options={"condition": c})
+        for _ in range(env.scene.settings.horizon):
+            images.append(obs["image"])
+            ees.append(obs["ee"])
+            with torch.no_grad():
+                action = policy(stack_obs([obs])).numpy()[0]
+            obs, _, terminated, truncated, _ = env.step(action.astype(np.float32))
+            if terminated or truncated:
+                break
+    return np.stack(images), np.stack(ees)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("out", type=Path, help="the OUT folder of a finished probes/conditions.py run")
+    ap.add_argument("--seed", type=int, default=0, help="for the rows drawn")
+    args = ap.parse_args()
+    spec = args.out / "project" / "modular" / "visual_manipulation.compo"
+    run = args.out / "run"
+    setup = Setup(str(spec), None, "mujoco")
+    program = program_of(setup)
+    plan = make_plan(program, "full")
+    bank = program.new_bank(0)
+    ckpt.load(bank, run / "train" / f"round{plan.rounds - 1}" / "final")
+    bank.eval()
+    rng = np.random.default_rng(args.seed)
+    held_out = task_z(bank, "push", *composed_states(setup, "arm4/push", bank))
+    trained = task_z(bank, "push", *composed_states(setup, "arm3/push", bank))
+    arm4_pool = training_z(bank, run / "data", plan.rounds, [("arm4__reach", "reach"), ("arm4__peg", "peg")], rng)
+    push_pool = training_z(bank, run / "data", plan.rounds, [("arm3__push", "push"), ("arm3s__push", "push")], rng)
+    arm3_pool = training_z(bank, run / "data", plan.rounds,
+                           [("arm3__reach", "reach"), ("arm3__peg", "peg"), ("arm3__push", "push")], rng)
+    print(json.dumps({"held-out arm4/push: push z vs arm4's training z (reach, peg)": ratio(held_out, arm4_pool, rng)}))
+    print(json.dumps({"held-out arm4/push: push z vs arm3's and arm3s' push z": ratio(held_out, push_pool, rng)}))
+    print(json.dumps({"trained arm3/push: push z vs arm3's training z (reach, peg, push)":
+                      ratio(trained, arm3_pool, rng)}))
+    norms = {name: round(float(z.norm(dim=1).median()), 3) for name, z in
+             (("held-out push", held_out), ("arm4 training", arm4_pool), ("push training", push_pool))}
+    print(json.dumps({"median |z|": norms}))
+
+
+if __name__ == "__main__":
+    main()
