@@ -74,6 +74,7 @@ class RunPlan:
     metric: str
     metric_last: int
     baselines: tuple[Baseline, ...]
+    conditions: int | None = None  # the universe's `conditions = N`: test position i is fixed layout i mod N
 
     @property
     def rounds(self) -> int:
@@ -226,8 +227,9 @@ def make_plan(program: Program, budget: str) -> RunPlan:
     validation = float(train.validation) or DEFAULT_VALIDATION
     per_round = _per_round(train.epochs, dagger + 1)
     patience = int(train.patience) if train.patience else max(3, per_round // 10)
+    conditions = settings_model("universe", program.universe.settings, spec).conditions  # type: ignore[attr-defined]
     return RunPlan(budget, train, tuple(experts), dagger, noise, lr, wd, betas, validation, patience,
-                   evaluate, metric, last, baselines)
+                   evaluate, metric, last, baselines, conditions)
 
 
 def _baseline(v: Any, program: Program) -> Baseline:

@@ -32,7 +32,6 @@ from typing import Any
 from compodsl import checkpoint as ckpt
 from compodsl import ir
 from compodsl.errors import CompoError, CompoWarning, Diagnostic
-from compodsl.evaluate import settings_model
 from compodsl.runtime import files, frames, report
 from compodsl.runtime.collect import Executor, LocalExecutor, Setup, collect, jobs_for, merge
 from compodsl.runtime.evaluate import EvalJob, evaluate_world
@@ -419,9 +418,8 @@ class Pipeline(Stages):
             curves = {ft.name: json.loads((self.out / "ppo" / ft.name.replace("/", "__") / "curve.json").read_text())
                       for ft in self.finetunes}
             rep["learning_curves"] = report.learning_curves(self.finetunes, curves)
-        conditions = settings_model("universe", program.universe.settings, program.spec).conditions  # type: ignore[attr-defined]
-        if conditions:  # the test positions are the training layouts (report.md says so)
-            rep["conditions"] = int(conditions)
+        if plan.conditions:  # the test positions are the training layouts (report.md says so)
+            rep["conditions"] = plan.conditions
         report.write_all(out, rep, evaluations, self.histories, manifest, program.universe.name, self.methods)
         wall["report"] = time.perf_counter() - t0
         rep["wall_time_s"] = {k: round(v, 3) for k, v in _totals(wall).items()}

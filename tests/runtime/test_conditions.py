@@ -41,6 +41,7 @@ def test_demonstration_ep_starts_from_layout_ep_mod_n(tmp_path: Path) -> None:
 def test_test_position_i_is_layout_i_in_every_world(tmp_path: Path) -> None:
     setup, program = _spec(tmp_path)
     plan = make_plan(program, "quick")
+    assert plan.conditions == 2  # what report.json's `conditions` is written from
     starts = {}
     for world in ("arm2/horizontal", "arm3/horizontal"):  # a training world and the held-out one
         expert = plan.expert_for(program, program.world(world)).as_job()
