@@ -22,11 +22,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-from common import ROOT, apply_edits, scratch_spec, text_edits
+from common import ROOT, apply_edits, finished_run, scratch_spec, text_edits
 
-from compodsl.runtime.collect import Setup
 from compodsl.runtime.evaluate import EvalJob, evaluate_world
-from compodsl.runtime.plan import make_plan
 
 
 def derive(conditions: int, updates: int | None, edits: list[tuple[str, str]] | None = None) -> str:
@@ -50,8 +48,6 @@ def main() -> None:
     ap.add_argument("--seed", default="0")
     ap.add_argument("--threads", default="1")
     args = ap.parse_args()
-    import compodsl
-
     spec = scratch_spec(args.out, "visual_manipulation", derive(args.conditions, args.updates, text_edits(args.set)), "conditions.py")
     run = args.out / "run"
     subprocess.run([sys.executable, "-m", "compodsl", "run", str(spec), "--budget", "full", "--workers", "1",
@@ -59,13 +55,12 @@ def main() -> None:
                    stdout=subprocess.DEVNULL)
     report = json.loads((run / "report.json").read_text())
     print(json.dumps({r["method"]: r["value"] for r in report["results"] if r["split"] == "holdout"}))
-    program = compodsl.compile(spec)
-    plan = make_plan(program, "full")
-    setup = Setup(str(spec), None, "mujoco")
+    done = finished_run(str(spec), run)
+    program, plan = done.program, done.plan
     for r in range(plan.rounds):
         for w in (w.name for w in program.worlds if w.value("task") == "push"):
             expert = plan.expert_for(program, program.world(w)).as_job()
-            job = EvalJob(setup, w, str(run / "train" / f"round{r}" / "final"), int(args.seed) + 1,
+            job = EvalJob(done.setup, w, str(run / "train" / f"round{r}" / "final"), int(args.seed) + 1,
                           (("composed", "composed", None, None),), (0,), args.conditions, 1, plan.metric_last,
                           expert, plan.metric)
             v = evaluate_world(job)["values"]["composed"]

@@ -20,10 +20,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from common import FinishedRun, finished_run, world_rig
 
 from compodsl import checkpoint as ckpt
-from compodsl.runtime.collect import Setup, env_of, obs_tensors, program_of, stack_obs
-from compodsl.runtime.plan import make_plan
+from compodsl.runtime.collect import obs_tensors
+from compodsl.runtime.evaluate import Actor, rollout
 
 ROWS = 3000  # rows drawn from each world's data per round
 
@@ -65,23 +66,28 @@ def ratio(query: torch.Tensor, pool: torch.Tensor, rng: np.random.Generator) -> 
             "within_scale": round(scale, 4)}
 
 
-def composed_states(setup: Setup, world: str, bank) -> tuple[np.ndarray, np.ndarray]:
-    """Images and end-effector positions of the composed policy's episodes from each condition."""
-    policy = program_of(setup).policy(world, bank)
-    policy.eval()
-    env = env_of(setup, world)
-    images, ees = [], []
+class Recording:
+    """An actor for `evaluate.rollout` that keeps every observation it is asked to act on."""
+
+    def __init__(self, act: Actor) -> None:
+        self.act, self.seen = act, []
+
+    def reset(self) -> None:
+        self.act.reset()
+
+    def __call__(self, obs: list[dict[str, np.ndarray]], live: list[int]) -> list[np.ndarray]:
+        self.seen += [obs[i] for i in live]
+        return self.act(obs, live)
+
+
+def composed_states(done: FinishedRun, world: str) -> tuple[np.ndarray, np.ndarray]:
+    """Images and end-effector positions of the composed policy's episodes from each condition,
+    rolled out as the evaluation does."""
+    env, _, policy = world_rig(done, world)
+    rec = Recording(Actor(policy=policy))
     for c in range(env.scene.settings.conditions):
-        obs, _ = env.reset(seed=c, options={"condition": c})
-        for _ in range(env.scene.settings.horizon):
-            images.append(obs["image"])
-            ees.append(obs["ee"])
-            with torch.no_grad():
-                action = policy(stack_obs([obs])).numpy()[0]
-            obs, _, terminated, truncated, _ = env.step(action.astype(np.float32))
-            if terminated or truncated:
-                break
-    return np.stack(images), np.stack(ees)
+        rollout([env], rec, [c], conditions=[c])
+    return np.stack([o["image"] for o in rec.seen]), np.stack([o["ee"] for o in rec.seen])
 
 
 def main() -> None:
@@ -89,20 +95,17 @@ def main() -> None:
     ap.add_argument("out", type=Path, help="the OUT folder of a finished probes/conditions.py run")
     ap.add_argument("--seed", type=int, default=0, help="for the rows drawn")
     args = ap.parse_args()
-    spec = args.out / "project" / "modular" / "visual_manipulation.compo"
-    run = args.out / "run"
-    setup = Setup(str(spec), None, "mujoco")
-    program = program_of(setup)
-    plan = make_plan(program, "full")
-    bank = program.new_bank(0)
-    ckpt.load(bank, run / "train" / f"round{plan.rounds - 1}" / "final")
+    done = finished_run(str(args.out / "project" / "modular" / "visual_manipulation.compo"), args.out / "run")
+    bank = done.program.new_bank(0)
+    ckpt.load(bank, done.final)
     bank.eval()
     rng = np.random.default_rng(args.seed)
-    held_out = task_z(bank, "push", *composed_states(setup, "arm4/push", bank))
-    trained = task_z(bank, "push", *composed_states(setup, "arm3/push", bank))
-    arm4_pool = training_z(bank, run / "data", plan.rounds, [("arm4__reach", "reach"), ("arm4__peg", "peg")], rng)
-    push_pool = training_z(bank, run / "data", plan.rounds, [("arm3__push", "push"), ("arm3s__push", "push")], rng)
-    arm3_pool = training_z(bank, run / "data", plan.rounds,
+    data, rounds = args.out / "run" / "data", done.plan.rounds
+    held_out = task_z(bank, "push", *composed_states(done, "arm4/push"))
+    trained = task_z(bank, "push", *composed_states(done, "arm3/push"))
+    arm4_pool = training_z(bank, data, rounds, [("arm4__reach", "reach"), ("arm4__peg", "peg")], rng)
+    push_pool = training_z(bank, data, rounds, [("arm3__push", "push"), ("arm3s__push", "push")], rng)
+    arm3_pool = training_z(bank, data, rounds,
                            [("arm3__reach", "reach"), ("arm3__peg", "peg"), ("arm3__push", "push")], rng)
     print(json.dumps({"held-out arm4/push: push z vs arm4's training z (reach, peg)": ratio(held_out, arm4_pool, rng)}))
     print(json.dumps({"held-out arm4/push: push z vs arm3's and arm3s' push z": ratio(held_out, push_pool, rng)}))
