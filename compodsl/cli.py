@@ -150,7 +150,7 @@ def _plan_diagnostics(compilation: Compilation) -> list[Diagnostic]:
     out: list[Diagnostic] = []
     for budget in [b.name for b in supervised[0].budgets] or ["full"]:
         try:
-            make_plan(program, budget)
+            out.extend(make_plan(program, budget).warnings)
         except CompoError as e:  # the same mistake in several budgets is reported once, by `check`
             out.extend(d for d in e.diagnostics if d.code not in NOT_RUN_YET)
     return out

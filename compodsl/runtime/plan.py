@@ -17,6 +17,7 @@ from compodsl import ir, registry
 from compodsl.errors import CompoError, Diagnostic, did_you_mean
 from compodsl.evaluate import nested_params, py_value, settings_model
 from compodsl.program import Program
+from compodsl.spans import Span
 from compodsl.vocabulary.blocks import EvaluateSettings, TrainSettings
 from compodsl.vocabulary.types import CallValue, DeclRef
 from compodsl.worlds import World
@@ -75,6 +76,7 @@ class RunPlan:
     metric_last: int
     baselines: tuple[Baseline, ...]
     conditions: int | None = None  # the universe's `conditions = N`: test position i is fixed layout i mod N
+    warnings: tuple[Diagnostic, ...] = ()  # what `compodsl check` and `compodsl run` print (W630)
 
     @property
     def rounds(self) -> int:
@@ -183,7 +185,8 @@ def make_plan(program: Program, budget: str) -> RunPlan:
     eval_block = evaluations[0] if evaluations else _one(spec, ir.Evaluate, "evaluate")
     t_settings = _with_budget(train_block, budget, required=True)
     train = settings_model("train", t_settings, spec)
-    evaluate = settings_model("evaluate", _with_budget(eval_block, budget, required=False), spec)
+    e_settings = _with_budget(eval_block, budget, required=False)
+    evaluate = settings_model("evaluate", e_settings, spec)
     assert isinstance(train, TrainSettings) and isinstance(evaluate, EvaluateSettings)
     raw = {s.name: py_value(s.value, spec) for s in t_settings}
 
@@ -228,8 +231,40 @@ def make_plan(program: Program, budget: str) -> RunPlan:
     per_round = _per_round(train.epochs, dagger + 1)
     patience = int(train.patience) if train.patience else max(3, per_round // 10)
     conditions = settings_model("universe", program.universe.settings, spec).conditions  # type: ignore[attr-defined]
+    replays = _replayed_episodes(program.universe, conditions, evaluate, e_settings, eval_block.span)
     return RunPlan(budget, train, tuple(experts), dagger, noise, lr, wd, betas, validation, patience,
-                   evaluate, metric, last, baselines, conditions)
+                   evaluate, metric, last, baselines, conditions, replays)
+
+
+def _replayed_episodes(universe: ir.Universe, conditions: int | None, evaluate: EvaluateSettings,
+                       settings: tuple[ir.Setting, ...], block: Span | None) -> tuple[Diagnostic, ...]:
+    """W630: under `conditions = N` a test episode is fixed by its position mod N (the
+    layout; every policy and baseline acts deterministically, and so do the simulators), so
+    a position past the N-th, a second episode or a second evaluation seed replays an
+    episode exactly, and the report's mean and standard error would count the replay."""
+    if not conditions:
+        return ()
+    n, positions = conditions, evaluate.positions
+    repeats = []
+    if positions > n:
+        which = f"position {n + 1} replays layout 1" if positions == n + 1 else \
+            f"positions {n + 1}-{positions} replay layouts 1-{min(positions - n, n)}"
+        repeats.append(("positions", f"{which} (position i is layout i mod {n})"))
+    if evaluate.episodes > 1:
+        repeats.append(("episodes", f"`episodes = {evaluate.episodes}` runs each test episode {evaluate.episodes} times"))
+    if len(evaluate.seeds) > 1:
+        repeats.append(("seeds", f"`seeds = {list(evaluate.seeds)}` runs each test episode once per seed"))
+    if not repeats:
+        return ()
+    given = {s.name: s.span for s in settings}
+    span = next((given[name] for name, _ in repeats if name in given), block)
+    return (Diagnostic(
+        "W630", f"universe `{universe.name}` has `conditions = {n}`, so a test episode is fixed by its position's "
+        f"layout: {'; '.join(why for _, why in repeats)}. The replays are the same episodes, counted again in the "
+        "mean and its standard error", span,
+        f"evaluate each layout once (`positions = {min(positions, n)}`, `episodes = 1`, one seed), or remove "
+        "`conditions` to test on fresh layouts", severity="warning"),)
+
 
 
 def _baseline(v: Any, program: Program) -> Baseline:

@@ -225,6 +225,8 @@ def _run(opts: RunOptions, executor: Executor | None) -> dict[str, Any]:
 
         return sequence_run.run(opts, program)
     plan = make_plan(program, opts.budget)
+    for w in plan.warnings:
+        warnings.warn(w.render(), CompoWarning, stacklevel=2)
     if plan.train.worlds != "train":
         raise CompoError(Diagnostic("E620", f"`worlds = {plan.train.worlds}` in a train block is not run by "
                                     "`compodsl run` yet", None, "train the universe's training split"))

@@ -7,14 +7,17 @@ entry, so a new code cannot ship undocumented.
 
 from __future__ import annotations
 
+import json
 import re
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+from typer.testing import CliRunner
 
 import compodsl
+from compodsl.cli import app
 from compodsl.errors import CompoError, CompoWarning, SourceMap
 from compodsl.resolve import Loader
 
@@ -24,7 +27,7 @@ ENTRY = re.compile(r"^### ([EW]\d{3}) (.+)$", re.M)
 BLOCK = re.compile(r"^(Wrong|Fix):\n```([^\n]*)\n(.*?)^```$", re.M | re.S)
 CODE_IN_SOURCE = re.compile(r"\"([EW]\d{3})\"")
 FILE_MARK = re.compile(r"^# --- file: (\S+)\n", re.M)
-RUNNABLE = ("compo", "compo compile", "json")
+RUNNABLE = ("compo", "compo compile", "compo check", "json")
 
 
 @dataclass(frozen=True)
@@ -66,10 +69,14 @@ def write_files(example: Example, folder: Path) -> Path:
 
 
 def codes_of(example: Example, folder: Path, monkeypatch: pytest.MonkeyPatch) -> list[str]:
-    """The codes, warnings too, `compodsl check` (then, for `compo compile`, the passes) reports."""
+    """The codes, warnings too, that loading reports (then, for `compo compile`, the passes;
+    for `compo check`, the whole `compodsl check` command)."""
     main = write_files(example, folder)
     monkeypatch.chdir(folder)
     monkeypatch.delenv("COMPODSL_PATH", raising=False)
+    if example.runner == "compo check":  # the whole command, the run plan's checks included
+        result = CliRunner().invoke(app, ["check", str(main), "--format", "json"])
+        return [d["code"] for d in json.loads(result.stdout)]
     loader = Loader(lib_paths=[], sources=SourceMap())
     spec = loader.load(main)
     codes = [d.code for d in loader.diagnostics]

@@ -19,9 +19,10 @@ from compodsl.runtime.plan import make_plan  # noqa: E402
 HERE = Path(__file__).parent
 
 
-def _spec(tmp_path: Path) -> tuple[Setup, compodsl.Program]:
+def _spec(tmp_path: Path, evaluate: str = "positions = 2") -> tuple[Setup, compodsl.Program]:
     text = (HERE / "tiny_manip.compo").read_text().replace("  holdout arm3/horizontal",
                                                            "  conditions = 2\n  holdout arm3/horizontal")
+    text = text.replace("  positions = 2\n", f"  {evaluate}\n", 1)
     path = tmp_path / "tiny_manip.compo"
     path.write_text(text)
     return Setup(str(path), None, "mujoco"), compodsl.compile(path)
@@ -65,3 +66,18 @@ def test_the_report_says_the_test_positions_are_the_conditions() -> None:
     assert "conditions" not in markdown(rep, evaluations, "grid", ["composed"])
     md = markdown({**rep, "conditions": 2}, evaluations, "grid", ["composed"])
     assert "`conditions = 2`: test position i starts from fixed layout i" in md
+
+
+def test_test_episodes_that_replay_others_are_a_warning(tmp_path: Path) -> None:
+    """W630: the episodes past one per layout are the same episodes again."""
+    assert make_plan(_spec(tmp_path)[1], "quick").warnings == ()  # each layout once
+    setup, program = _spec(tmp_path, "positions = 3\n  episodes = 2")
+    [w] = make_plan(program, "quick").warnings
+    lines = Path(setup.spec).read_text().splitlines()
+    assert (w.code, w.severity) == ("W630", "warning")
+    assert w.span is not None and lines[w.span.line - 1] == "  positions = 3"
+    assert "position 3 replays layout 1 (position i is layout i mod 2)" in w.message
+    assert "`episodes = 2` runs each test episode 2 times" in w.message
+    [w] = make_plan(_spec(tmp_path, "positions = 2\n  seeds = [0, 1]")[1], "quick").warnings
+    assert "`seeds = [0, 1]` runs each test episode once per seed" in w.message
+    assert "replay layout" not in w.message
