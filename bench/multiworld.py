@@ -188,6 +188,7 @@ def main() -> None:
             print(json.dumps(results[-1]), flush=True)
     head = next((r for r in results if r["bank"] == "state" and r["samples_per_world"] == 25), results[0])
     image_min = min((r["ratio_auto"] for r in results if r["bank"] == "image"), default=None)
+    image_paired_min = min((r["ratio_auto_paired"] for r in results if r["bank"] == "image"), default=None)
     load = os.getloadavg()[0]
     print(json.dumps({
         "bench": "multiworld", "ratio": head["ratio_auto"],
@@ -195,7 +196,7 @@ def main() -> None:
         "candidate": "GroupedPolicy, default strategy auto, members of batched families homed as padded stacks "
                      "(gather: gather/scatter only, in results)",
         "goal": {"state": 2.5, "image": 1.0},
-        "image_ratio_min": image_min,
+        "image_ratio_min": image_min, "image_ratio_paired_min": image_paired_min,
         "threads": torch.get_num_threads(), "load_avg": round(load, 2), "cores": os.cpu_count(),
         "timing": f"state bank: fastest of turns of {args.chunk} steps back to back after a warm step "
                   "(*_cold: single interleaved steps); image bank: fastest of single interleaved steps; "

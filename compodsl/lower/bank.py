@@ -52,15 +52,45 @@ class BankModule(nn.Module):
         self.layers = nn.ModuleList(
             build_layer(layer.name, layer_params(layer, spec), s_in, s_out, ctx, layer.span or span)
             for layer, s_in, s_out in zip(pipeline.layers, shapes.layers, outs, strict=False))
+        # A member that reads one image: (the layers up to the first with a flat input, its
+        # convolutions and spatial softmax; the rest), the two parts of `forward_blocks`.
+        k = next((i for i, sh in enumerate(shapes.layers) if len(sh) != 3), None) \
+            if self.spatial_in[:1] == (True,) and not any(self.spatial_in[1:]) and not self.spatial_out else None
+        self.image_part = None if k is None else (list(self.layers[:k]), list(self.layers[k:]))
 
     def forward(self, inputs: list[Tensor]) -> Tensor:
-        env: dict[str, Tensor] = {}
-        for n, x, spatial in zip(self.input_names, inputs, self.spatial_in, strict=False):
-            env[n] = x.permute(0, 3, 1, 2) if spatial else x
+        env = self._env(inputs)
         x = env[self.input_names[0]]
         for layer in self.layers:
             x = layer(x, env)
         return x.permute(0, 2, 3, 1) if self.spatial_out else x
+
+    def _env(self, inputs: list[Tensor]) -> dict[str, Tensor]:
+        """The inputs by name, images as (B, C, H, W) views of their (B, H, W, C) rows."""
+        return {n: x.permute(0, 3, 1, 2) if spatial else x
+                for n, x, spatial in zip(self.input_names, inputs, self.spatial_in, strict=False)}
+
+    def forward_blocks(self, blocks: list[list[Tensor]]) -> Tensor:
+        """The member on several worlds' blocks of rows, concatenated in order: its image
+        part once per block (convolutions are compute-bound, and on these CPUs faster on one
+        world's block than on a concatenation), the layers after it once on all the rows."""
+        if self.image_part is None or len(blocks) == 1:
+            outs = [self(inputs) for inputs in blocks]
+            return outs[0] if len(outs) == 1 else torch.cat(outs)
+        image_layers, flat_layers = self.image_part
+        envs, heads = [], []
+        for inputs in blocks:
+            env = self._env(inputs)
+            x = env[self.input_names[0]]
+            for layer in image_layers:
+                x = layer(x, env)
+            envs.append(env)
+            heads.append(x)
+        env = {n: torch.cat([e[n] for e in envs]) for n in self.input_names[1:]}  # the image: read above only
+        x = torch.cat(heads)
+        for layer in flat_layers:
+            x = layer(x, env)
+        return x
 
     def extra_repr(self) -> str:
         return f"{self.name}, from {self.span}" if self.span else self.name

@@ -10,9 +10,10 @@ all of its samples. Outputs and gradients equal the per-world loop
 Two ways to run a family's members (`strategy`):
 
 - `gather`: per member, its worlds' inputs are concatenated (gathered), the
-  member runs, its output is split (scattered) back to the worlds; members
-  reading images run once per world instead (convolutions are compute-bound
-  and, on these CPUs, faster on one world's block than on a concatenation);
+  member runs, its output is split (scattered) back to the worlds; a member
+  reading images runs its convolutions once per world's block instead
+  (compute-bound, and on these CPUs faster on one world's block than on a
+  concatenation) and the layers after them once on its gathered rows;
 - `batch`: all members at once (`compodsl.lower.batched`), one call per layer
   over weights stacked for the step and inputs padded to (members, rows,
   width); only for families of linear layers and activations;
@@ -83,7 +84,7 @@ class GroupedPolicy(nn.Module):
             self.groups[n] = list(by_member.values())
         self.batched: dict[str, BatchedFamily | None] = {
             n: None if strategy == "gather" else BatchedFamily.build([m for m, _ in g]) for n, g in self.groups.items()}
-        # families reading images run world by world: a convolution is compute-bound, and on
+        # families reading images run their convolutions world by world: compute-bound, and on
         # these CPUs faster on one world's block than on several concatenated (docs/compiler.md)
         self.per_world = {n: any(len(s) == 3 for m, _ in g for s in m.input_shapes) for n, g in self.groups.items()}
         self._rows: dict[tuple[str, tuple[int, ...]], _Rows] = {}
@@ -161,10 +162,9 @@ class GroupedPolicy(nn.Module):
             self._world_views(fam, flat, bsz, outs)
             for member, idx in groups:
                 sizes = [bsz[i] for i in idx]
-                if self.per_world[fam]:  # one call per world's block, no copies of its images
-                    blocks = [member([gather_input(p, obs[i], outs[i], self.table, self.bank.embeddings)
-                                     for p in self.plans[fam]]) for i in idx]
-                    out = blocks[0] if len(blocks) == 1 else torch.cat(blocks)
+                if self.per_world[fam]:  # its images a world's block at a time, no copies of them
+                    out = member.forward_blocks([[gather_input(p, obs[i], outs[i], self.table, self.bank.embeddings)
+                                                  for p in self.plans[fam]] for i in idx])
                 else:
                     out = member([self._gather(p, idx, obs, outs) for p in self.plans[fam]])
                 if fam == self.root:

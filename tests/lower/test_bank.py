@@ -96,6 +96,9 @@ def test_which_families_batch() -> None:
     image = GroupedPolicy(p, p.train_worlds(), p.bank, strategy="auto")
     assert image.batched["task"] is None  # convolutions
     assert image.per_world == {"task": True, "robot": False}  # images: one call per world's block
+    [member, _] = image.groups["task"][0]  # ... then the dense layers once on the member's rows
+    assert member.image_part is not None
+    assert [type(m).__name__ for m in member.image_part[0]][-1] == "SpatialSoftmax"
     assert GroupedPolicy(p, p.train_worlds(), p.bank, strategy="gather").batched == {"task": None, "robot": None}
     assert GroupedPolicy(q, q.train_worlds(), q.bank).strategy == "auto"  # the default
 
