@@ -112,7 +112,7 @@ class DampingBatch:
         """The actuators' torques for this control step: row m of `ctrl` is member m's (its first entries)."""
         for g in self.groups:
             if len(g.robot_rows):
-                g.applied[g.robot_rows, g.robot_cols] = ctrl[g.robot_worlds[:, None], np.arange(g.robot_cols.shape[1])]
+                g.applied[g.robot_rows, g.robot_cols] = ctrl[g.robot_worlds, :g.robot_cols.shape[1]]
 
     def torques(self) -> list[tuple[int, DampedBody, list[float]]]:
         """Per body (client, body, torque): its actuators' torque plus its implicit damping's,
