@@ -7,7 +7,8 @@ z = task[push](image, ee) lies from the z's arm4's head was trained on (task[rea
 the arm4 worlds' data, every round): the distance to the nearest of them, over the same distance for
 z's of those training worlds themselves held out of the set (1 = as close as training inputs are to
 each other). The same for the composed policy of a training world, `arm3/push`, against the z's
-arm3's head was trained on (reach, peg and push), for comparison.
+arm3's head was trained on (reach, peg and push), for comparison. A run that holds out another
+world (`--set "  holdout arm4/push=>  holdout arm4/reach"`) is measured the same way for its pairing.
 
     MUJOCO_GL=egl python docs/results/chapter3/probes/interface.py OUT   # OUT of probes/conditions.py
 """
@@ -101,18 +102,26 @@ def main() -> None:
     bank.eval()
     rng = np.random.default_rng(args.seed)
     data, rounds = args.out / "run" / "data", done.plan.rounds
-    held_out = task_z(bank, "push", *composed_states(done, "arm4/push"))
-    trained = task_z(bank, "push", *composed_states(done, "arm3/push"))
-    arm4_pool = training_z(bank, data, rounds, [("arm4__reach", "reach"), ("arm4__peg", "peg")], rng)
-    push_pool = training_z(bank, data, rounds, [("arm3__push", "push"), ("arm3s__push", "push")], rng)
-    arm3_pool = training_z(bank, data, rounds,
-                           [("arm3__reach", "reach"), ("arm3__peg", "peg"), ("arm3__push", "push")], rng)
-    print(json.dumps({"held-out arm4/push: push z vs arm4's training z (reach, peg)": ratio(held_out, arm4_pool, rng)}))
-    print(json.dumps({"held-out arm4/push: push z vs arm3's and arm3s' push z": ratio(held_out, push_pool, rng)}))
-    print(json.dumps({"trained arm3/push: push z vs arm3's training z (reach, peg, push)":
-                      ratio(trained, arm3_pool, rng)}))
+    [held] = [w.name for w in done.program.holdout_worlds()]
+    robot, task = held.split("/")
+    trained = [w.name.split("/") for w in done.program.train_worlds()]  # (robot, task), in the universe's order
+    other = next(r for r, t in trained if r != robot and t == task)  # the control: a trained pairing
+    own = [(f"{robot}__{t}", t) for r, t in trained if r == robot]
+    same_task = [(f"{r}__{task}", task) for r, t in trained if t == task]
+    control = [(f"{other}__{t}", t) for _, t in own] + [(f"{other}__{task}", task)]
+    held_z = task_z(bank, task, *composed_states(done, held))
+    control_z = task_z(bank, task, *composed_states(done, f"{other}/{task}"))
+    own_pool = training_z(bank, data, rounds, own, rng)
+    task_pool = training_z(bank, data, rounds, same_task, rng)
+    control_pool = training_z(bank, data, rounds, control, rng)
+    names = ", ".join(t for _, t in own)
+    others = " and ".join(f"{s.split('__')[0]}'s" for s, _ in same_task)
+    print(json.dumps({f"held-out {held}: {task} z vs {robot}'s training z ({names})": ratio(held_z, own_pool, rng)}))
+    print(json.dumps({f"held-out {held}: {task} z vs {others} {task} z": ratio(held_z, task_pool, rng)}))
+    print(json.dumps({f"trained {other}/{task}: {task} z vs {other}'s training z ({', '.join(t for _, t in control)})":
+                      ratio(control_z, control_pool, rng)}))
     norms = {name: round(float(z.norm(dim=1).median()), 3) for name, z in
-             (("held-out push", held_out), ("arm4 training", arm4_pool), ("push training", push_pool))}
+             ((f"held-out {task}", held_z), (f"{robot} training", own_pool), (f"{task} training", task_pool))}
     print(json.dumps({"median |z|": norms}))
 
 
