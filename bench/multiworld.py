@@ -14,6 +14,9 @@ weights:
   families gather), and with `strategy="gather"` (each bank module runs once
   on all samples routed to it, gather/scatter by world).
 
+Each bank's steps run in the precision its spec trains with, resolved as `compodsl
+run` resolves it (reach_colors' `precision = "auto"` is bf16 under autocast on a CPU
+with native bf16; `--precision fp32` measures as the benches before session 28 did).
 The methods take turns so that all see the same machine load; on the state
 bank a turn is a few steps back to back after an untimed one, as training
 runs them (single interleaved steps are reported too, as `*_cold`). Every
@@ -40,6 +43,8 @@ from compodsl.lower.flat import FlatParameters
 from compodsl.lower.grouped import GroupedPolicy
 from compodsl.passes.infer_shapes import ShapeInference
 from compodsl.program import Program
+from compodsl.runtime.plan import make_plan
+from compodsl.runtime.train import resolve_precision
 
 ROOT = Path(__file__).resolve().parents[1]
 BANKS = {"state": "specs/modular/reach_positions.compo", "image": "specs/modular/reach_colors.compo"}
@@ -57,12 +62,14 @@ def batch_for(p: Program, n: int, seed: int) -> tuple[dict[str, dict[str, torch.
     return obs, targets
 
 
-def make_steps(p: Program, n: int) -> tuple[dict[str, Callable[[], float]], list[str]]:
+def make_steps(p: Program, n: int, precision: str = "fp32") -> tuple[dict[str, Callable[[], float]], list[str]]:
     """One training step per method, each on the parameter layout it trains with:
     the loop and `gather` on one bank in one flat buffer, `auto` on a second bank
     with the same initial weights whose batched families' members live as
     padded stacks in its buffer (`GroupedPolicy.parameter_blocks`), as the
-    runtime trains. Every method steps fused Adam over its one buffer."""
+    runtime trains. Every method steps fused Adam over its one buffer, and runs
+    its forward pass and loss in `precision` (bf16: under autocast, as the
+    runtime's `precision = "auto"` trains where the CPU has native bf16)."""
     worlds = p.train_worlds()
     obs, targets = batch_for(p, n, seed=1)
     torch.manual_seed(0)
@@ -91,7 +98,8 @@ def make_steps(p: Program, n: int) -> tuple[dict[str, Callable[[], float]], list
     def step(loss_fn: Callable[[], torch.Tensor], f: FlatParameters, o: torch.optim.Optimizer) -> Callable[[], float]:
         def run() -> float:
             f.zero_grad()
-            loss = loss_fn()
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
+                loss = loss_fn()
             loss.backward()
             o.step()
             return float(loss.detach())
@@ -154,6 +162,9 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1,
                     help="torch threads (default 1: the cores are shared, more threads only add contention)")
     ap.add_argument("--banks", nargs="+", choices=sorted(BANKS), default=list(BANKS))
+    ap.add_argument("--precision", choices=["spec", "fp32", "bf16"], default="spec",
+                    help="the training forward's precision (default: the spec's train block, resolved as "
+                         "`compodsl run` resolves it: reach_colors' `auto` is bf16 on a CPU with native bf16)")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -163,15 +174,17 @@ def main() -> None:
         if bank not in args.banks:
             continue
         p = compodsl.compile(spec)
+        precision = resolve_precision(make_plan(p, "full").train.precision if args.precision == "spec"
+                                      else args.precision)
         for n in (25, 256):
             rounds = args.rounds if bank == "state" else args.image_rounds
-            steps, batched = make_steps(p, n)
+            steps, batched = make_steps(p, n, precision)
             # image steps are compute-bound (100 ms and more): one cold step per turn is
             # representative there, and chunks would take minutes
             samples = timed(steps, rounds, chunk=args.chunk, warm=True) if bank == "state" else timed(steps, rounds)
             t = {k: (min(v), statistics.median(v)) for k, v in samples.items()}
             row = {"bank": bank, "samples_per_world": n, "worlds": len(p.train_worlds()),
-                   "modules": p.module_count(),
+                   "modules": p.module_count(), "precision": precision,
                    **{f"{k}_ms": round(v[0] * 1e3, 3) for k, v in t.items()},
                    **{f"{k}_median_ms": round(v[1] * 1e3, 3) for k, v in t.items()},
                    "ratio_auto": round(t["loop"][0] / t["auto"][0], 3),
