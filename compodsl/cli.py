@@ -134,8 +134,8 @@ def _pass_diagnostics(spec: ir.Spec) -> list[Diagnostic]:
 
 def _plan_diagnostics(compilation: Compilation) -> list[Diagnostic]:
     """What `compodsl run` would refuse in the spec before simulating anything (a task no
-    expert demonstrates, a setting of the wrong kind, a baseline of an unknown DoV), for
-    each budget of its supervised train block; task-sequence specs (Chapter 6) have their
+    expert demonstrates, a setting of the wrong kind, a baseline of an unknown DoV), and the
+    plan's warnings (W630), for each budget of its supervised train block; task-sequence specs (Chapter 6) have their
     own runner and are not planned here."""
     from compodsl import ir
     from compodsl.errors import CompoError

@@ -86,7 +86,7 @@ class GroupedPolicy(nn.Module):
             n: None if strategy == "gather" else BatchedFamily.build([m for m, _ in g]) for n, g in self.groups.items()}
         # families reading images run their convolutions world by world: compute-bound, and on
         # these CPUs faster on one world's block than on several concatenated (docs/compiler.md)
-        self.per_world = {n: any(len(s) == 3 for m, _ in g for s in m.input_shapes) for n, g in self.groups.items()}
+        self.per_world = {n: any(any(m.spatial_in) for m, _ in g) for n, g in self.groups.items()}
         self._rows: dict[tuple[str, tuple[int, ...]], _Rows] = {}
         self._routes: dict[tuple[str, str, tuple[int, ...]], Tensor] = {}
         self._placement_cache: dict[tuple[Any, ...], list[tuple[str, int, int, Tensor, list[int]]]] = {}

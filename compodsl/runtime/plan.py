@@ -266,7 +266,6 @@ def _replayed_episodes(universe: ir.Universe, conditions: int | None, evaluate: 
         "`conditions` to test on fresh layouts", severity="warning"),)
 
 
-
 def _baseline(v: Any, program: Program) -> Baseline:
     name = v.fn if isinstance(v, CallValue) else str(v)
     if name == "random":
