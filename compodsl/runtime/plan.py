@@ -249,7 +249,7 @@ def _replayed_episodes(universe: ir.Universe, conditions: int | None, evaluate: 
     if positions > n:
         which = f"position {n + 1} replays layout 1" if positions == n + 1 else \
             f"positions {n + 1}-{positions} replay layouts 1-{min(positions - n, n)}"
-        repeats.append(("positions", f"{which} (position i is layout i mod {n})"))
+        repeats.append(("positions", f"{which} (position i + {n} is position i again)"))
     if evaluate.episodes > 1:
         repeats.append(("episodes", f"`episodes = {evaluate.episodes}` runs each test episode {evaluate.episodes} times"))
     if len(evaluate.seeds) > 1:

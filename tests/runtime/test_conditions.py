@@ -76,8 +76,10 @@ def test_test_episodes_that_replay_others_are_a_warning(tmp_path: Path) -> None:
     lines = Path(setup.spec).read_text().splitlines()
     assert (w.code, w.severity) == ("W630", "warning")
     assert w.span is not None and lines[w.span.line - 1] == "  positions = 3"
-    assert "position 3 replays layout 1 (position i is layout i mod 2)" in w.message
+    assert "position 3 replays layout 1 (position i + 2 is position i again)" in w.message
     assert "`episodes = 2` runs each test episode 2 times" in w.message
     [w] = make_plan(_spec(tmp_path, "positions = 2\n  seeds = [0, 1]")[1], "quick").warnings
     assert "`seeds = [0, 1]` runs each test episode once per seed" in w.message
     assert "replay layout" not in w.message
+    [w] = make_plan(_spec(tmp_path, "positions = 5")[1], "quick").warnings  # 1-based: 3, 4, 5 are 1, 2, 1
+    assert "positions 3-5 replay layouts 1-2 (position i + 2 is position i again)" in w.message
