@@ -38,9 +38,7 @@ def parse(text: str, filename: str = "<string>") -> ir.Spec:
 def load(path: str | Path, lib: list[str | Path] | None = None) -> ir.Spec:
     """Load a spec file with all its imports; raise CompoError listing every error.
     Warnings (`W...` diagnostics) are issued as `CompoWarning`s and the spec is returned."""
-    import warnings
-
-    from compodsl.errors import CompoWarning
+    from compodsl.errors import warn
     from compodsl.resolve import Loader, env_lib_paths
 
     loader = Loader(lib_paths=[Path(p) for p in (lib or [])] + env_lib_paths())
@@ -48,7 +46,7 @@ def load(path: str | Path, lib: list[str | Path] | None = None) -> ir.Spec:
     if loader.errors or spec is None:
         raise CompoError(loader.errors or [Diagnostic("E103", f"cannot load {path}")])
     for d in loader.diagnostics:
-        warnings.warn(d.render(loader.sources), CompoWarning, stacklevel=2)
+        warn(d, loader.sources)
     return spec
 
 

@@ -429,10 +429,8 @@ def run_(
     try:
         rep = run_pipeline(opts)
     except CompoError as e:
-        sources = SourceMap()
+        sources = SourceMap.reading(e.diagnostics)
         for d in e.diagnostics:
-            if d.span is not None and Path(d.span.file).is_file():
-                sources.add(d.span.file, Path(d.span.file).read_text(errors="replace"))
             typer.echo(d.render(sources), err=True)
         raise typer.Exit(1) from None
     _run_summary(rep, out or default_out(opts))

@@ -9,8 +9,10 @@ user sees every mistake of a file in one run.
 from __future__ import annotations
 
 import difflib
+import warnings
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Literal
 
 from compodsl.spans import Span
@@ -98,6 +100,12 @@ class CompoWarning(UserWarning):
     prints the same diagnostic in place."""
 
 
+def warn(diagnostic: Diagnostic, sources: SourceMap | None = None, stacklevel: int = 3) -> None:
+    """Issue a warning diagnostic as a `CompoWarning`, rendered as `compodsl check` renders
+    it: with its source line and caret, read from the spec file where no map is given."""
+    warnings.warn(diagnostic.render(sources or SourceMap.reading([diagnostic])), CompoWarning, stacklevel=stacklevel)
+
+
 class SchemaError(CompoError):
     """A spec loaded from JSON does not match the IR models."""
 
@@ -155,6 +163,20 @@ class SourceMap:
     def add(self, file: str, text: str) -> None:
         # Lines as the lexer counts them: only "\n" ends a line (not \f, \v, U+2028).
         self._lines[file] = text.removeprefix("\ufeff").split("\n")
+
+    @classmethod
+    def reading(cls, diagnostics: Iterable[Diagnostic]) -> SourceMap:
+        """The files the diagnostics' spans point at, read from disk now: for a stage
+        that runs after loading and no longer holds the loader's map (the runtime)."""
+        sources = cls()
+        for d in diagnostics:
+            file = d.span.file if d.span else None
+            if file is not None and file not in sources._lines:
+                try:
+                    sources.add(file, Path(file).read_text(encoding="utf-8", errors="replace"))
+                except OSError:  # a spec built in memory, or a file gone since: no line to show
+                    pass
+        return sources
 
     def line(self, span: Span) -> str | None:
         lines = self._lines.get(span.file)

@@ -11,14 +11,13 @@ from __future__ import annotations
 
 import hashlib
 import json
-import warnings
 from collections.abc import Iterator, Sequence
 from functools import cached_property
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, overload
 
 from compodsl import ir
-from compodsl.errors import CompoWarning
+from compodsl.errors import warn
 from compodsl.passes import run
 from compodsl.passes.state import Compilation
 from compodsl.worlds import Split, World
@@ -152,5 +151,5 @@ def compile(spec: ir.Spec | str | Path, universe: str | None = None, seed: int =
         spec = compodsl.load(spec)
     compilation = run(spec, universe=universe)
     for w in compilation.warnings:
-        warnings.warn(w.render(), CompoWarning, stacklevel=2)
+        warn(w)
     return Program(compilation, seed=seed)

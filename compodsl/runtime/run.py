@@ -22,7 +22,6 @@ import os
 import shutil
 import sys
 import time
-import warnings
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from functools import partial
@@ -31,7 +30,7 @@ from typing import Any
 
 from compodsl import checkpoint as ckpt
 from compodsl import ir
-from compodsl.errors import CompoError, CompoWarning, Diagnostic
+from compodsl.errors import CompoError, Diagnostic, warn
 from compodsl.runtime import files, frames, report
 from compodsl.runtime.collect import Executor, LocalExecutor, Setup, collect, jobs_for, merge
 from compodsl.runtime.evaluate import EvalJob, evaluate_world
@@ -226,7 +225,7 @@ def _run(opts: RunOptions, executor: Executor | None) -> dict[str, Any]:
         return sequence_run.run(opts, program)
     plan = make_plan(program, opts.budget)
     for w in plan.warnings:
-        warnings.warn(w.render(), CompoWarning, stacklevel=2)
+        warn(w)
     if plan.train.worlds != "train":
         raise CompoError(Diagnostic("E620", f"`worlds = {plan.train.worlds}` in a train block is not run by "
                                     "`compodsl run` yet", None, "train the universe's training split"))
@@ -323,11 +322,11 @@ class Pipeline(Stages):
         rounds = self.plan.rounds - 1
         need, free = round_bytes * rounds, shutil.disk_usage(self.out).free
         if need > free:
-            warnings.warn(Diagnostic(
+            warn(Diagnostic(
                 "W628", f"round 0's data took {_size(round_bytes)} of {self.out / 'data'}; the {rounds} DAgger rounds "
                 f"to come need about {_size(need)} more, and {_size(free)} is free there", None,
                 "free space or pass another --out; a run stopped by a full disk continues with --resume",
-                severity="warning").render(), CompoWarning, stacklevel=2)
+                severity="warning"))
 
     def train_round(self, r: int) -> None:
         """Train on the data of rounds 0..r, warm-started from round r-1 (resumes mid-round)."""

@@ -57,3 +57,21 @@ def test_the_cli_prints_a_warning_as_a_diagnostic_not_a_python_warning(spec_file
     assert out.returncode == 1 and "E302" in out.stderr  # the spec has no universe to run
     assert out.stderr.startswith("puck.compo:2:") and "warning[W209]" in out.stderr
     assert "CompoWarning" not in out.stderr and ".py:" not in out.stderr
+
+
+def test_a_compile_warning_shows_its_source_line(tmp_path: Path) -> None:
+    """`compodsl.compile` (which `compodsl run` calls) renders a pass's warning as `compodsl
+    check` does, with the spec line and a caret: the passes run on an IR without the
+    loader's source map, so the line is read from the spec file (W324 here)."""
+    text = (Path(__file__).parents[1] / "runtime" / "tiny_manip.compo").read_text()
+    extra = "module spare[task](obs.target, obs.object, obs.ee) -> w = task_net\n"
+    text = text.replace("module robot[robot]", extra + "module robot[robot]", 1)
+    (tmp_path / "compodsl.toml").write_text("# project\n")
+    path = tmp_path / "spare.compo"
+    path.write_text(text)
+    line = text.splitlines().index(extra.strip()) + 1
+    with pytest.warns(CompoWarning) as caught:
+        compodsl.compile(path)
+    [w] = [str(c.message) for c in caught if "W324" in str(c.message)]
+    assert "module `spare` does not feed the action" in w
+    assert f"{line:>4} | {extra.strip()}" in w and "^" in w
