@@ -35,6 +35,7 @@ from compodsl.runtime import files, frames, report
 from compodsl.runtime.collect import Executor, LocalExecutor, Setup, collect, jobs_for, merge
 from compodsl.runtime.evaluate import EvalJob, evaluate_world
 from compodsl.runtime.frames import FrameJob, final_frames
+from compodsl.runtime.memory import keep_freed_memory
 from compodsl.runtime.plan import FinetunePlan, RunPlan, finetune_plans, is_finetune, is_task_sequence, make_plan
 from compodsl.runtime.train import Interrupted, TrainConfig, resolve_precision, train_round, world_data
 
@@ -200,6 +201,9 @@ def run(opts: RunOptions, executor: Executor | None = None) -> dict[str, Any]:
     # slower per state-bank step, 10x per image step). On an idle machine the
     # image step gains from two (0.24 -> 0.14 s, bench/image_step.py).
     torch.set_num_threads(max(1, opts.threads))
+    # a training step's freed tensors stay in the heap for the next step instead of being
+    # faulted in again as fresh pages: 1.2x per reach_colors step (compodsl.runtime.memory)
+    keep_freed_memory()
     try:
         return _run(opts, executor)
     except OSError as e:
