@@ -17,7 +17,9 @@ weights:
 Each bank's steps run in the precision its spec trains with, resolved as `compodsl
 run` resolves it (reach_colors' `precision = "auto"` is bf16 under autocast on a CPU
 with native bf16; `--precision fp32` measures as the benches before session 28 did).
-The methods take turns so that all see the same machine load; on the state
+The process keeps freed blocks in its heap as `compodsl run` does
+(`compodsl.runtime.memory.keep_freed_memory`; `--heap default` for glibc's own
+setting, as the benches before session 29 ran). The methods take turns so that all see the same machine load; on the state
 bank a turn is a few steps back to back after an untimed one, as training
 runs them (single interleaved steps are reported too, as `*_cold`). Every
 method steps fused Adam over one flat buffer (`FlatParameters`), as the
@@ -43,6 +45,7 @@ from compodsl.lower.flat import FlatParameters
 from compodsl.lower.grouped import GroupedPolicy
 from compodsl.passes.infer_shapes import ShapeInference
 from compodsl.program import Program
+from compodsl.runtime.memory import keep_freed_memory
 from compodsl.runtime.plan import make_plan
 from compodsl.runtime.train import resolve_precision
 
@@ -165,7 +168,10 @@ def main() -> None:
     ap.add_argument("--precision", choices=["spec", "fp32", "bf16"], default="spec",
                     help="the training forward's precision (default: the spec's train block, resolved as "
                          "`compodsl run` resolves it: reach_colors' `auto` is bf16 on a CPU with native bf16)")
+    ap.add_argument("--heap", choices=["run", "default"], default="run",
+                    help="run: freed blocks stay in the heap, as `compodsl run` trains; default: glibc's own setting")
     args = ap.parse_args()
+    heap = "kept" if args.heap == "run" and keep_freed_memory() else "default"
     if args.threads:
         torch.set_num_threads(args.threads)
     os.chdir(ROOT)
@@ -210,7 +216,7 @@ def main() -> None:
                      "(gather: gather/scatter only, in results)",
         "goal": {"state": 2.5, "image": 1.0},
         "image_ratio_min": image_min, "image_ratio_paired_min": image_paired_min,
-        "threads": torch.get_num_threads(), "load_avg": round(load, 2), "cores": os.cpu_count(),
+        "threads": torch.get_num_threads(), "heap": heap, "load_avg": round(load, 2), "cores": os.cpu_count(),
         "timing": f"state bank: fastest of turns of {args.chunk} steps back to back after a warm step "
                   "(*_cold: single interleaved steps); image bank: fastest of single interleaved steps; "
                   "medians, and *_paired (median over rounds of the two methods' ratio within a round), in results",
