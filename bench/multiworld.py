@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import random
 import statistics
 import time
 from collections.abc import Callable
@@ -154,6 +155,16 @@ def paired(times: dict[str, list[float]], a: str, b: str) -> float:
     return statistics.median(x / y for x, y in zip(times[a], times[b], strict=True))
 
 
+def paired_interval(times: dict[str, list[float]], a: str, b: str, draws: int = 2000) -> tuple[float, float]:
+    """A 95% bootstrap interval of `paired`: the median of the within-round ratios
+    over rounds drawn again with replacement (seeded, so a run's interval repeats):
+    how far this run's paired ratio could be from the host's, given its rounds' spread."""
+    ratios = [x / y for x, y in zip(times[a], times[b], strict=True)]
+    rng = random.Random(0)
+    medians = sorted(statistics.median(rng.choices(ratios, k=len(ratios))) for _ in range(draws))
+    return medians[int(0.025 * draws)], medians[int(0.975 * draws) - 1]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--rounds", type=int, default=30, help="timed turns per method (state bank)")
@@ -197,6 +208,7 @@ def main() -> None:
                    "ratio_gather": round(t["loop"][0] / t["gather"][0], 3),
                    "ratio_auto_median": round(t["loop"][1] / t["auto"][1], 3),
                    "ratio_auto_paired": round(paired(samples, "loop", "auto"), 3),
+                   "ratio_auto_paired_ci95": [round(v, 3) for v in paired_interval(samples, "loop", "auto")],
                    "ratio_gather_paired": round(paired(samples, "loop", "gather"), 3),
                    "batched_families": batched}
             if bank == "state":
@@ -219,7 +231,8 @@ def main() -> None:
         "threads": torch.get_num_threads(), "heap": heap, "load_avg": round(load, 2), "cores": os.cpu_count(),
         "timing": f"state bank: fastest of turns of {args.chunk} steps back to back after a warm step "
                   "(*_cold: single interleaved steps); image bank: fastest of single interleaved steps; "
-                  "medians, and *_paired (median over rounds of the two methods' ratio within a round), in results",
+                  "medians, and *_paired (median over rounds of the two methods' ratio within a round, with a 95% "
+                  "bootstrap interval over rounds for auto), in results",
         "results": results,
     }))
 
