@@ -12,10 +12,13 @@ offscreen buffer): MuJoCo's defaults render ~25 frames/s here, these ~2,000.
 
 from __future__ import annotations
 
+import atexit
+import hashlib
 import math
 import os
 import re
 import sys
+from collections import OrderedDict
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -83,7 +86,9 @@ class MujocoBackend:
             raise BackendError(compile_diagnostic(scene, str(e))) from None
 
     def build(self, scene: Scene) -> MujocoSim:
-        return MujocoSim(scene, self.compile(scene))
+        spec = build_spec(scene)
+        model = self.compile(scene, spec)
+        return MujocoSim(scene, model, content=hashlib.sha1(spec.to_xml().encode()).hexdigest())
 
     def export(self, scene: Scene, out: Path) -> list[Path]:
         out.mkdir(parents=True, exist_ok=True)
@@ -214,9 +219,10 @@ class MujocoSim:
     """One world in MuJoCo. State queries read MjData directly; after every
     `step` the positions and velocities stage is current (see `step`)."""
 
-    def __init__(self, scene: Scene, model: mujoco.MjModel) -> None:
+    def __init__(self, scene: Scene, model: mujoco.MjModel, content: str | None = None) -> None:
         self.scene = scene
         self.model = m = model
+        self.content = content  # the MjSpec's digest: sims with the same one share renderers
         self.data = mujoco.MjData(m)
         self.n_ctrl = m.nu
         self.substeps = scene.settings.substeps
@@ -385,13 +391,12 @@ class MujocoSim:
 
     # -- images
     def _renderer(self, camera: Camera, segmentation: bool) -> mujoco.Renderer:
+        if self.content is not None:
+            return _shared_renderer(self.content, self.model, camera, segmentation)
         key = (camera.width, camera.height, segmentation)
         r = self._renderers.get(key)
         if r is None:
-            r = mujoco.Renderer(self.model, camera.height, camera.width)
-            if segmentation:
-                r.enable_segmentation_rendering()
-            self._renderers[key] = r
+            r = self._renderers[key] = _new_renderer(self.model, camera, segmentation)
         return r
 
     def _camera(self, camera: Camera) -> Any:
@@ -434,6 +439,45 @@ class MujocoSim:
         for r in self._renderers.values():
             r.close()
         self._renderers.clear()
+
+
+def _new_renderer(model: mujoco.MjModel, camera: Camera, segmentation: bool) -> mujoco.Renderer:
+    r = mujoco.Renderer(model, camera.height, camera.width)
+    if segmentation:
+        r.enable_segmentation_rendering()
+    return r
+
+
+#: This process's renderers by (MjSpec digest, width, height, segmentation). The lockstep
+#: envs of a world, and its envs built again after the runtime's env cache closed them,
+#: have models compiled from one MjSpec; they differ only in the `body_pos` that `reset`
+#: writes, and a renderer draws every position from the MjData it is given, so one
+#: renderer draws them all (tests/backends/test_mujoco_renderers.py). A renderer, a GL
+#: context with its buffers, took about 25 ms to make: 9% of a reach_colors collection
+#: round, whose 11 worlds x 12 lockstep envs made 132 of them per worker.
+_RENDERERS: OrderedDict[tuple[str, int, int, bool], mujoco.Renderer] = OrderedDict()
+MAX_RENDERERS = 16  # the least recently used is closed past this
+
+
+def _shared_renderer(content: str, model: mujoco.MjModel, camera: Camera, segmentation: bool) -> mujoco.Renderer:
+    key = (content, camera.width, camera.height, segmentation)
+    r = _RENDERERS.get(key)
+    if r is not None:
+        _RENDERERS.move_to_end(key)
+        return r
+    while len(_RENDERERS) >= MAX_RENDERERS:
+        _RENDERERS.popitem(last=False)[1].close()
+    r = _RENDERERS[key] = _new_renderer(model, camera, segmentation)
+    return r
+
+
+@atexit.register
+def _close_renderers() -> None:
+    """Close the shared renderers while MuJoCo's module is alive (atexit runs this before
+    the runtime's `close_envs`, registered earlier)."""
+    for r in _RENDERERS.values():
+        r.close()
+    _RENDERERS.clear()
 
 
 class MujocoBatch:
