@@ -1,0 +1,118 @@
+"""Collection with MuJoCo renderers shared per world against one renderer per env.
+
+`compodsl_mujoco` gives every sim compiled from one MjSpec the same renderer (a GL
+context and its buffers): the lockstep envs of a collection job, and a world's envs
+built again after the runtime's env cache closed them. Both configurations run one
+worker's share of an expert collection round at the spec's full budget (every other
+job of `jobs_for`, as the first of two workers gets them) through the runtime's own
+`collect`, each in a fresh process (the renderers are process-wide), taking turns:
+
+- baseline: one renderer per env, as before session 29 (each sim's `content` unset);
+- candidate: the shared renderers, as the backend builds sims now.
+
+Both collect the same data; the bench checks that by a digest of every array. Prints
+one line per process and one JSON line: per spec the median over rounds of the
+baseline's seconds over the candidate's in the same round (> 1: sharing is faster),
+with each configuration's peak resident memory.
+
+    MUJOCO_GL=egl python bench/collect_render.py [--rounds N] [--specs reach_colors visual_manipulation]
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+SPECS = {"reach_colors": "specs/modular/reach_colors.compo",
+         "visual_manipulation": "specs/modular/visual_manipulation.compo"}
+
+
+def measure(spec: str, shared: bool) -> dict[str, object]:
+    """One configuration in this process: seconds for the worker's share of round 0."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import compodsl_mujoco
+    import numpy as np
+
+    import compodsl
+    from compodsl.runtime.collect import Setup, collect, jobs_for
+    from compodsl.runtime.plan import make_plan
+
+    if not shared:
+        build = compodsl_mujoco.MujocoBackend.build
+
+        def own_renderers(self: compodsl_mujoco.MujocoBackend, scene: object) -> compodsl_mujoco.MujocoSim:
+            sim = build(self, scene)  # type: ignore[arg-type]
+            sim.content = None  # each sim makes its own renderers
+            return sim
+
+        compodsl_mujoco.MujocoBackend.build = own_renderers  # type: ignore[method-assign]
+    os.chdir(ROOT)
+    p = compodsl.compile(spec)
+    plan = make_plan(p, "full")
+    setup = Setup(spec, None, "mujoco")
+    experts = {w.name: plan.expert_for(p, w).as_job() for w in p.train_worlds()}
+    demos = plan.train.demos
+    jobs = jobs_for(setup, list(experts), 0, demos, seed=0, noise=plan.noise, experts=experts, policy=None,
+                    chunk=max(1, demos // 4))[::2]  # the chunk the runtime uses; the first of two workers' share
+    digest = hashlib.sha1()
+    t = time.perf_counter()
+    for job in jobs:
+        data = collect(job)
+        digest.update(b"".join(np.ascontiguousarray(data[k]).tobytes() for k in sorted(data)))
+    return {"s": time.perf_counter() - t, "jobs": len(jobs), "digest": digest.hexdigest(),
+            "maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--rounds", type=int, default=3, help="turns per configuration and spec")
+    ap.add_argument("--specs", nargs="+", choices=sorted(SPECS), default=list(SPECS))
+    ap.add_argument("--child", nargs=2, metavar=("SPEC", "SHARED"), help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        print(json.dumps(measure(SPECS[args.child[0]], args.child[1] == "1")))
+        return
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+           "PYTHONPATH": os.pathsep.join([str(ROOT), str(ROOT / "backends"), os.environ.get("PYTHONPATH", "")])}
+    results = []
+    for name in args.specs:
+        runs: dict[str, list[dict[str, object]]] = {"baseline": [], "candidate": []}
+        for i in range(args.rounds):
+            for which in (["baseline", "candidate"] if i % 2 == 0 else ["candidate", "baseline"]):
+                out = subprocess.run([sys.executable, __file__, "--child", name, "1" if which == "candidate" else "0"],
+                                     capture_output=True, text=True, env=env, check=True)
+                row = json.loads(out.stdout.strip().splitlines()[-1])
+                runs[which].append(row)
+                print(f"{name} {which}: {row['s']:.1f} s, {row['maxrss_mb']} MB", file=sys.stderr, flush=True)
+        base, cand = runs["baseline"], runs["candidate"]
+        digests = {str(r["digest"]) for r in base + cand}
+        assert len(digests) == 1, f"{name}: the two configurations collected different data"
+        results.append({
+            "spec": SPECS[name], "jobs": base[0]["jobs"],
+            "ratio_paired": round(statistics.median(float(b["s"]) / float(c["s"])  # type: ignore[arg-type]
+                                                    for b, c in zip(base, cand, strict=True)), 3),
+            **{f"{k}_s": [round(float(r["s"]), 2) for r in rs] for k, rs in runs.items()},  # type: ignore[arg-type]
+            **{f"{k}_maxrss_mb": max(int(r["maxrss_mb"]) for r in rs) for k, rs in runs.items()},  # type: ignore[call-overload]
+        })
+    print(json.dumps({
+        "bench": "collect_render", "ratio": results[0]["ratio_paired"],
+        "baseline": "one MuJoCo renderer per env (before session 29)",
+        "candidate": "renderers shared by the sims of one MjSpec, as compodsl_mujoco builds them",
+        "timing": f"one worker's share of an expert collection round at the full budget, {args.rounds} fresh "
+                  "processes per configuration taking turns; ratio_paired = median of baseline / candidate "
+                  "within a turn; the collected data are checked equal",
+        "load_avg": round(os.getloadavg()[0], 2), "cores": os.cpu_count(), "results": results,
+    }))
+
+
+if __name__ == "__main__":
+    main()
