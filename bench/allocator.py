@@ -28,11 +28,12 @@ import json
 import os
 import resource
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from turns import child_env, in_turns, paired
 
 ROOT = Path(__file__).resolve().parents[1]
 BANKS = {"image": "specs/modular/reach_colors.compo", "state": "specs/modular/reach_positions.compo"}
@@ -94,25 +95,16 @@ def main() -> None:
     if args.child:
         print(json.dumps(measure(args.child[0], args.child[1] == "1", args.steps)))
         return
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    env = child_env(ROOT)
     results = []
     for bank in args.banks:
-        runs: dict[str, list[dict[str, float]]] = {"baseline": [], "candidate": []}
-        for i in range(args.rounds):
-            order = ["baseline", "candidate"] if i % 2 == 0 else ["candidate", "baseline"]  # each leads in turn
-            for name in order:
-                out = subprocess.run([sys.executable, __file__, "--steps", str(args.steps), "--child", bank,
-                                      "1" if name == "candidate" else "0"],
-                                     capture_output=True, text=True, env=env, check=True)
-                row = json.loads(out.stdout.strip().splitlines()[-1])
-                runs[name].append(row)
-                print(f"{bank} {name}: {row['step_ms']:.1f} ms/step, {row['faults']:.0f} faults, "
-                      f"{row['sys_ms']:.1f} ms system", file=sys.stderr, flush=True)
-        base, cand = runs["baseline"], runs["candidate"]
+        base, cand = in_turns(
+            [sys.executable, __file__, "--steps", str(args.steps), "--child", bank], args.rounds, env, bank,
+            lambda row: f"{row['step_ms']:.1f} ms/step, {row['faults']:.0f} faults, {row['sys_ms']:.1f} ms system")
+        runs = {"baseline": base, "candidate": cand}
         results.append({
             "bank": bank, "spec": BANKS[bank], "precision": cand[0]["precision"], "applied": cand[0]["applied"],
-            "ratio_paired": round(statistics.median(b["step_ms"] / c["step_ms"] for b, c in zip(base, cand,
-                                                                                                strict=True)), 3),
+            "ratio_paired": paired(base, cand, "step_ms"),
             **{f"{name}_step_ms": round(statistics.median(r["step_ms"] for r in rs), 2) for name, rs in runs.items()},
             **{f"{name}_faults": round(statistics.median(r["faults"] for r in rs)) for name, rs in runs.items()},
             **{f"{name}_sys_ms": round(statistics.median(r["sys_ms"] for r in rs), 2) for name, rs in runs.items()},

@@ -7,7 +7,8 @@ worker's share of an expert collection round at the spec's full budget (every ot
 job of `jobs_for`, as the first of two workers gets them) through the runtime's own
 `collect`, each in a fresh process (the renderers are process-wide), taking turns:
 
-- baseline: one renderer per env, as before session 29 (each sim's `content` unset);
+- baseline: one renderer per env, closed with it, as before session 29 (the bench's
+  child puts the old `MujocoSim._renderer` and `close` back);
 - candidate: the shared renderers, as the backend builds sims now.
 
 Both collect the same data; the bench checks that by a digest of every array. Prints
@@ -25,11 +26,12 @@ import hashlib
 import json
 import os
 import resource
-import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
+
+from turns import child_env, in_turns, paired
 
 ROOT = Path(__file__).resolve().parents[1]
 SPECS = {"reach_colors": "specs/modular/reach_colors.compo",
@@ -46,15 +48,24 @@ def measure(spec: str, shared: bool) -> dict[str, object]:
     from compodsl.runtime.collect import Setup, collect, jobs_for
     from compodsl.runtime.plan import make_plan
 
-    if not shared:
-        build = compodsl_mujoco.MujocoBackend.build
+    if not shared:  # the backend before session 29: each sim its own renderers, closed with it
+        import mujoco
 
-        def own_renderers(self: compodsl_mujoco.MujocoBackend, scene: object) -> compodsl_mujoco.MujocoSim:
-            sim = build(self, scene)  # type: ignore[arg-type]
-            sim.content = None  # each sim makes its own renderers
-            return sim
+        def own_renderer(sim: Any, camera: Any, segmentation: bool) -> mujoco.Renderer:
+            mine = sim.__dict__.setdefault("own_renderers", {})
+            key = (camera.width, camera.height, segmentation)
+            if key not in mine:
+                mine[key] = mujoco.Renderer(sim.model, camera.height, camera.width)
+                if segmentation:
+                    mine[key].enable_segmentation_rendering()
+            return mine[key]
 
-        compodsl_mujoco.MujocoBackend.build = own_renderers  # type: ignore[method-assign]
+        def close_own(sim: Any) -> None:
+            for r in sim.__dict__.pop("own_renderers", {}).values():
+                r.close()
+
+        compodsl_mujoco.MujocoSim._renderer = own_renderer  # type: ignore[method-assign]
+        compodsl_mujoco.MujocoSim.close = close_own  # type: ignore[method-assign]
     os.chdir(ROOT)
     p = compodsl.compile(spec)
     plan = make_plan(p, "full")
@@ -81,27 +92,16 @@ def main() -> None:
     if args.child:
         print(json.dumps(measure(SPECS[args.child[0]], args.child[1] == "1")))
         return
-    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
-           "PYTHONPATH": os.pathsep.join([str(ROOT), str(ROOT / "backends"), os.environ.get("PYTHONPATH", "")])}
+    env = child_env(ROOT, ROOT / "backends", MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
     results = []
     for name in args.specs:
-        runs: dict[str, list[dict[str, object]]] = {"baseline": [], "candidate": []}
-        for i in range(args.rounds):
-            for which in (["baseline", "candidate"] if i % 2 == 0 else ["candidate", "baseline"]):
-                out = subprocess.run([sys.executable, __file__, "--child", name, "1" if which == "candidate" else "0"],
-                                     capture_output=True, text=True, env=env, check=True)
-                row = json.loads(out.stdout.strip().splitlines()[-1])
-                runs[which].append(row)
-                print(f"{name} {which}: {row['s']:.1f} s, {row['maxrss_mb']} MB", file=sys.stderr, flush=True)
-        base, cand = runs["baseline"], runs["candidate"]
-        digests = {str(r["digest"]) for r in base + cand}
-        assert len(digests) == 1, f"{name}: the two configurations collected different data"
+        base, cand = in_turns([sys.executable, __file__, "--child", name], args.rounds, env, name,
+                              lambda row: f"{row['s']:.1f} s, {row['maxrss_mb']} MB")
+        assert len({r["digest"] for r in base + cand}) == 1, f"{name}: the two configurations collected different data"
         results.append({
-            "spec": SPECS[name], "jobs": base[0]["jobs"],
-            "ratio_paired": round(statistics.median(float(b["s"]) / float(c["s"])  # type: ignore[arg-type]
-                                                    for b, c in zip(base, cand, strict=True)), 3),
-            **{f"{k}_s": [round(float(r["s"]), 2) for r in rs] for k, rs in runs.items()},  # type: ignore[arg-type]
-            **{f"{k}_maxrss_mb": max(int(r["maxrss_mb"]) for r in rs) for k, rs in runs.items()},  # type: ignore[call-overload]
+            "spec": SPECS[name], "jobs": base[0]["jobs"], "ratio_paired": paired(base, cand, "s"),
+            **{f"{k}_s": [round(r["s"], 2) for r in rs] for k, rs in (("baseline", base), ("candidate", cand))},
+            **{f"{k}_maxrss_mb": max(r["maxrss_mb"] for r in rs) for k, rs in (("baseline", base), ("candidate", cand))},
         })
     print(json.dumps({
         "bench": "collect_render", "ratio": results[0]["ratio_paired"],
