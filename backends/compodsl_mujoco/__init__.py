@@ -219,7 +219,7 @@ class MujocoSim:
     """One world in MuJoCo. State queries read MjData directly; after every
     `step` the positions and velocities stage is current (see `step`)."""
 
-    def __init__(self, scene: Scene, model: mujoco.MjModel, content: str | None = None) -> None:
+    def __init__(self, scene: Scene, model: mujoco.MjModel, content: str) -> None:
         self.scene = scene
         self.model = m = model
         self.content = content  # the MjSpec's digest: sims with the same one share renderers
@@ -248,7 +248,6 @@ class MujocoSim:
             for b in el.body.walk():
                 for g in b.geoms:
                     self.seg_lut[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, g.name)] = idx + 1
-        self._renderers: dict[tuple[int, int, bool], mujoco.Renderer] = {}
         # True when the position/velocity stage (kinematics, sensors) matches the
         # state. A MujocoBatch steps with plain mj_step and leaves it stale; the
         # first query then runs mj_step1.
@@ -391,13 +390,7 @@ class MujocoSim:
 
     # -- images
     def _renderer(self, camera: Camera, segmentation: bool) -> mujoco.Renderer:
-        if self.content is not None:
-            return _shared_renderer(self.content, self.model, camera, segmentation)
-        key = (camera.width, camera.height, segmentation)
-        r = self._renderers.get(key)
-        if r is None:
-            r = self._renderers[key] = _new_renderer(self.model, camera, segmentation)
-        return r
+        return _shared_renderer(self.content, self.model, camera, segmentation)
 
     def _camera(self, camera: Camera) -> Any:
         # A figure view of a declared camera ("cam#figure") renders through that camera.
@@ -436,16 +429,8 @@ class MujocoSim:
         return MujocoBatch(sims, outputs)
 
     def close(self) -> None:
-        for r in self._renderers.values():
-            r.close()
-        self._renderers.clear()
-
-
-def _new_renderer(model: mujoco.MjModel, camera: Camera, segmentation: bool) -> mujoco.Renderer:
-    r = mujoco.Renderer(model, camera.height, camera.width)
-    if segmentation:
-        r.enable_segmentation_rendering()
-    return r
+        """Nothing of the sim's own to release: its renderers are the process's, shared with
+        the other sims of its MjSpec (`_RENDERERS`)."""
 
 
 #: This process's renderers by (MjSpec digest, width, height, segmentation). The lockstep
@@ -467,7 +452,9 @@ def _shared_renderer(content: str, model: mujoco.MjModel, camera: Camera, segmen
         return r
     while len(_RENDERERS) >= MAX_RENDERERS:
         _RENDERERS.popitem(last=False)[1].close()
-    r = _RENDERERS[key] = _new_renderer(model, camera, segmentation)
+    r = _RENDERERS[key] = mujoco.Renderer(model, camera.height, camera.width)
+    if segmentation:
+        r.enable_segmentation_rendering()
     return r
 
 
